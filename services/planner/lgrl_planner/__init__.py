@@ -1,0 +1,1 @@
+"""LGRL planner service."""

@@ -1,0 +1,1 @@
+"""Planner backends behind one small interface."""

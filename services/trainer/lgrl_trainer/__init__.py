@@ -1,0 +1,1 @@
+"""LGRL trainer worker."""

@@ -1,0 +1,47 @@
+"""`lgrl-trainer`: the worker command. Each subcommand lives in its own module, which owns
+`add_arguments(parser)` and `run(args) -> int`; modules are imported only when their
+subcommand runs, so `lgrl-trainer --help` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("lgrl_trainer.train", "train an agent (PPO) with subgoals from the planner"),
+    "eval": ("lgrl_trainer.evaluate", "evaluate an agent or the planner alone (--agent scripted)"),
+    "bench": ("lgrl_trainer.bench", "throughput figures: env, rollout, training, planner"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lgrl-trainer", description=__doc__.split("\n")[0])
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            p.set_defaults(_missing=True)
+            continue
+        module.add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if getattr(args, "_missing", False):
+        print(f"lgrl-trainer {args.command}: not available in this build", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(args._module).run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

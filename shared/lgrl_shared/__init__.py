@@ -1,0 +1,1 @@
+"""LGRL shared package: wire schemas, subgoal grammar, vocabulary, EnvDescription."""
