@@ -13,6 +13,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("lgrl_trainer.train", "train an agent (PPO) with subgoals from the planner"),
     "eval": ("lgrl_trainer.evaluate", "evaluate an agent or the planner alone (--agent scripted)"),
     "bench": ("lgrl_trainer.bench", "throughput figures: env, rollout, training, planner"),
+    "visualize": ("lgrl_trainer.visualize", "one episode as a GIF, the mission and the current subgoal on each frame"),
 }
 
 

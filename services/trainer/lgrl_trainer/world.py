@@ -132,7 +132,8 @@ def world_state(
             if wo is not None:
                 objects.append(wo)
     ax, ay = (int(v) for v in env_u.agent_pos)
-    rows[ay][ax] = "."
+    if rows[ay][ax] == "?":  # the agent knows its own cell; keep a door it stands in as 'D'
+        rows[ay][ax] = "."
     return WorldState(
         env_id=env_id or _env_id(env),
         mission=env_u.mission,

@@ -1,0 +1,66 @@
+# LGRL deployment: one planner service and N trainer workers that call it over HTTP.
+#
+#   cp .env.example .env              # keys, backend, tokens (never committed)
+#   docker compose up --build -d planner
+#   docker compose up --scale trainer=3   # three workers, one planner
+#   open http://localhost:8000/ui         # the trace viewer
+#
+# Values in ${...} are read by compose from .env (or the shell); see docs/deployment.md.
+name: lgrl
+
+services:
+  planner:
+    build:
+      context: .
+      dockerfile: services/planner/Dockerfile
+    image: lgrl-planner:latest
+    command: ["lgrl-planner", "serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/data"]
+    env_file:
+      - path: .env
+        required: false
+    environment:
+      LGRL_PLANNER_BACKEND: ${LGRL_PLANNER_BACKEND:-rule}
+    ports:
+      - "${LGRL_PLANNER_PORT:-8000}:8000"
+    volumes:
+      - planner-data:/data
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 10s
+      retries: 5
+    restart: unless-stopped
+
+  trainer:
+    build:
+      context: .
+      dockerfile: services/trainer/Dockerfile
+    image: lgrl-trainer:latest
+    # A shell, so that each replica of `--scale trainer=N` writes to its own run dir, named by
+    # its container hostname ($$ keeps the variable for the container's shell, not compose).
+    # --resume: a restarted container (same hostname) continues its own run.
+    command:
+      - sh
+      - -c
+      - >-
+        exec lgrl-trainer train
+        --env ${LGRL_TRAIN_ENV:-KeyCorridorS3R1}
+        --method ${LGRL_TRAIN_METHOD:-lgrl}
+        --frames ${LGRL_TRAIN_FRAMES:-1000000}
+        --planner-url http://planner:8000
+        --run-dir /runs/$${HOSTNAME}
+        --resume
+    env_file:
+      - path: .env
+        required: false
+    volumes:
+      - trainer-runs:/runs
+    depends_on:
+      planner:
+        condition: service_healthy
+    restart: on-failure
+
+volumes:
+  planner-data:
+  trainer-runs:

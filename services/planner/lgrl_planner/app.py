@@ -1,0 +1,146 @@
+"""The FastAPI app: wiring of settings, cache, trace store, backend chain, metrics and routes.
+
+`create_app(settings)` builds one app; with no argument it reads the settings from the
+environment, which is how uvicorn's --workers processes build theirs (the CLI exports the flags
+as LGRL_PLANNER_* variables before it starts them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from lgrl_planner import __doc__ as package_doc
+from lgrl_planner import ui
+from lgrl_planner import ui
+from lgrl_planner.api import error_response, router
+from lgrl_planner.cache import AnswerCache
+from lgrl_planner.metrics import Metrics
+from lgrl_planner.security import GuardMiddleware, install_redaction
+from lgrl_planner.service import PlannerService
+from lgrl_planner.settings import Settings, get_settings
+from lgrl_planner.traces import TraceStore
+
+log = logging.getLogger(__name__)
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(process)d %(name)s: %(message)s"
+
+
+def configure_logging(settings: Settings) -> None:
+    """Root logging once per process, and redaction of every secret the settings hold."""
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig(level=settings.log_level.upper(), format=LOG_FORMAT)
+    secrets = [t.get_secret_value() for t in settings.auth_tokens]
+    for key in (settings.deepseek_api_key, settings.openai_api_key, settings.compat_api_key):
+        if key is not None:
+            secrets.append(key.get_secret_value())
+    install_redaction(secrets)
+
+
+class MetricsMiddleware:
+    """Requests by route template and status, and their latency."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            self.metrics.requests.labels(path, scope["method"], str(status)).inc()
+            self.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    configure_logging(settings)
+    metrics = Metrics.create()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        cache = AnswerCache(
+            settings.cache_dir,
+            ttl_s=settings.cache_ttl_s,
+            size_limit_bytes=settings.cache_size_limit_bytes,
+            lease_s=settings.singleflight_lease_s,
+            poll_s=settings.singleflight_poll_s,
+        )
+        traces = TraceStore(settings.trace_db, max_rows=settings.trace_max_rows, max_age_s=settings.trace_max_age_s)
+        service = PlannerService(settings, cache, traces, metrics)
+        app.state.service = service
+        retention = asyncio.create_task(_retention_loop(traces, settings.trace_retention_interval_s))
+        log.info("planner ready: backend %s, fallbacks %s, data under %s", settings.backend, settings.fallbacks, settings.data_dir)
+        try:
+            yield
+        finally:
+            retention.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await retention
+            await service.aclose()
+            traces.close()
+            cache.close()
+            log.info("planner stopped")
+
+    app = FastAPI(
+        title="LGRL planner",
+        version="1",
+        description=(package_doc or "") + " Subgoals for LLM-guided RL: rule-based or LLM backends, a cache and a trace of every decision.",
+        lifespan=lifespan,
+    )
+    app.include_router(router)
+    app.include_router(ui.router)  # the trace viewer at /ui
+    app.include_router(ui.router)  # the trace viewer at /ui (static page, reads /v1)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail = [{"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors()]
+        return error_response(422, "invalid request", detail)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(exc.status_code, str(exc.detail), f"{request.method} {request.url.path}")
+
+    @app.exception_handler(Exception)
+    async def _crash(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(500, "internal error", "the planner failed on this request; see its log")
+
+    # Outermost first: metrics see every answer, the guard refuses before anything is parsed.
+    app.add_middleware(GuardMiddleware, tokens=[t.get_secret_value() for t in settings.auth_tokens], max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    return app
+
+
+async def _retention_loop(traces: TraceStore, interval_s: float) -> None:
+    while True:
+        try:
+            await asyncio.to_thread(traces.enforce_retention)
+        except Exception as exc:  # retention must never stop the service
+            log.error("trace retention failed: %s", exc)
+        await asyncio.sleep(interval_s)

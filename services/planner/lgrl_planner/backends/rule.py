@@ -1,0 +1,283 @@
+"""The rule-based planner: WorldState + history -> the remaining plan, first = the next subgoal.
+
+It works from the WorldState alone (objects and the known grid), so it is the same code for the
+privileged `full` view used in training and for the `partial` view an LLM would get. The plan is
+built by walking a copy of the grid forward: to reach the target, deal with the first obstacle
+on the cheapest way to it (a locked door: fetch its key and open it; a key, ball or box in the
+way: pick it up and drop it aside), and repeat until the way is clear. The agent carries one
+object at a time, so whatever it holds is dropped before the next pick-up. Under `partial`, an
+object not seen yet becomes "search for ..." (the executor explores) followed by what would be
+done with it; a closed door that is the only way on to unexplored cells may be opened first.
+
+The plan is what the rule set believes remains, so its length is the n of the LGRL reward.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from lgrl_shared.grammar import Mission, SubgoalParseError, make_subgoal, parse_mission
+from lgrl_shared.schemas import ObjectRef, Subgoal, WorldObject, WorldState
+from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reachable
+
+MAX_DEPTH = 6  # nested obstacles (a key behind a blocked door behind ...): far more than any env here
+MAX_REPEATS = 16  # the same subgoal completed this often in one episode means the plan goes round in circles
+
+
+class NoPlanError(ValueError):
+    """The mission is unknown or nothing can be done towards it; `reason` says which."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def rule_plan(world: WorldState, history: Sequence[Subgoal]) -> list[Subgoal]:
+    """The remaining plan for `world`'s mission; raises NoPlanError."""
+    try:
+        mission = parse_mission(world.mission)
+    except SubgoalParseError as exc:
+        raise NoPlanError(exc.reason) from exc
+    _check_not_looping(history)
+    return _Planning.start(world).plan(mission)
+
+
+def _check_not_looping(history: Sequence[Subgoal]) -> None:
+    counts: dict[str, int] = {}
+    for sg in history:
+        counts[sg.text] = counts.get(sg.text, 0) + 1
+        if counts[sg.text] >= MAX_REPEATS:
+            raise NoPlanError(f"{sg.text!r} was completed {counts[sg.text]} times; the plan goes round in circles")
+
+
+def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
+    return obj.type == ref.type and (ref.color is None or obj.color == ref.color)
+
+
+def _ref(obj: WorldObject | ObjectRef) -> ObjectRef:
+    return ObjectRef(type=obj.type, color=obj.color)
+
+
+def _subgoal(verb: str, obj: WorldObject | ObjectRef) -> Subgoal:
+    return make_subgoal(verb, obj.type, obj.color)
+
+
+@dataclass
+class _Planning:
+    """One planning pass: a grid that is changed as the plan would change it, and the plan so far."""
+
+    grid: GridModel
+    pos: Pos
+    carrying: ObjectRef | None
+    partial: bool
+    steps: list[Subgoal] = field(default_factory=list)
+
+    @classmethod
+    def start(cls, world: WorldState) -> _Planning:
+        return cls(
+            grid=GridModel.from_world(world),
+            pos=(int(world.agent.pos[0]), int(world.agent.pos[1])),
+            carrying=world.agent.carrying,
+            partial=world.observability == "partial",
+        )
+
+    # -- missions ---------------------------------------------------------------------------
+
+    def plan(self, mission: Mission) -> list[Subgoal]:
+        target = mission.target
+        if mission.kind == "pick_up" and self.carrying is not None and _matches(self.carrying, target):
+            return [_subgoal("pick_up", self.carrying)]  # done already; the tracker sees it complete
+        if mission.kind == "open":
+            self._open_mission(target)
+        elif mission.kind == "door_key":
+            self._reach_mission("go_to", target)
+        else:
+            self._reach_mission(mission.kind, target)
+        return self.steps
+
+    def _reach_mission(self, verb: str, target: ObjectRef) -> None:
+        obj = self._locate(target)
+        if obj is None:
+            self._search_for(target, unlock_first=True)
+            if verb == "pick_up":
+                self._hands_free()
+            self.steps.append(_subgoal(verb, target))
+            return
+        self._clear_way(obj)
+        if verb == "pick_up":
+            self._hands_free()
+        self.steps.append(_subgoal(verb, obj))
+
+    def _open_mission(self, target: ObjectRef) -> None:
+        doors = [o for o in self._known(target) if o.state != "open"] or self._known(target)
+        door = self._cheapest(doors)
+        if door is None:
+            self._search_for(target, unlock_first=False)
+            self.steps.append(_subgoal("open", target))
+            return
+        if door.state == "open":
+            self.steps.append(_subgoal("open", door))
+            return
+        self._clear_way(door)
+        self._open(door)
+
+    # -- building blocks --------------------------------------------------------------------
+
+    def _known(self, ref: ObjectRef) -> list[WorldObject]:
+        return [o for o in self.grid.objects.values() if _matches(o, ref)]
+
+    def _cheapest(self, objs: list[WorldObject]) -> WorldObject | None:
+        best: tuple[int, WorldObject] | None = None
+        for obj in objs:
+            way = cheapest_way(self.grid, self.pos, _pos(obj))
+            if way is not None and (best is None or way.cost < best[0]):
+                best = (way.cost, obj)
+        return best[1] if best else None
+
+    def _locate(self, ref: ObjectRef) -> WorldObject | None:
+        found = self._known(ref)
+        if not found:
+            return None
+        obj = self._cheapest(found)
+        if obj is None:
+            raise NoPlanError(f"every {ref.color or ''} {ref.type} known is walled off".replace("  ", " "))
+        return obj
+
+    def _clear_way(self, target: WorldObject, depth: int = 0) -> None:
+        """Subgoals that make `target` approachable; moves the simulated agent next to it."""
+        if depth > MAX_DEPTH:
+            raise NoPlanError(f"too many obstacles nested in front of the {target.color or ''} {target.type}")
+        for _ in range(4 * MAX_DEPTH):
+            way = cheapest_way(self.grid, self.pos, _pos(target))
+            if way is None:
+                raise NoPlanError(f"the {target.color or ''} {target.type} at {list(target.pos)} cannot be reached")
+            if not way.obstacles:
+                if way.cells:
+                    self.pos = way.cells[-1]
+                return
+            blocker = self.grid.objects[way.obstacles[0]]
+            if blocker.type == "door":
+                self._clear_way(blocker, depth + 1)
+                self._open(blocker, depth + 1)
+            else:
+                self._move_aside(blocker, depth + 1)
+        raise NoPlanError(f"the way to the {target.color or ''} {target.type} does not clear")
+
+    def _open(self, door: WorldObject, depth: int = 0) -> None:
+        """Open a door the agent stands next to (fetching its key first if it is locked)."""
+        if door.state == "locked" and not (self.carrying == ObjectRef(type="key", color=door.color)):
+            key_ref = ObjectRef(type="key", color=door.color)
+            key = self._locate(key_ref)
+            if key is None:
+                self._search_for(key_ref, unlock_first=False)
+                self._hands_free()
+                self.steps.append(_subgoal("pick_up", key_ref))
+                self.carrying = key_ref
+            else:
+                self._fetch(key, depth + 1)
+            self._clear_way(door, depth + 1)
+        self.steps.append(_subgoal("open", door))
+        self.grid.open_door(_pos(door))
+
+    def _fetch(self, obj: WorldObject, depth: int) -> None:
+        self._clear_way(obj, depth)
+        self._hands_free()
+        self.steps.append(_subgoal("pick_up", obj))
+        self.grid.remove_object(_pos(obj))
+        self.carrying = _ref(obj)
+
+    def _move_aside(self, obj: WorldObject, depth: int) -> None:
+        # Picked up and held until the hands are needed: then it is dropped where it blocks
+        # nothing (the executor picks the cell), so on the planning grid it is simply gone. Held,
+        # not dropped at once, because it may be just what is needed next (DoorKey's key lies in
+        # front of its door).
+        self._fetch(obj, depth)
+
+    def _hands_free(self) -> None:
+        if self.carrying is not None:
+            self.steps.append(_subgoal("drop", self.carrying))
+            self.carrying = None
+
+    def _search_for(self, ref: ObjectRef, *, unlock_first: bool) -> None:
+        """`ref` is not known: explore for it (partial) or give up (full: it is not there)."""
+        if not self.partial:
+            raise NoPlanError(f"there is no {_phrase(ref)} in the world")
+        region = reachable(self.grid, self.pos)
+        if unlock_first:
+            # A locked door hides part of the world; the target is most likely behind it (as in
+            # KeyCorridor and UnlockPickup), so the door is opened before exploring elsewhere.
+            locked = [o for o in self.grid.objects.values() if o.type == "door" and o.state == "locked"]
+            door = self._cheapest(locked)
+            if door is not None and self._leads_to_unseen(door):
+                self._clear_way(door)
+                self._open(door)
+                self.steps.append(_subgoal("search", ref))
+                return
+        if not frontier(self.grid, region):
+            raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+        door = self._exploration_door()
+        if door is not None:
+            self._clear_way(door)
+            self.steps.append(_subgoal("open", door))
+            self.grid.open_door(_pos(door))
+        self.steps.append(_subgoal("search", ref))
+
+    def _leads_to_unseen(self, door: WorldObject) -> bool:
+        return any(self.grid.code(n) == "?" for n in self.grid.neighbours(_pos(door)))
+
+    def _exploration_door(self) -> WorldObject | None:
+        """The closed door to open when exploring can go on only through closed doors.
+
+        Named only when its colour is unique among the known doors, so "open the grey door" means
+        one door for the executor and for the completion check alike.
+        """
+        open_region = {p for p in reachable(self.grid, self.pos) if not self._is_closed_door(p)}
+        walk = _walkable_region(self.grid, self.pos)
+        if frontier(self.grid, walk):
+            return None  # somewhere to explore without opening anything
+        doors = [
+            self.grid.objects[p]
+            for p in sorted(open_region | set(self.grid.objects))
+            if self._is_closed_door(p) and self._leads_to_unseen(self.grid.objects[p])
+        ]
+        best = self._cheapest(doors)
+        if best is None:
+            return None
+        same_colour = [o for o in self.grid.objects.values() if o.type == "door" and o.color == best.color]
+        return best if len(same_colour) == 1 else None
+
+    def _is_closed_door(self, pos: Pos) -> bool:
+        obj = self.grid.objects.get(pos)
+        return obj is not None and obj.type == "door" and obj.state == "closed"
+
+
+def _walkable_region(grid: GridModel, start: Pos) -> set[Pos]:
+    """Known cells reachable without opening anything (open doors are walked through)."""
+    seen = {start}
+    stack = [start]
+    while stack:
+        pos = stack.pop()
+        for n in grid.neighbours(pos):
+            if n in seen:
+                continue
+            code = grid.code(n)
+            obj = grid.objects.get(n)
+            if code in (".", "G") or (code == "D" and obj is not None and obj.state == "open"):
+                seen.add(n)
+                stack.append(n)
+    return seen
+
+
+def _pos(obj: WorldObject) -> Pos:
+    return (int(obj.pos[0]), int(obj.pos[1]))
+
+
+def _phrase(ref: ObjectRef) -> str:
+    return f"{ref.color} {ref.type}" if ref.color else ref.type
+
+
+def backend_identity() -> dict[str, Any]:
+    """What identifies this backend's answers (for the planner service's cache key)."""
+    return {"backend": "rule", "version": 1}

@@ -1,0 +1,43 @@
+"""The rule-based planner as a Backend: the default and the last fallback of every chain.
+
+It wraps the pure `rule_plan(world, history)` (backends/rule.py); it needs no prompt, no network
+and no description, and answers in microseconds, so the chain can always afford it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from lgrl_shared.schemas import Subgoal, WorldState
+
+from lgrl_planner.backends.base import BackendAnswer, BackendError
+from lgrl_planner.backends.rule import backend_identity, rule_plan
+
+RULE_BACKEND = "rule"
+
+
+def plan_or_fail(world: WorldState, history: Sequence[Subgoal], backend: str) -> list[Subgoal]:
+    """The rule plan (non-empty), or BackendError on behalf of `backend`."""
+    try:
+        plan = rule_plan(world, list(history))
+    except ValueError as exc:  # NoPlanError, or a world it cannot plan on (no known grid)
+        raise BackendError(backend, f"no plan: {exc}") from exc
+    if not plan:
+        raise BackendError(backend, "no plan: the rule planner returned an empty plan")
+    return plan
+
+
+class RuleBackend:
+    name = RULE_BACKEND
+
+    def cache_identity(self) -> dict[str, Any]:
+        # No prompt: the rule set's version identifies its answers, not the prompt version.
+        return backend_identity()
+
+    async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
+        plan = plan_or_fail(world, history, self.name)
+        return BackendAnswer(subgoal=plan[0], plan=plan, backend=self.name)
+
+    async def aclose(self) -> None:
+        return None

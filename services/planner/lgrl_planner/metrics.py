@@ -1,0 +1,67 @@
+"""Prometheus metrics of the planner, on a registry of its own (one per app, so tests that build
+several apps in one process do not collide).
+
+Names are `lgrl_planner_*`; with several --workers each process exposes its own counters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+
+
+@dataclass
+class Metrics:
+    registry: CollectorRegistry
+    requests: Counter
+    latency: Histogram
+    decisions: Counter
+    cache_hits: Counter
+    cache_misses: Counter
+    backend_calls: Counter
+    backend_errors: Counter
+    retries: Counter
+    fallbacks: Counter
+    invalid_answers: Counter
+    tokens: Counter
+    errors: Counter
+
+    content_type: str = CONTENT_TYPE_LATEST
+
+    @classmethod
+    def create(cls) -> Metrics:
+        r = CollectorRegistry(auto_describe=True)
+        p = "lgrl_planner_"
+        return cls(
+            registry=r,
+            requests=Counter(p + "http_requests", "HTTP requests by route and status", ["route", "method", "status"], registry=r),
+            latency=Histogram(p + "http_request_seconds", "HTTP request latency by route", ["route"], buckets=LATENCY_BUCKETS, registry=r),
+            decisions=Counter(p + "decisions", "decisions answered, by backend and cache hit", ["backend", "cached"], registry=r),
+            cache_hits=Counter(p + "cache_hits", "answers served from the cache", registry=r),
+            cache_misses=Counter(p + "cache_misses", "cache lookups that found nothing", registry=r),
+            backend_calls=Counter(p + "backend_calls", "calls of the backend chain, by the backend that answered", ["backend"], registry=r),
+            backend_errors=Counter(p + "backend_errors", "decisions where no backend gave a usable answer", registry=r),
+            retries=Counter(p + "backend_retries", "retries inside backends (429, 5xx, timeouts, re-asks)", registry=r),
+            fallbacks=Counter(p + "backend_fallbacks", "times the chain moved on to its next backend", registry=r),
+            invalid_answers=Counter(p + "invalid_answers", "answers that failed validation against the world", registry=r),
+            tokens=Counter(p + "tokens", "LLM tokens, by kind", ["kind"], registry=r),
+            errors=Counter(p + "errors", "error answers, by status", ["status"], registry=r),
+        )
+
+    def __post_init__(self) -> None:
+        self._decision_children: dict[tuple[str, bool], Any] = {}
+
+    def decision(self, backend: str, *, cached: bool) -> None:
+        # labels() costs a lock and a dict walk; a decision is counted on the hot path
+        child = self._decision_children.get((backend, cached))
+        if child is None:
+            child = self._decision_children[(backend, cached)] = self.decisions.labels(backend, str(cached).lower())
+        child.inc()
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

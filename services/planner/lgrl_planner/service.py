@@ -1,0 +1,273 @@
+"""The decision pipeline: world -> description -> cache key -> (hit | backend chain -> validate)
+-> trace.
+
+A hit calls no backend. A miss goes through single-flight, so identical requests in flight at
+once (in this process or another --workers process) share one chain call. The chain's answer is
+checked against the world with the subgoal grammar; only valid answers are cached. Every
+decision, hit, miss or failure, is written to the trace store before its answer goes out, so
+a trace id in a response can always be read back.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import ValidationError
+
+from lgrl_shared.describe import describe
+from lgrl_shared.grammar import SubgoalParseError, parse_subgoal
+from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse, Subgoal
+
+from lgrl_planner.backends.base import BackendError
+from lgrl_planner.backends.chain import BackendChain, ChainExhausted, build_chain
+from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, cache_key, world_json
+from lgrl_planner.metrics import Metrics
+from lgrl_planner.prompts import PROMPT_VERSION
+from lgrl_planner.settings import BACKEND_NAMES, Settings
+from lgrl_planner.traces import TraceRecord, TraceStore
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Item:
+    """One request on its way through the pipeline."""
+
+    request: PlanRequest
+    t0: float
+    world: str  # canonical JSON of request.world
+    description: str
+    chain: BackendChain
+    key: str
+
+
+class PlannerService:
+    def __init__(self, settings: Settings, cache: AnswerCache, traces: TraceStore, metrics: Metrics) -> None:
+        self.settings = settings
+        self.cache = cache
+        self.traces = traces
+        self.metrics = metrics
+        self._chains: dict[str, BackendChain] = {settings.backend: build_chain(settings)}
+        self._identities: dict[str, dict[str, Any]] = {}
+
+    # --- chains -----------------------------------------------------------------------------
+    def chain_for(self, backend: str | None) -> BackendChain:
+        """The configured chain, or the chain headed by the backend a request asks for."""
+        name = backend or self.settings.backend
+        chain = self._chains.get(name)
+        if chain is None:
+            if name not in BACKEND_NAMES:
+                raise ValueError(f"unknown backend {name!r}; choose one of {', '.join(BACKEND_NAMES)}")
+            chain = build_chain(self.settings, override=name)
+            self._chains[name] = chain
+        return chain
+
+    def identity(self, name: str, chain: BackendChain) -> dict[str, Any]:
+        identity = self._identities.get(name)
+        if identity is None:
+            identity = {**chain.cache_identity(), "prompt_version": PROMPT_VERSION}
+            self._identities[name] = identity
+        return identity
+
+    async def aclose(self) -> None:
+        for chain in self._chains.values():
+            await chain.aclose()
+
+    # --- the pipeline -----------------------------------------------------------------------
+    async def plan(self, request: PlanRequest) -> PlanResponse | PlanError:
+        return (await self.plan_many([request]))[0]
+
+    async def plan_many(self, requests: Sequence[PlanRequest | PlanError]) -> list[PlanResponse | PlanError]:
+        """One result per request, in order. A PlanError in the input (an item that did not
+        validate) passes through as it is; hits are answered inline, misses concurrently."""
+        results: list[PlanResponse | PlanError | None] = [None] * len(requests)
+        records: list[TraceRecord] = []
+        misses: list[tuple[int, _Item]] = []
+        for i, request in enumerate(requests):
+            if isinstance(request, PlanError):
+                results[i] = request
+                continue
+            item = self._prepare(request)
+            if isinstance(item, PlanError):
+                results[i] = item
+                continue
+            hit = self.cache.get(item.key)
+            if hit is None:
+                self.metrics.cache_misses.inc()
+                misses.append((i, item))
+                continue
+            self.metrics.cache_hits.inc()
+            results[i], record = self._reuse(item, hit)
+            records.append(record)
+        if misses:
+            decided = await asyncio.gather(*(self._decide(item) for _, item in misses))
+            for (i, _), (result, record) in zip(misses, decided):
+                results[i] = result
+                records.append(record)
+        if records:
+            await self._write(records)
+        for result in results:
+            if isinstance(result, PlanError):
+                self.metrics.errors.labels(str(result.status)).inc()
+        return results  # type: ignore[return-value]  # every slot is filled above
+
+    def _prepare(self, request: PlanRequest) -> _Item | PlanError:
+        t0 = time.perf_counter()
+        try:
+            chain = self.chain_for(request.backend)
+        except (ValueError, BackendError) as exc:
+            return PlanError(error="unknown or unusable backend", detail=str(exc), status=422)
+        world = world_json(request.world)
+        description = describe(request.world)
+        identity = self.identity(request.backend or self.settings.backend, chain)
+        key = cache_key(identity, request.world, description, request.history, world_text=world)
+        return _Item(request, t0, world, description, chain, key)
+
+    def _reuse(self, item: _Item, hit: CachedAnswer) -> tuple[PlanResponse, TraceRecord]:
+        """Answer from a cached (or another caller's) decision: no backend is called."""
+        trace_id = uuid.uuid4().hex
+        latency_ms = (time.perf_counter() - item.t0) * 1000.0
+        # Validating the cached dicts (pydantic-core, ~20 us) is cheaper than model_construct's Python.
+        response = PlanResponse(
+            subgoal=hit.subgoal, plan=hit.plan, backend=hit.backend, cached=True, trace_id=trace_id, latency_ms=latency_ms
+        )
+        self.metrics.decision(hit.backend, cached=True)
+        record = self._record(item, trace_id, latency_ms, backend=hit.backend, cached=True, valid=True)
+        record.model = hit.model
+        record.subgoal = hit.subgoal["text"]
+        record.parsed_subgoal = hit.subgoal
+        record.plan = hit.plan
+        record.source_trace_id = hit.trace_id
+        return response, record
+
+    async def _decide(self, item: _Item) -> tuple[PlanResponse | PlanError, TraceRecord]:
+        own: list[tuple[PlanResponse | PlanError, TraceRecord]] = []
+
+        async def compute() -> CachedAnswer | None:
+            result, record, answer = await self._call_chain(item)
+            own.append((result, record))
+            if answer is not None:
+                self.cache.put(item.key, answer)
+            return answer
+
+        deadline = time.monotonic() + self.settings.total_deadline_s
+        try:
+            shared, reused = await self.cache.single_flight(item.key, compute, deadline=deadline)
+        except SingleFlightTimeout as exc:
+            return self._failure(item, 503, "planner busy", str(exc))
+        if own:
+            return own[-1]
+        if shared is None:  # cannot happen: without an own call, single_flight returns a shared answer
+            return self._failure(item, 503, "planner busy", "no answer was shared and none was computed")
+        return self._reuse(item, shared)
+
+    async def _call_chain(self, item: _Item) -> tuple[PlanResponse | PlanError, TraceRecord, CachedAnswer | None]:
+        request = item.request
+        try:
+            result = await item.chain.plan(request.world, request.history, item.description)
+        except BackendError as exc:
+            self.metrics.backend_errors.inc()
+            error, record = self._failure(item, 503 if exc.retryable else 502, "no backend could answer", str(exc))
+            record.errors = list(exc.errors) if isinstance(exc, ChainExhausted) else [str(exc)]
+            if isinstance(exc, ChainExhausted):
+                record.fallbacks = [f.backend for f in exc.fallbacks]
+                record.attempts = list(exc.attempts)
+            return error, record, None
+        answer = result.answer
+        self.metrics.backend_calls.labels(answer.backend).inc()
+        self.metrics.retries.inc(result.retries)
+        self.metrics.fallbacks.inc(len(result.fallbacks))
+        self.metrics.tokens.labels("prompt").inc(result.prompt_tokens)
+        self.metrics.tokens.labels("completion").inc(result.completion_tokens)
+
+        trace_id = uuid.uuid4().hex
+        validation, subgoal, plan = self._validate(request, answer.subgoal, answer.plan)
+        latency_ms = (time.perf_counter() - item.t0) * 1000.0
+        record = self._record(item, trace_id, latency_ms, backend=answer.backend, cached=False, valid=validation == "ok")
+        record.model = answer.model
+        record.prompt = answer.prompt
+        record.raw_completion = answer.raw_completion
+        record.reasoning = answer.reasoning
+        record.subgoal = answer.subgoal.text
+        record.parsed_subgoal = subgoal.model_dump(mode="json") if subgoal else None
+        record.plan = [s.model_dump(mode="json") for s in plan]
+        record.validation = validation
+        record.prompt_tokens = result.prompt_tokens
+        record.completion_tokens = result.completion_tokens
+        record.retries = result.retries
+        record.errors = [*(f"{f.backend}: {f.error}" for f in result.fallbacks), *answer.errors]
+        record.fallbacks = [f.backend for f in result.fallbacks]
+        record.attempts = list(result.attempts)
+        if subgoal is None:
+            self.metrics.invalid_answers.inc()
+            record.errors.append(validation)
+            error = PlanError(error="the backend's subgoal does not fit the world", detail=validation, status=502)
+            return error, record, None
+        self.metrics.decision(answer.backend, cached=False)
+        response = PlanResponse(
+            subgoal=subgoal, plan=plan, backend=answer.backend, cached=False, trace_id=trace_id, latency_ms=latency_ms
+        )
+        shared = CachedAnswer(
+            subgoal=record.parsed_subgoal, plan=record.plan, backend=answer.backend, model=answer.model, trace_id=trace_id
+        )
+        return response, record, shared
+
+    @staticmethod
+    def _validate(request: PlanRequest, subgoal: Subgoal, plan: list[Subgoal]) -> tuple[str, Subgoal | None, list[Subgoal]]:
+        """("ok", canonical subgoal, plan starting with it) or (reason, None, plan as given)."""
+        try:
+            parsed = parse_subgoal(subgoal.text, request.world)
+        except SubgoalParseError as exc:
+            return exc.reason, None, list(plan)
+        if parsed.verb != subgoal.verb or parsed.object != subgoal.object:
+            reason = f"the text {subgoal.text!r} reads as {parsed.text!r}, not as the {subgoal.verb} {subgoal.object.type} the backend named"
+            return reason, None, list(plan)
+        rest = plan[1:] if plan and plan[0].verb == subgoal.verb and plan[0].object == subgoal.object else list(plan)
+        return "ok", parsed, [parsed, *rest]
+
+    def _failure(self, item: _Item, status: int, error: str, detail: str) -> tuple[PlanError, TraceRecord]:
+        latency_ms = (time.perf_counter() - item.t0) * 1000.0
+        record = self._record(item, uuid.uuid4().hex, latency_ms, backend=item.request.backend or self.settings.backend, cached=False, valid=False)
+        record.validation = error
+        record.errors = [detail]
+        log.warning("decision for run %s episode %s failed: %s: %s", item.request.run_id, item.request.episode_id, error, detail)
+        return PlanError(error=error, detail=detail, status=status), record
+
+    def _record(self, item: _Item, trace_id: str, latency_ms: float, *, backend: str, cached: bool, valid: bool) -> TraceRecord:
+        request = item.request
+        return TraceRecord(
+            id=trace_id,
+            ts=time.time(),
+            run_id=request.run_id,
+            episode_id=request.episode_id,
+            env_id=request.world.env_id,
+            step=request.world.step,
+            backend=backend,
+            cached=cached,
+            valid=valid,
+            latency_ms=latency_ms,
+            world=item.world,
+            description=item.description,
+            prompt_version=PROMPT_VERSION,
+            cache_key=item.key,
+        )
+
+    async def _write(self, records: list[TraceRecord]) -> None:
+        try:
+            await asyncio.wrap_future(self.traces.add(records))
+        except Exception as exc:  # the answers stand; /readyz reports the store
+            log.error("could not write %d traces: %s", len(records), exc)
+
+
+def validation_error_detail(exc: ValidationError) -> list[dict[str, Any]]:
+    """A ValidationError as a JSON-safe list that names each field (`loc`) and what is wrong."""
+    return [
+        {"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]}
+        for e in exc.errors(include_url=False, include_context=False, include_input=False)
+    ]

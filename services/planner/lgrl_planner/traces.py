@@ -1,0 +1,356 @@
+"""The trace store: every decision the planner makes, in SQLite (WAL) under the data dir.
+
+Writes go through one writer thread that commits whatever is queued in one transaction
+(group commit), so concurrent requests share a commit and the event loop never waits on
+SQLite; `add` returns a future that resolves once the rows are durable, so a trace id handed
+to a client can be read back at once. Reads use one connection per thread. Summary columns
+carry the filters (with indexes); the rest of a record is one JSON document.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import queue
+import sqlite3
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+log = logging.getLogger(__name__)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS traces (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    ts REAL NOT NULL,
+    run_id TEXT NOT NULL,
+    episode_id TEXT NOT NULL,
+    env_id TEXT NOT NULL,
+    step INTEGER NOT NULL,
+    backend TEXT NOT NULL,
+    model TEXT,
+    cached INTEGER NOT NULL,
+    valid INTEGER NOT NULL,
+    subgoal TEXT,
+    latency_ms REAL NOT NULL,
+    prompt_tokens INTEGER NOT NULL,
+    completion_tokens INTEGER NOT NULL,
+    retries INTEGER NOT NULL,
+    prompt_version TEXT,
+    body TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS traces_run ON traces (run_id, seq);
+CREATE INDEX IF NOT EXISTS traces_run_episode ON traces (run_id, episode_id, seq);
+CREATE INDEX IF NOT EXISTS traces_episode ON traces (episode_id, seq);
+CREATE INDEX IF NOT EXISTS traces_backend ON traces (backend, seq);
+CREATE INDEX IF NOT EXISTS traces_cached ON traces (cached, seq);
+CREATE INDEX IF NOT EXISTS traces_ts ON traces (ts);
+"""
+
+_COLUMNS = (
+    "id", "ts", "run_id", "episode_id", "env_id", "step", "backend", "model", "cached", "valid",
+    "subgoal", "latency_ms", "prompt_tokens", "completion_tokens", "retries", "prompt_version", "body",
+)  # fmt: skip
+_BODY_FIELDS = (
+    "world", "description", "prompt", "raw_completion", "reasoning", "parsed_subgoal", "plan",
+    "validation", "errors", "fallbacks", "attempts", "cache_key", "source_trace_id",
+)  # fmt: skip
+
+
+@dataclass
+class TraceRecord:
+    """One decision, as the pipeline saw it."""
+
+    id: str
+    ts: float
+    run_id: str
+    episode_id: str
+    env_id: str
+    step: int
+    backend: str
+    cached: bool
+    valid: bool
+    latency_ms: float
+    world: str | dict[str, Any]  # JSON text of the WorldState, or the dict
+    description: str
+    model: str | None = None
+    subgoal: str | None = None
+    prompt: str | None = None
+    raw_completion: str | None = None
+    reasoning: str | None = None
+    parsed_subgoal: dict[str, Any] | None = None
+    plan: list[dict[str, Any]] = field(default_factory=list)
+    validation: str = "ok"
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    retries: int = 0
+    errors: list[str] = field(default_factory=list)
+    fallbacks: list[str] = field(default_factory=list)
+    attempts: list[dict[str, Any]] = field(default_factory=list)
+    prompt_version: str | None = None
+    cache_key: str | None = None
+    source_trace_id: str | None = None
+
+    def row(self) -> tuple[Any, ...]:
+        # By hand, not dataclasses.asdict: that deep-copies the world, the hot path's biggest cost.
+        # The world arrives as JSON text already (or a dict, encoded here); it is spliced in as is.
+        world = self.world if isinstance(self.world, str) else json.dumps(self.world, separators=(",", ":"))
+        rest = json.dumps({k: getattr(self, k) for k in _BODY_FIELDS if k != "world"}, separators=(",", ":"))
+        body = '{"world":' + world + "," + rest[1:]
+        values = {"cached": int(self.cached), "valid": int(self.valid), "body": body}
+        return tuple(values[c] if c in values else getattr(self, c) for c in _COLUMNS)
+
+
+class Trace(BaseModel):
+    """One decision as the API shows it."""
+
+    id: str
+    ts: float = Field(description="unix time of the decision")
+    run_id: str
+    episode_id: str
+    env_id: str
+    step: int
+    backend: str = Field(description="the backend that answered (on a hit: the one that answered first)")
+    model: str | None
+    cached: bool
+    valid: bool = Field(description="the subgoal parsed and fits the world")
+    subgoal: str | None
+    latency_ms: float
+    prompt_tokens: int
+    completion_tokens: int
+    retries: int
+    prompt_version: str | None
+    world: dict[str, Any]
+    description: str
+    prompt: str | None
+    raw_completion: str | None
+    reasoning: str | None
+    parsed_subgoal: dict[str, Any] | None
+    plan: list[dict[str, Any]]
+    validation: str
+    errors: list[str]
+    fallbacks: list[str]
+    attempts: list[dict[str, Any]]
+    cache_key: str | None
+    source_trace_id: str | None = Field(description="on a hit: the decision whose answer was reused")
+
+
+class TracePage(BaseModel):
+    traces: list[Trace]
+    next_cursor: str | None = Field(description="pass as ?cursor= for the next (older) page; null at the end")
+
+
+class RunSummary(BaseModel):
+    run_id: str
+    decisions: int
+    cached: int
+    episodes: int
+    first_seen: float
+    last_seen: float
+
+
+class CursorError(ValueError):
+    """A cursor this store did not hand out."""
+
+
+def encode_cursor(seq: int) -> str:
+    return base64.urlsafe_b64encode(f"s{seq}".encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> int:
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+        if not raw.startswith("s"):
+            raise ValueError
+        return int(raw[1:])
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CursorError(f"invalid cursor {cursor[:40]!r}: pass back a next_cursor from /v1/traces") from exc
+
+
+@dataclass
+class _Job:
+    rows: list[tuple[Any, ...]]
+    done: Future
+
+
+class TraceStore:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        max_rows: int | None = None,
+        max_age_s: float | None = None,
+    ) -> None:
+        self.path = path
+        self.max_rows = max_rows
+        self.max_age_s = max_age_s
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._local = threading.local()
+        with self._connect() as conn:
+            conn.executescript(_SCHEMA)
+        self._queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self._writer = threading.Thread(target=self._write_loop, name="trace-writer", daemon=True)
+        self._closed = False
+        self._writer.start()
+
+    # --- connections ------------------------------------------------------------------------
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes; WAL keeps it consistent
+        conn.execute("PRAGMA busy_timeout=30000")  # several --workers processes share the file
+        return conn
+
+    def _reader(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._connect()
+            conn.row_factory = sqlite3.Row
+            self._local.conn = conn
+        return conn
+
+    # --- writes -----------------------------------------------------------------------------
+    def add(self, records: Sequence[TraceRecord]) -> Future:
+        """Queue records for the writer; the future resolves when they are committed."""
+        done: Future = Future()
+        if self._closed:
+            done.set_exception(RuntimeError("trace store is closed"))
+            return done
+        self._queue.put(_Job([r.row() for r in records], done))
+        return done
+
+    def _write_loop(self) -> None:
+        conn = self._connect()
+        sql = f"INSERT INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+        while True:
+            job = self._queue.get()
+            if job is None:
+                break
+            jobs = [job]
+            stop = False
+            while True:  # take everything queued meanwhile into the same commit
+                try:
+                    more = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if more is None:
+                    stop = True
+                    break
+                jobs.append(more)
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                for j in jobs:
+                    conn.executemany(sql, j.rows)
+                conn.execute("COMMIT")
+            except sqlite3.Error as exc:
+                log.error("trace write of %d batches failed: %s", len(jobs), exc)
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                for j in jobs:
+                    j.done.set_exception(exc)
+            else:
+                for j in jobs:
+                    j.done.set_result(len(j.rows))
+            if stop:
+                break
+        conn.close()
+
+    def enforce_retention(self, now: float | None = None) -> int:
+        """Drop decisions older than max_age_s and beyond max_rows; the number dropped."""
+        now = time.time() if now is None else now
+        conn = self._reader()
+        dropped = 0
+        if self.max_age_s is not None:
+            dropped += conn.execute("DELETE FROM traces WHERE ts < ?", (now - self.max_age_s,)).rowcount
+        if self.max_rows is not None:
+            row = conn.execute("SELECT seq FROM traces ORDER BY seq DESC LIMIT 1 OFFSET ?", (self.max_rows,)).fetchone()
+            if row is not None:
+                dropped += conn.execute("DELETE FROM traces WHERE seq <= ?", (row[0],)).rowcount
+        if dropped:
+            log.info("trace retention dropped %d decisions", dropped)
+        return dropped
+
+    # --- reads ------------------------------------------------------------------------------
+    @staticmethod
+    def _to_trace(row: sqlite3.Row) -> Trace:
+        data = {k: row[k] for k in row.keys() if k not in ("body", "seq")}
+        data.update(json.loads(row["body"]))
+        data["cached"] = bool(data["cached"])
+        data["valid"] = bool(data["valid"])
+        return Trace.model_validate(data)
+
+    def get(self, trace_id: str) -> Trace | None:
+        row = self._reader().execute("SELECT * FROM traces WHERE id = ?", (trace_id,)).fetchone()
+        return None if row is None else self._to_trace(row)
+
+    def list(
+        self,
+        *,
+        run_id: str | None = None,
+        episode_id: str | None = None,
+        backend: str | None = None,
+        cached: bool | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+    ) -> TracePage:
+        """Newest first; `cursor` continues after the last decision of the previous page."""
+        where, args = [], []
+        for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
+            if value is not None:
+                where.append(f"{column} = ?")
+                args.append(value)
+        if cached is not None:
+            where.append("cached = ?")
+            args.append(int(cached))
+        if cursor is not None:
+            where.append("seq < ?")
+            args.append(decode_cursor(cursor))
+        sql = "SELECT * FROM traces" + (" WHERE " + " AND ".join(where) if where else "")
+        sql += " ORDER BY seq DESC LIMIT ?"
+        rows = self._reader().execute(sql, (*args, limit + 1)).fetchall()
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return TracePage(
+            traces=[self._to_trace(r) for r in rows],
+            next_cursor=encode_cursor(rows[-1]["seq"]) if more else None,
+        )
+
+    def runs(self) -> list[RunSummary]:
+        rows = self._reader().execute(
+            "SELECT run_id, COUNT(*) AS decisions, SUM(cached) AS cached, COUNT(DISTINCT episode_id) AS episodes,"
+            " MIN(ts) AS first_seen, MAX(ts) AS last_seen FROM traces GROUP BY run_id ORDER BY last_seen DESC"
+        ).fetchall()
+        return [RunSummary(**dict(r)) for r in rows]
+
+    def count(self) -> int:
+        return self._reader().execute("SELECT COUNT(*) FROM traces").fetchone()[0]
+
+    def check(self) -> str | None:
+        """None when the store can be read and written, else the reason."""
+        if self._closed or not self._writer.is_alive():
+            return "trace writer is not running"
+        try:
+            self._reader().execute("SELECT 1 FROM traces LIMIT 1").fetchall()
+            self._reader().execute("BEGIN IMMEDIATE")
+            self._reader().execute("ROLLBACK")
+        except sqlite3.Error as exc:
+            return f"trace store {self.path} unusable: {exc}"
+        return None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(None)
+        self._writer.join(timeout=10)
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            conn.close()

@@ -1,0 +1,113 @@
+"""Run directories and checkpoints.
+
+A run directory holds `run.json` (run_id, settings; written once), `checkpoint.pt` (the last
+checkpoint), `log.csv` and `tb/`. A checkpoint is written to a temporary file, fsynced, and
+moved over the old one with os.replace, so a crash (even SIGKILL) mid-write leaves the previous
+checkpoint intact; `--resume` loads it and continues the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+CHECKPOINT_NAME = "checkpoint.pt"
+RUN_FILE = "run.json"
+
+
+@dataclass
+class TrainState:
+    """Counters that a resumed run continues from."""
+
+    frames: int = 0
+    update: int = 0
+    episodes: int = 0
+    stage: int = 0
+    """curriculum stage index."""
+
+
+def new_run_id() -> str:
+    return f"run-{uuid.uuid4().hex[:12]}"
+
+
+def write_run_file(run_dir: Path, run_id: str, settings: dict[str, Any]) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_write_bytes(run_dir / RUN_FILE, json.dumps({"run_id": run_id, "settings": settings}, indent=2).encode())
+
+
+def read_run_file(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / RUN_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a run directory (train without --resume first)")
+    return json.loads(path.read_text())
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def rng_states() -> dict[str, Any]:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def set_rng_states(states: dict[str, Any]) -> None:
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+
+
+def save_checkpoint(
+    run_dir: Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: TrainState,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    payload = {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "state": state.__dict__.copy(),
+        "rng": rng_states(),
+        "extra": extra or {},
+    }
+    path = run_dir / CHECKPOINT_NAME
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(payload, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(run_dir)
+    return path
+
+
+def load_checkpoint(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / CHECKPOINT_NAME
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}: nothing to resume or evaluate")
+    # weights_only=False: the payload holds RNG states (numpy arrays, tuples) we wrote ourselves.
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    payload["state"] = TrainState(**payload["state"])
+    return payload

@@ -1,0 +1,146 @@
+"""The trainer's settings: one dataclass per concern, parsed once from the command line.
+
+Defaults are the paper's (Yang, Liu, Li 2025: lr 1e-4, batch 256, gamma 0.99, lambda 0.95,
+clip 0.2) and rl-starter-files' model sizes; derived sizes (frames per update, minibatches)
+are computed once in `TrainConfig.__post_init__`, never again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+Method = Literal["base", "reasoning-only", "lgrl", "no-guidance"]
+METHODS: tuple[str, ...] = ("base", "reasoning-only", "lgrl", "no-guidance")
+
+# Short names of the paper's curriculum stages and tasks; `--env` and `--curriculum` accept
+# either these or full gymnasium ids.
+ENV_ALIASES: dict[str, str] = {
+    "GoToDoor": "MiniGrid-GoToDoor-5x5-v0",
+    "GoToObject": "MiniGrid-GoToObject-6x6-N2-v0",
+    "KeyCorridorS3R1": "MiniGrid-KeyCorridorS3R1-v0",
+    "KeyCorridorS3R2": "MiniGrid-KeyCorridorS3R2-v0",
+    "KeyCorridorS3R3": "MiniGrid-KeyCorridorS3R3-v0",
+    "KeyCorridorS4R3": "MiniGrid-KeyCorridorS4R3-v0",
+    "KeyCorridorS5R3": "MiniGrid-KeyCorridorS5R3-v0",
+    "KeyCorridorS6R3": "MiniGrid-KeyCorridorS6R3-v0",
+    "UnlockPickup": "MiniGrid-UnlockPickup-v0",
+    "DoorKey5x5": "MiniGrid-DoorKey-5x5-v0",
+    "GoToObj": "BabyAI-GoToObj-v0",
+}
+
+
+def resolve_env_id(name: str) -> str:
+    """Full gymnasium id of a short name from ENV_ALIASES; full ids pass through."""
+    return ENV_ALIASES.get(name.strip(), name.strip())
+
+
+def uses_subgoals(method: str) -> bool:
+    """Methods that ask the planner (lgrl and no-guidance for the reward, reasoning-only for the text)."""
+    return method in ("reasoning-only", "lgrl", "no-guidance")
+
+
+def policy_sees_subgoal(method: str) -> bool:
+    return method in ("reasoning-only", "lgrl")
+
+
+def uses_lgrl_reward(method: str) -> bool:
+    return method in ("lgrl", "no-guidance")
+
+
+@dataclass
+class ModelConfig:
+    """Sizes of the actor-critic (rl-starter-files' defaults, which the paper builds on)."""
+
+    word_embedding: int = 32
+    """size of a word embedding."""
+    text_hidden: int = 128
+    """hidden size of the text GRU."""
+    image_embedding: int = 64
+    """output channels of the ConvNet (its flattened output for a 7x7 view)."""
+    memory_hidden: int = 64
+    """hidden size of the LSTM memory; the memory vector is (h, c), twice this."""
+    head_hidden: int = 64
+    """hidden layer of the actor and critic heads."""
+    max_text_tokens: int = 24
+    """token ids per observation (mission and subgoal together), padded with PAD_ID."""
+    vocab_size: int = 0
+    """set from lgrl_shared.vocab at build time."""
+    num_actions: int = 7
+
+
+@dataclass
+class PPOConfig:
+    """PPO with GAE; the paper's values as defaults."""
+
+    lr: float = 1e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 4
+    batch_size: int = 256
+    """frames per minibatch (a multiple of recurrence)."""
+    recurrence: int = 4
+    """truncated-BPTT length: minibatches are chunks of this many consecutive steps of one env."""
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-8
+    norm_adv: bool = True
+    """normalise advantages per minibatch (CleanRL); speeds learning at lr 1e-4."""
+
+
+@dataclass
+class TrainConfig:
+    envs: list[str] = field(default_factory=lambda: ["MiniGrid-DoorKey-5x5-v0"])
+    env_weights: list[float] = field(default_factory=list)
+    curriculum: list[str] = field(default_factory=list)
+    curriculum_threshold: float = 0.9
+    """rolling success rate that promotes to the next curriculum stage."""
+    curriculum_window: int = 200
+    """episodes in the rolling success window of the curriculum and of the logged success rate."""
+    method: Method = "base"
+    subgoals: Literal["full", "partial"] = "full"
+    frames: int = 300_000
+    num_envs: int = 16
+    rollout_len: int = 128
+    """steps per env per update; frames per update = num_envs * rollout_len."""
+    seed: int = 1
+    run_dir: str = "runs/default"
+    planner_url: str | None = None
+    planner_deadline_s: float = 120.0
+    """how long the trainer keeps retrying an unreachable planner before it checkpoints and exits."""
+    save_every: int = 10
+    """checkpoint every this many updates."""
+    target_success: float | None = None
+    """stop once the rolling success rate reaches this (with at least `curriculum_window` episodes)."""
+    concurrent: bool = True
+    """collect the next rollout in a subprocess while the learner updates on the last one."""
+    threads: int = 1
+    """torch threads per process."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    frames_per_update: int = 0
+    num_updates: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        self.envs = [resolve_env_id(e) for e in self.envs]
+        self.curriculum = [resolve_env_id(e) for e in self.curriculum]
+        if self.env_weights and len(self.env_weights) != len(self.envs):
+            raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
+        if self.rollout_len % self.ppo.recurrence:
+            raise ValueError(f"rollout_len {self.rollout_len} is not a multiple of recurrence {self.ppo.recurrence}")
+        if self.ppo.batch_size % self.ppo.recurrence:
+            raise ValueError(f"batch_size {self.ppo.batch_size} is not a multiple of recurrence {self.ppo.recurrence}")
+        self.frames_per_update = self.num_envs * self.rollout_len
+        if self.frames_per_update % self.ppo.batch_size:
+            raise ValueError(
+                f"frames per update {self.frames_per_update} (num_envs x rollout_len) is not a multiple of batch {self.ppo.batch_size}"
+            )
+        self.num_updates = -(-self.frames // self.frames_per_update)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

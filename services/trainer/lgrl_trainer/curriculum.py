@@ -1,0 +1,63 @@
+"""The curriculum: stages of env ids, promoted on a rolling success rate (paper section 4:
+GoToDoor -> GoToObject -> KeyCorridorS3R1 -> S3R2 -> S3R3 -> larger).
+
+Short names map to gymnasium ids through `lgrl_trainer.config.ENV_ALIASES`:
+GoToDoor = MiniGrid-GoToDoor-5x5-v0, GoToObject = MiniGrid-GoToObject-6x6-N2-v0,
+KeyCorridorS3R1..S6R3 = MiniGrid-KeyCorridorS{n}R{m}-v0, UnlockPickup = MiniGrid-UnlockPickup-v0,
+GoToObj = BabyAI-GoToObj-v0, DoorKey5x5 = MiniGrid-DoorKey-5x5-v0. Full ids pass through.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable
+
+from lgrl_trainer.config import resolve_env_id
+from lgrl_trainer.vec_env import Episode
+
+
+class Curriculum:
+    def __init__(self, stages: list[str], threshold: float = 0.9, window: int = 200, stage: int = 0) -> None:
+        if not stages:
+            raise ValueError("a curriculum needs at least one stage")
+        if not 0.0 < threshold <= 1.0:
+            raise ValueError(f"curriculum threshold must be in (0, 1], got {threshold}")
+        if window < 1:
+            raise ValueError(f"curriculum window must be >= 1, got {window}")
+        if not 0 <= stage < len(stages):
+            raise ValueError(f"stage {stage} is outside the curriculum's {len(stages)} stages")
+        self.stages = [resolve_env_id(s) for s in stages]
+        self.threshold = threshold
+        self.window = window
+        self.stage = stage
+        self._results: deque[bool] = deque(maxlen=window)
+
+    @property
+    def env_id(self) -> str:
+        return self.stages[self.stage]
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self._results) / len(self._results) if self._results else 0.0
+
+    @property
+    def finished(self) -> bool:
+        """On the last stage and above the threshold there."""
+        return self.stage == len(self.stages) - 1 and self._promotable()
+
+    def _promotable(self) -> bool:
+        return len(self._results) == self.window and self.success_rate >= self.threshold
+
+    def record(self, episodes: Iterable[Episode]) -> bool:
+        """Count finished episodes of the current stage's env; True when this promoted a stage.
+
+        Episodes of other envs (a rollout collected before the last promotion) are ignored.
+        """
+        for ep in episodes:
+            if ep.env_id == self.env_id:
+                self._results.append(ep.success)
+        if self._promotable() and self.stage < len(self.stages) - 1:
+            self.stage += 1
+            self._results.clear()
+            return True
+        return False

@@ -1,0 +1,83 @@
+"""The PPO update (Schulman et al. 2017) as the paper uses it: clipped ratio, clipped value loss,
+entropy bonus, gradient-norm clipping, `epochs` passes over recurrent minibatches.
+
+The ratio is taken against the behaviour policy's log-probabilities stored with the rollout, so
+a rollout collected with slightly older weights (the concurrent collector) is still corrected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from lgrl_trainer.buffer import Batch, RolloutBuffer
+from lgrl_trainer.config import PPOConfig
+from lgrl_trainer.model import ACModel
+
+
+@dataclass
+class UpdateStats:
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    approx_kl: float
+    clip_fraction: float
+    grad_norm: float
+
+
+class PPO:
+    def __init__(self, model: ACModel, cfg: PPOConfig) -> None:
+        self.model = model
+        self.cfg = cfg
+        # fused: one kernel for all parameters instead of a Python loop over them
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
+        self.generator = torch.Generator().manual_seed(0)
+
+    def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        cfg = self.cfg
+        logits, values = self.model.forward_sequence(batch.obs, batch.memory, batch.masks)
+        dist = torch.distributions.Categorical(logits=logits)
+        log_probs = dist.log_prob(batch.actions)
+        entropy = dist.entropy().mean()
+
+        adv = batch.advantages
+        if cfg.norm_adv:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        log_ratio = log_probs - batch.old_log_probs
+        ratio = log_ratio.exp()
+        surrogate = torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv)
+        policy_loss = -surrogate.mean()
+
+        clipped_values = batch.old_values + (values - batch.old_values).clamp(-cfg.clip, cfg.clip)
+        value_loss = torch.max((values - batch.returns).pow(2), (clipped_values - batch.returns).pow(2)).mean()
+
+        loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+        with torch.no_grad():
+            info = {
+                "policy_loss": policy_loss.detach(),
+                "value_loss": value_loss.detach(),
+                "entropy": entropy.detach(),
+                "approx_kl": ((ratio - 1) - log_ratio).mean(),
+                "clip_fraction": ((ratio - 1).abs() > cfg.clip).float().mean(),
+            }
+        return loss, info
+
+    def update(self, buffer: RolloutBuffer) -> UpdateStats:
+        cfg = self.cfg
+        sums: dict[str, torch.Tensor] = {}
+        grad_norms = []
+        count = 0
+        for batch in buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator):
+            loss, info = self.loss(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norms.append(nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm))
+            self.optimizer.step()
+            for k, v in info.items():
+                sums[k] = sums.get(k, 0) + v
+            count += 1
+        # One synchronisation at the end instead of an .item() per minibatch.
+        means = {k: float(v) / count for k, v in sums.items()}
+        return UpdateStats(grad_norm=float(torch.stack(grad_norms).mean()), **means)

@@ -1,0 +1,91 @@
+"""Per-update logs: `log.csv` (one row per update), TensorBoard scalars under `tb/`, and a
+progress line: redrawn in place on a terminal, one plain log line per update otherwise.
+
+Metric names are hierarchical (`charts/success_rate`, `losses/value_loss`, `time/fps`); the CSV
+uses the same names as its columns.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+COLUMNS: tuple[str, ...] = (
+    "update",
+    "frames",
+    "charts/stage",
+    "charts/env",
+    "charts/episodes",
+    "charts/return",
+    "charts/success_rate",
+    "charts/episode_length",
+    "charts/subgoals_per_episode",
+    "planner/calls",
+    "planner/requests",
+    "planner/errors",
+    "planner/latency_ms",
+    "planner/requests_per_vector_step",
+    "losses/policy_loss",
+    "losses/value_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/clip_fraction",
+    "losses/grad_norm",
+    "time/fps",
+    "time/collect_s",
+    "time/update_s",
+    "time/elapsed_s",
+)
+
+
+class RunLog:
+    def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None) -> None:
+        self.path = run_dir / "log.csv"
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self._file = open(self.path, "a", newline="")
+        self._csv = csv.DictWriter(self._file, fieldnames=COLUMNS, extrasaction="ignore")
+        if new:
+            self._csv.writeheader()
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(run_dir / "tb"))
+        self._stream = stream or sys.stderr
+        self._tty = self._stream.isatty()
+
+    def write(self, row: dict[str, float | int | str], total_frames: int) -> None:
+        self._csv.writerow(row)
+        self._file.flush()
+        step = int(row["frames"])
+        if self._tb is not None:
+            for key, value in row.items():
+                if "/" in key and isinstance(value, (int, float)):
+                    self._tb.add_scalar(key, value, step)
+        self._progress(row, total_frames)
+
+    def _progress(self, row: dict, total_frames: int) -> None:
+        frames = int(row["frames"])
+        text = (
+            f"update {row['update']} frames {frames}/{total_frames} ({100 * frames / max(total_frames, 1):.0f}%) "
+            f"fps {row['time/fps']:.0f} return {row['charts/return']:.3f} success {row['charts/success_rate']:.3f} "
+            f"len {row['charts/episode_length']:.1f} stage {row['charts/stage']}"
+        )
+        if self._tty:
+            width = 30
+            filled = int(width * min(frames / max(total_frames, 1), 1.0))
+            self._stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {text}\x1b[K")
+            self._stream.flush()
+        else:
+            log.info(text)
+
+    def close(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()

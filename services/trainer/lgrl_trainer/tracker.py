@@ -1,0 +1,263 @@
+"""The subgoal tracker: one per env, owned by the rollout loop (not a wrapper, so vector loops stay flat).
+
+It holds the current subgoal and the remaining plan, checks completion after every env step,
+pays the reward of the configured scheme, counts subgoals and steps, and says when the planner
+must be asked again (`needs_plan`).
+
+Contract, per env:
+
+    obs, _ = env.reset(seed=...)
+    tracker.reset(env, obs)                       # binds env; needs_plan is True
+    while tracker.needs_plan:                     # episode start and every subgoal boundary
+        resp = planner(tracker.world_state(), tracker.history)
+        tracker.set_plan(resp.subgoal, resp.plan) # True: already done, ask again
+    obs, r, term, trunc, _ = env.step(action)     # the env as it is right after the step,
+    st = tracker.step(env, obs, r, term, trunc)   # before any reset
+    if term or trunc: obs = <first obs of the next episode>; tracker.reset(env, obs)
+
+With a gymnasium vector env in the default next-step autoreset mode, the done step returns
+the terminal state and the *following* step() call returns the reset observation: call
+`reset(env, obs)` with that observation, and do not call `step` for it. `step` after a done
+step without a reset raises.
+
+Instant completions: a subgoal that already holds when it is set (search for a key already in
+view) counts as completed there (history, subgoals_done) and `set_plan` returns True; its
+LGRL share is paid with the next `step` reward, so the episode's return still sums to the
+paper's r_m + (1/n) sum_i r_i. The number of subgoals per episode is capped at `max_subgoals`
+(the wire's history limit), which also bounds a planner that keeps answering done subgoals.
+
+Cost: `step` builds no WorldState. It updates the SeenMap only under `partial` (the accumulated
+view is what a partial WorldState needs); under `full` a search reads the observation image
+directly (CompletionCheck.seen_in); otherwise it only runs the subgoal's CompletionCheck.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from lgrl_shared.schemas import MAX_HISTORY, Subgoal, WorldState
+from lgrl_trainer.completion import CompletionCheck
+from lgrl_trainer.rewards import REWARD_MODES, RewardConfig, RewardMode, mission_reward, subgoal_reward
+from lgrl_trainer.world import Observability, SeenMap, base_env, world_state
+
+
+class TrackerStep(NamedTuple):
+    """What one env step meant (a NamedTuple: built every env step, 7x cheaper than a frozen dataclass)."""
+
+    reward: float
+    """The agent's reward: the env's under `minigrid`; r_m + subgoal shares under `lgrl`."""
+    completed: Subgoal | None
+    """The subgoal this step completed, if any (instant completions are reported by set_plan)."""
+    needs_plan: bool
+    """Ask the planner before the next step (never after a done step: reset first)."""
+    success: bool
+    """terminated with a positive env reward: Minigrid's success."""
+    subgoals_done: int
+    episode_steps: int
+
+
+def _image(obs) -> np.ndarray:
+    return obs["image"] if isinstance(obs, dict) else obs
+
+
+class SubgoalTracker:
+    """Subgoal state of one env's episodes. See the module docstring for the call contract.
+
+    reward_mode: "minigrid" pays the env's reward; "lgrl" pays the LGRL mission and subgoal terms.
+        Subgoals are tracked under both (reasoning-only shows them to the policy).
+    observability: what `world_state` gives the planner: "partial" (seen so far) or "full".
+    planning: False for the `base` method: no subgoals, `needs_plan` is never True.
+    max_subgoals: completions per episode after which the planner is no longer asked.
+    env_id: the WorldState's env_id; taken from the env's spec when None.
+    """
+
+    def __init__(
+        self,
+        reward_mode: RewardMode = "lgrl",
+        observability: Observability = "full",
+        reward_cfg: RewardConfig = RewardConfig(),
+        max_subgoals: int = MAX_HISTORY,
+        planning: bool = True,
+        env_id: str | None = None,
+    ) -> None:
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"unknown reward_mode {reward_mode!r}; use one of {', '.join(REWARD_MODES)}")
+        if observability not in ("partial", "full"):
+            raise ValueError(f"unknown observability {observability!r}; use 'partial' or 'full'")
+        if not 1 <= max_subgoals <= MAX_HISTORY:
+            raise ValueError(f"max_subgoals must be in 1..{MAX_HISTORY} (the wire's history limit), got {max_subgoals}")
+        self.reward_mode = reward_mode
+        self.observability = observability
+        self.reward_cfg = reward_cfg
+        self.max_subgoals = max_subgoals
+        self.planning = planning
+        self.env_id = env_id
+        self._lgrl = reward_mode == "lgrl"
+        self._partial = observability == "partial"
+        self._env = None
+        self._seen = SeenMap()
+        self._image: np.ndarray | None = None
+        self._check: CompletionCheck | None = None
+        self._plan: list[Subgoal] = []
+        self._pending = 0.0
+        self._done = True
+        self.history: list[Subgoal] = []
+        """Completed subgoals of this episode, oldest first (PlanRequest.history)."""
+        self.needs_plan = False
+        self.subgoals_done = 0
+        self.planner_calls = 0
+        """set_plan calls this episode."""
+        self.episode_steps = 0
+
+    # -- episode boundaries -------------------------------------------------------------------
+
+    def reset(self, env, obs) -> None:
+        """Start a new episode on `env` from its first observation (dict or image)."""
+        image = _image(obs)
+        env_u = base_env(env)
+        view = env_u.agent_view_size
+        if image.shape[:2] != (view, view):
+            raise ValueError(
+                f"the tracker needs the egocentric {view}x{view} observation image, got shape {image.shape}"
+            )
+        self._env = env
+        self._image = image
+        if self._partial:
+            self._seen.reset(env_u, image)
+        self._check = None
+        self._plan = []
+        self._pending = 0.0
+        self._done = False
+        self.history = []
+        self.needs_plan = self.planning
+        self.subgoals_done = 0
+        self.planner_calls = 0
+        self.episode_steps = int(env_u.step_count)
+
+    # -- planner side ---------------------------------------------------------------------------
+
+    @property
+    def subgoal(self) -> Subgoal | None:
+        return self._check.subgoal if self._check is not None else None
+
+    @property
+    def subgoal_text(self) -> str:
+        """The text the policy sees: the current subgoal's canonical text, "" when there is none."""
+        return self._check.subgoal.text if self._check is not None else ""
+
+    @property
+    def plan(self) -> list[Subgoal]:
+        """The remaining plan as the planner last gave it, current subgoal first."""
+        return list(self._plan)
+
+    @property
+    def done(self) -> bool:
+        """The episode ended (or none began): reset before the next step."""
+        return self._done
+
+    def world_state(self, env=None) -> WorldState:
+        """What to send the planner now, under the configured observability."""
+        env = self._bound(env)
+        if self._partial:
+            return world_state(env, "partial", self._seen, env_id=self.env_id)
+        view = SeenMap()  # full grid; only the current view's `visible` flags come from it
+        view.reset(env, self._image)
+        return world_state(env, "full", view, env_id=self.env_id)
+
+    def set_plan(self, subgoal: Subgoal, plan: Sequence[Subgoal] | None = None) -> bool:
+        """Install the planner's answer: `subgoal` and the remaining plan starting with it.
+
+        Returns True when the subgoal already holds: it is counted completed and the planner
+        must be asked again (`needs_plan` stays True). Raises ValueError for a plan that does not
+        start with `subgoal` or a subgoal that cannot be completed (see CompletionCheck).
+        """
+        if not self.needs_plan:
+            raise RuntimeError(
+                "set_plan called while no plan is needed (a subgoal is in progress, the episode ended, "
+                "planning is off or max_subgoals was reached)"
+            )
+        plan = list(plan) if plan else [subgoal]
+        if plan[0] != subgoal:
+            raise ValueError(f"the plan must start with the subgoal {subgoal.text!r}, starts with {plan[0].text!r}")
+        check = CompletionCheck(subgoal)
+        self.planner_calls += 1
+        self._plan = plan
+        env = self._env
+        if self._holds(check, env, self._image):
+            self._pending += self._complete(subgoal)
+            return True
+        self._check = check
+        self.needs_plan = False
+        return False
+
+    # -- every env step -------------------------------------------------------------------------
+
+    def step(self, env, obs, env_reward: float, terminated: bool, truncated: bool) -> TrackerStep:
+        """Account for one env step; `env` as it is right after the step, before any reset."""
+        if self._done:
+            raise RuntimeError(
+                "step after the episode ended (or before the first reset): call reset(env, obs) "
+                "with the new episode's first observation first"
+            )
+        env_u = base_env(env)
+        image = _image(obs)
+        self._image = image
+        self.episode_steps = t_used = env_u.step_count
+        check = self._check
+        if self._partial:
+            self._seen.update(env_u, image)
+        success = bool(terminated) and env_reward > 0
+        if self._lgrl:
+            reward = self._pending + mission_reward(success, t_used, env_u.max_steps, self.reward_cfg)
+            self._pending = 0.0
+        else:
+            reward = float(env_reward)
+        completed = None
+        if check is not None and self._holds(check, env_u, image):
+            completed = check.subgoal
+            reward += self._complete(completed)
+        if terminated or truncated:
+            self._done = True
+            self.needs_plan = False
+        return TrackerStep(
+            reward=reward,
+            completed=completed,
+            needs_plan=self.needs_plan,
+            success=success,
+            subgoals_done=self.subgoals_done,
+            episode_steps=t_used,
+        )
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _complete(self, subgoal: Subgoal) -> float:
+        """Record the completion of the current subgoal; its reward share under the mode."""
+        env_u = base_env(self._env)
+        i = self.subgoals_done + 1
+        # n = completed before this one + the remaining plan, which still starts with this one.
+        n = self.subgoals_done + len(self._plan)
+        share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg) if self._lgrl else 0.0
+        self.history.append(subgoal)
+        self.subgoals_done = i
+        self._plan = self._plan[1:]
+        self._check = None
+        self.needs_plan = self.planning and i < self.max_subgoals
+        return share
+
+    def _holds(self, check: CompletionCheck, env, image: np.ndarray) -> bool:
+        # search reads the view: the SeenMap's under partial (already updated), else the image itself
+        if not check.needs_view:
+            return check(env)
+        if self._partial:
+            return check(env, self._seen.visible)
+        return check.seen_in(env, image)
+
+    def _bound(self, env):
+        if env is None:
+            if self._env is None:
+                raise RuntimeError("no env yet: call reset(env, obs) first")
+            return self._env
+        return env

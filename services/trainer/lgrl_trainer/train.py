@@ -1,0 +1,322 @@
+"""`lgrl-trainer train`: subgoal-conditioned recurrent PPO on Minigrid, the worker command.
+
+    lgrl-trainer train --env MiniGrid-UnlockPickup-v0 --method lgrl --frames 2000000 \\
+        --planner-url http://127.0.0.1:8000 --run-dir runs/unlock-lgrl [--resume]
+
+The loop, top to bottom: collect a rollout (planner asked at subgoal boundaries only), PPO
+update on it, curriculum, log, checkpoint. With `--concurrent` (the default) the next rollout
+is collected in a subprocess while the learner updates on the last one.
+
+Exit codes: 0 done; 3 planner unreachable past its deadline (checkpoint saved, rerun with
+--resume once the planner is back); 130/143 stopped by SIGINT/SIGTERM (checkpoint saved).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import logging
+import random
+import signal
+import time
+from collections import deque
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lgrl_trainer.buffer import RolloutBuffer
+from lgrl_trainer.checkpoint import TrainState, load_checkpoint, new_run_id, read_run_file, save_checkpoint, write_run_file
+from lgrl_trainer.config import METHODS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
+from lgrl_trainer.curriculum import Curriculum
+from lgrl_trainer.model import ACModel
+from lgrl_trainer.ppo import PPO
+from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
+from lgrl_trainer.run_log import RunLog
+from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
+
+log = logging.getLogger(__name__)
+
+EXIT_PLANNER_DOWN = 3
+
+
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _floats(value: str) -> list[float]:
+    return [float(v) for v in _csv(value)]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d, dp, dm = TrainConfig(), PPOConfig(), ModelConfig()
+    p.add_argument("--env", type=_csv, default=d.envs, help="env id(s) or short names, comma-separated (see curriculum.py for the names)")
+    p.add_argument("--env-weights", type=_floats, default=[], help="share of vector slots per --env, e.g. 1,3")
+    p.add_argument("--curriculum", type=_csv, default=[], help="stages, e.g. GoToDoor,GoToObject,KeyCorridorS3R1 (replaces --env)")
+    p.add_argument("--curriculum-threshold", type=float, default=d.curriculum_threshold)
+    p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
+    p.add_argument("--method", choices=METHODS, default=d.method)
+    p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
+    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
+    p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
+    p.add_argument("--run-dir", default=d.run_dir)
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--planner-url", default=None, help="planner service; without it, subgoal methods use the in-process LocalPlanner")
+    p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
+    p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every this many updates")
+    p.add_argument("--target-success", type=float, default=None, help="stop once the rolling success rate reaches this")
+    p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=d.concurrent, help="collect in a subprocess during updates")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
+    p.add_argument("--no-tensorboard", action="store_true")
+    g = p.add_argument_group("PPO (paper defaults)")
+    for name in ("lr", "gamma", "gae_lambda", "clip", "entropy_coef", "value_coef", "max_grad_norm"):
+        g.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(dp, name))
+    for name in ("epochs", "batch_size", "recurrence"):
+        g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dp, name))
+    g.add_argument("--norm-adv", action=argparse.BooleanOptionalAction, default=dp.norm_adv)
+    g = p.add_argument_group("model sizes")
+    for name in ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden", "max_text_tokens"):
+        g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dm, name))
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    ppo = PPOConfig(**{k: getattr(args, k) for k in PPOConfig.__dataclass_fields__ if hasattr(args, k)})
+    model = ModelConfig(**{k: getattr(args, k) for k in ModelConfig.__dataclass_fields__ if k not in ("vocab_size", "num_actions")})
+    return TrainConfig(
+        envs=args.env,
+        env_weights=args.env_weights,
+        curriculum=args.curriculum,
+        curriculum_threshold=args.curriculum_threshold,
+        curriculum_window=args.curriculum_window,
+        method=args.method,
+        subgoals=args.subgoals,
+        frames=args.frames,
+        num_envs=args.num_envs,
+        rollout_len=args.rollout_len,
+        seed=args.seed,
+        run_dir=args.run_dir,
+        planner_url=args.planner_url,
+        planner_deadline_s=args.planner_deadline,
+        save_every=args.save_every,
+        target_success=args.target_success,
+        concurrent=args.concurrent,
+        threads=args.threads,
+        model=model,
+        ppo=ppo,
+    )
+
+
+def _config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    model, ppo = ModelConfig(**d.pop("model")), PPOConfig(**d.pop("ppo"))
+    d.pop("frames_per_update", None), d.pop("num_updates", None)
+    return TrainConfig(model=model, ppo=ppo, **d)
+
+
+def build_model(cfg: TrainConfig) -> ACModel:
+    return ACModel(replace(cfg.model, vocab_size=vocab_size()))
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM set the flag; the loop checkpoints and exits after the current update."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt  # a second signal: stop now
+        self.signum = signum
+        log.warning("got %s: finishing this update, saving a checkpoint and stopping", signal.Signals(signum).name)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_id: str, resume: bool, tensorboard: bool = True) -> None:
+        self.cfg = cfg
+        self.run_id = run_id
+        self.run_dir = Path(cfg.run_dir)
+        torch.set_num_threads(cfg.threads)
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(cfg)
+        self.ppo = PPO(self.model, cfg.ppo)
+        self.state = TrainState()
+        if resume:
+            ckpt = load_checkpoint(self.run_dir)
+            self.model.load_state_dict(ckpt["model"])
+            self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
+            self.state = ckpt["state"]
+            from lgrl_trainer.checkpoint import set_rng_states
+
+            set_rng_states(ckpt["rng"])
+            if "ppo_generator" in ckpt["extra"]:
+                self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
+            log.info("resumed %s at update %d, %d frames, stage %d", run_id, self.state.update, self.state.frames, self.state.stage)
+        self.curriculum = (
+            Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage) if cfg.curriculum else None
+        )
+        self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
+        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard)
+
+    def slot_env_ids(self) -> list[str]:
+        if self.curriculum is not None:
+            return [self.curriculum.env_id] * self.cfg.num_envs
+        return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
+
+    def _collector(self):
+        cfg = self.cfg
+        planner = None
+        if uses_subgoals(cfg.method):
+            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s)
+            if cfg.planner_url:
+                log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
+            else:
+                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend)", cfg.method)
+        # A different env seed stream per resume, so a resumed run does not replay its episodes.
+        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, cfg.model.max_text_tokens, cfg.ppo.gamma, planner)
+        shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)
+        if cfg.concurrent:
+            self.buffers = [RolloutBuffer(*shape, shared=True) for _ in range(2)]
+            self.acting_model = copy.deepcopy(self.model).share_memory()
+            return CollectorProcess(self.acting_model, spec, self.buffers, cfg.threads)
+        self.buffers = [RolloutBuffer(*shape)]
+        self.acting_model = self.model
+        return InlineCollector(self.model, spec, self.buffers)
+
+    def save(self) -> None:
+        if self.curriculum is not None:
+            self.state.stage = self.curriculum.stage
+        save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id})
+
+    def run(self) -> int:
+        cfg = self.cfg
+        stop = _StopFlag()
+        collector = self._collector()
+        try:
+            return self._loop(collector, stop)
+        except Exception as exc:
+            if not is_planner_outage(exc):
+                raise
+            self.save()
+            log.error(
+                "the planner at %s stayed unreachable past the %.0f s deadline (%s). A checkpoint is saved in %s. "
+                "Start the planner (lgrl-planner serve ...) and rerun the same command with --resume.",
+                cfg.planner_url or "(in-process)", cfg.planner_deadline_s, exc, self.run_dir,
+            )
+            return EXIT_PLANNER_DOWN
+        finally:
+            stop.restore()
+            collector.close()
+            self.runlog.close()
+
+    def _loop(self, collector, stop: _StopFlag) -> int:
+        cfg, state = self.cfg, self.state
+        env_ids = self.slot_env_ids()
+        cur = 0
+        collector.start(cur, env_ids)
+        t_start = t_last = time.perf_counter()
+        while state.frames < cfg.frames:
+            stats = collector.wait()
+            if cfg.concurrent:
+                self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
+                collector.start(1 - cur, env_ids)
+            t0 = time.perf_counter()
+            upd = self.ppo.update(self.buffers[cur])
+            update_s = time.perf_counter() - t0
+            state.update += 1
+            state.frames += stats.frames
+            state.episodes += len(stats.episodes)
+            self.recent.extend(stats.episodes)
+            if self.curriculum is not None and self.curriculum.record(stats.episodes):
+                state.stage = self.curriculum.stage
+                env_ids = self.slot_env_ids()
+                log.info("curriculum: promoted to stage %d (%s)", state.stage, self.curriculum.env_id)
+            now = time.perf_counter()
+            self.runlog.write(self._row(stats, upd, update_s, now - t_last, now - t_start), cfg.frames)
+            t_last = now
+            if state.update % cfg.save_every == 0:
+                self.save()
+            if stop.signum is not None:
+                self.save()
+                log.info("stopped at update %d (%d frames); resume with --resume", state.update, state.frames)
+                return 128 + stop.signum
+            if self._target_reached():
+                log.info("rolling success %.3f >= target %.3f at %d frames", self._success(), cfg.target_success, state.frames)
+                break
+            if self.curriculum is not None and self.curriculum.finished:
+                log.info("curriculum finished at %d frames", state.frames)
+                break
+            if cfg.concurrent:
+                cur = 1 - cur
+            else:
+                collector.start(cur, env_ids)
+        self.save()
+        return 0
+
+    def _success(self) -> float:
+        return sum(e.success for e in self.recent) / len(self.recent) if self.recent else 0.0
+
+    def _target_reached(self) -> bool:
+        t = self.cfg.target_success
+        return t is not None and len(self.recent) == self.recent.maxlen and self._success() >= t
+
+    def _row(self, stats: RolloutStats, upd, update_s: float, wall_s: float, elapsed_s: float) -> dict:
+        eps = self.recent
+        mean = (lambda f: sum(f(e) for e in eps) / len(eps)) if eps else (lambda f: 0.0)
+        ps = stats.planner
+        return {
+            "update": self.state.update,
+            "frames": self.state.frames,
+            "charts/stage": self.state.stage,
+            "charts/env": self.curriculum.env_id if self.curriculum else ",".join(self.cfg.envs),
+            "charts/episodes": self.state.episodes,
+            "charts/return": mean(lambda e: e.ret),
+            "charts/success_rate": mean(lambda e: float(e.success)),
+            "charts/episode_length": mean(lambda e: e.length),
+            "charts/subgoals_per_episode": mean(lambda e: e.subgoals),
+            "planner/calls": ps.calls,
+            "planner/requests": ps.requests,
+            "planner/errors": ps.errors,
+            "planner/latency_ms": 1000 * ps.latency_s / ps.calls if ps.calls else 0.0,
+            "planner/requests_per_vector_step": ps.calls / ps.vector_steps if ps.vector_steps else 0.0,
+            "losses/policy_loss": upd.policy_loss,
+            "losses/value_loss": upd.value_loss,
+            "losses/entropy": upd.entropy,
+            "losses/approx_kl": upd.approx_kl,
+            "losses/clip_fraction": upd.clip_fraction,
+            "losses/grad_norm": upd.grad_norm,
+            "time/fps": stats.frames / wall_s,
+            "time/collect_s": stats.collect_s,
+            "time/update_s": update_s,
+            "time/elapsed_s": elapsed_s,
+        }
+
+
+def run(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run_dir)
+    if args.resume:
+        info = read_run_file(run_dir)
+        cfg = _config_from_dict(info["settings"])
+        # What may change on resume: the budget, the stop rule, where the planner is, the layout.
+        cfg = replace(cfg, frames=args.frames, target_success=args.target_success, planner_url=args.planner_url or cfg.planner_url,
+                      concurrent=args.concurrent, run_dir=str(run_dir))
+        run_id = info["run_id"]
+    else:
+        if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
+            log.error("%s already holds a run: pass --resume to continue it, or choose another --run-dir", run_dir)
+            return 2
+        cfg = config_from_args(args)
+        run_id = new_run_id()
+        write_run_file(run_dir, run_id, cfg.to_dict())
+    log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
+             run_id, run_dir, cfg.method, cfg.curriculum or cfg.envs, cfg.frames, cfg.num_envs, cfg.rollout_len)
+    return Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard).run()

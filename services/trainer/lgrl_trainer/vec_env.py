@@ -1,0 +1,276 @@
+"""Many Minigrid envs stepped in one process, with their subgoal trackers and the planner.
+
+On two cores one process per env loses to one flat loop: Minigrid's step is pure Python, so
+the only win is to spend nothing around it. This module keeps per-env state in numpy arrays
+(images, token rows, returns), steps the unwrapped envs directly, resets them in place
+(autoreset without leaking: the final observation of an episode is kept apart for the
+truncation bootstrap), tokenises text only when it changes (episode start, subgoal
+boundary), and asks the planner once per vector step for all envs at a subgoal boundary.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
+import numpy as np
+
+from lgrl_shared.schemas import PlanError, PlanRequest
+from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
+from lgrl_trainer.planning import Planner
+from lgrl_trainer.rewards import reward_mode_for
+from lgrl_trainer.tracker import SubgoalTracker
+
+log = logging.getLogger(__name__)
+
+# Rounds of planning per vector step: a round re-asks for envs whose new subgoal already held.
+MAX_PLAN_ROUNDS = 4
+
+
+def encode_text(text: str, max_len: int) -> np.ndarray:
+    from lgrl_shared.vocab import VOCAB
+
+    row = np.zeros(max_len, dtype=np.int64)
+    ids = VOCAB.encode(text, max_len)[:max_len]
+    row[: len(ids)] = ids
+    return row
+
+
+def vocab_size() -> int:
+    from lgrl_shared.vocab import VOCAB
+
+    return len(VOCAB)
+
+
+def policy_text(mission: str, subgoal_text: str) -> str:
+    """What the policy reads: the mission, then the current subgoal (if the method shows it)."""
+    return f"{mission} {subgoal_text}" if subgoal_text else mission
+
+
+@dataclass
+class Episode:
+    """One finished episode, for logging and the curriculum."""
+
+    env_id: str
+    ret: float
+    length: int
+    success: bool
+    subgoals: int
+
+
+@dataclass
+class PlannerStats:
+    calls: int = 0
+    """plan_batch calls."""
+    requests: int = 0
+    """PlanRequests in them."""
+    errors: int = 0
+    latency_s: float = 0.0
+    vector_steps: int = 0
+
+    def add(self, other: PlannerStats) -> None:
+        self.calls += other.calls
+        self.requests += other.requests
+        self.errors += other.errors
+        self.latency_s += other.latency_s
+        self.vector_steps += other.vector_steps
+
+
+@dataclass
+class StepResult:
+    reward: np.ndarray  # (N,) float32
+    done: np.ndarray  # (N,) bool: the episode ended at this step
+    truncated: np.ndarray  # indices of envs whose episode was cut by the time limit
+    final_image: np.ndarray  # (len(truncated), 7, 7, 3): their last observation
+    final_text: np.ndarray  # (len(truncated), L)
+
+
+@dataclass
+class EnvSlots:
+    """N envs (one env id per slot), their trackers, and the observation arrays the policy reads."""
+
+    env_ids: list[str]
+    method: str
+    observability: str = "full"
+    seed: int = 1
+    text_len: int = 24
+    planner: Planner | None = None
+    run_id: str = "run"
+    episodes: list[Episode] = field(default_factory=list)
+    planner_stats: PlannerStats = field(default_factory=PlannerStats)
+
+    def __post_init__(self) -> None:
+        if uses_subgoals(self.method) and self.planner is None:
+            raise ValueError(f"method {self.method!r} needs a planner")
+        n = len(self.env_ids)
+        self.envs = [gym.make(env_id).unwrapped for env_id in self.env_ids]
+        self.trackers: list[SubgoalTracker] | None = None
+        if uses_subgoals(self.method):
+            self.trackers = [
+                SubgoalTracker(reward_mode=reward_mode_for(self.method), observability=self.observability, env_id=env_id)
+                for env_id in self.env_ids
+            ]
+        self._show_subgoal = policy_sees_subgoal(self.method)
+        self.image = np.zeros((n, 7, 7, 3), dtype=np.uint8)
+        self.text = np.zeros((n, self.text_len), dtype=np.int64)
+        self._texts: list[str] = [""] * n
+        # Every distinct text gets an id, in order of first use; rows[id] is its token row.
+        self._text_ids: dict[str, int] = {}
+        self.token_rows: list[np.ndarray] = []
+        self.text_id = np.zeros(n, dtype=np.int64)
+        self._ret = np.zeros(n, dtype=np.float64)
+        self._len = np.zeros(n, dtype=np.int64)
+        self._episode_no = [0] * n
+        self._rng = np.random.default_rng(self.seed)
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def reset_all(self) -> None:
+        for i, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=int(self._rng.integers(2**31)))
+            self._start_episode(i, obs)
+        self._plan_boundaries()
+
+    def _start_episode(self, i: int, obs: dict) -> None:
+        self.image[i] = obs["image"]
+        self._ret[i] = 0.0
+        self._len[i] = 0
+        self._episode_no[i] += 1
+        if self.trackers is not None:
+            self.trackers[i].reset(self.envs[i], obs)
+        self._set_text(i)
+
+    def _set_text(self, i: int) -> None:
+        sub = self.trackers[i].subgoal_text if (self.trackers is not None and self._show_subgoal) else ""
+        text = policy_text(self.envs[i].mission, sub)
+        if text != self._texts[i]:
+            tid = self._text_ids.get(text)
+            if tid is None:
+                tid = self._text_ids[text] = len(self.token_rows)
+                self.token_rows.append(encode_text(text, self.text_len))
+            self.text[i] = self.token_rows[tid]
+            self.text_id[i] = tid
+            self._texts[i] = text
+
+    # -- one vector step ----------------------------------------------------------------------
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        n = len(self.envs)
+        reward = np.zeros(n, dtype=np.float32)
+        done = np.zeros(n, dtype=bool)
+        truncated: list[int] = []
+        finals: list[np.ndarray] = []
+        final_texts: list[np.ndarray] = []
+        trackers = self.trackers
+        for i, env in enumerate(self.envs):
+            obs, r, term, trunc, _ = env.step(int(actions[i]))
+            if trackers is not None:
+                st = trackers[i].step(env, obs, r, term, trunc)
+                r_i, success, subgoals = st.reward, st.success, st.subgoals_done
+            else:
+                r_i, success, subgoals = float(r), bool(term) and r > 0, 0
+            reward[i] = r_i
+            self._ret[i] += r_i
+            self._len[i] += 1
+            if term or trunc:
+                done[i] = True
+                self.episodes.append(Episode(self.env_ids[i], float(self._ret[i]), int(self._len[i]), success, subgoals))
+                if trunc and not term:
+                    truncated.append(i)
+                    finals.append(obs["image"])
+                    final_texts.append(self.text[i].copy())
+                obs, _ = env.reset()
+                self._start_episode(i, obs)
+            else:
+                self.image[i] = obs["image"]
+        if trackers is not None:
+            self._plan_boundaries()
+        idx = np.asarray(truncated, dtype=np.int64)
+        final_image = np.stack(finals) if finals else np.zeros((0, 7, 7, 3), dtype=np.uint8)
+        final_text = np.stack(final_texts) if final_texts else np.zeros((0, self.text_len), dtype=np.int64)
+        return StepResult(reward, done, idx, final_image, final_text)
+
+    # -- planning -------------------------------------------------------------------------------
+
+    def _plan_boundaries(self) -> None:
+        """Ask the planner, in one batch, for every env at a subgoal boundary; update token rows."""
+        trackers = self.trackers
+        if trackers is None:
+            return
+        self.planner_stats.vector_steps += 1
+        changed: set[int] = set()
+        for _ in range(MAX_PLAN_ROUNDS):
+            need = [i for i, tr in enumerate(trackers) if tr.needs_plan]
+            if not need:
+                break
+            requests = [
+                PlanRequest(
+                    run_id=self.run_id,
+                    episode_id=f"s{i}-e{self._episode_no[i]}",
+                    world=trackers[i].world_state(self.envs[i]),
+                    history=trackers[i].history,
+                )
+                for i in need
+            ]
+            t0 = time.perf_counter()
+            responses = self.planner.plan_batch(requests)  # PlannerUnavailable propagates
+            stats = self.planner_stats
+            stats.latency_s += time.perf_counter() - t0
+            stats.calls += 1
+            stats.requests += len(requests)
+            again = False
+            for i, resp in zip(need, responses):
+                if isinstance(resp, PlanError):
+                    stats.errors += 1
+                    log.warning("planner error for env slot %d (%s): %s %s", i, self.env_ids[i], resp.error, resp.detail)
+                    continue
+                try:
+                    again |= trackers[i].set_plan(resp.subgoal, resp.plan)
+                except ValueError as exc:
+                    stats.errors += 1
+                    log.warning("unusable plan for env slot %d: %s", i, exc)
+                    continue
+                changed.add(i)
+            if not again:
+                break
+        for i in changed:
+            self._set_text(i)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def assign_env_ids(envs: list[str], weights: list[float], num_envs: int) -> list[str]:
+    """Env id of every vector slot, in proportion to `weights` (largest-remainder rounding).
+
+    Every env gets at least one slot. The slots are interleaved so that any prefix of the
+    vector has roughly the mix.
+    """
+    if not envs:
+        raise ValueError("at least one env is needed")
+    if num_envs < len(envs):
+        raise ValueError(f"{len(envs)} envs need at least as many vector slots, got {num_envs}")
+    w = np.asarray(weights if weights else [1.0] * len(envs), dtype=np.float64)
+    if (w <= 0).any():
+        raise ValueError(f"env weights must be > 0, got {list(w)}")
+    exact = w / w.sum() * num_envs
+    counts = np.maximum(np.floor(exact).astype(int), 1)
+    while counts.sum() > num_envs:
+        counts[np.argmax(counts)] -= 1
+    order = np.argsort(-(exact - np.floor(exact)), kind="stable")
+    k = 0
+    while counts.sum() < num_envs:
+        counts[order[k % len(envs)]] += 1
+        k += 1
+    # Interleave: slot s goes to the env whose quota is least used so far.
+    slots: list[str] = []
+    used = np.zeros(len(envs))
+    for _ in range(num_envs):
+        j = int(np.argmin(np.where(used < counts, used / counts, np.inf)))
+        slots.append(envs[j])
+        used[j] += 1
+    return slots
