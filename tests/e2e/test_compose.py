@@ -90,7 +90,8 @@ def test_docker_compose_config_accepts_the_file(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     config = json.loads(result.stdout)
     assert set(config["services"]) == {"planner", "trainer"}
-    assert "--run-dir /runs/$HOSTNAME" in " ".join(config["services"]["trainer"]["command"])
+    command = " ".join(config["services"]["trainer"]["command"])
+    assert re.search(r"--run-dir /runs/\$+\{?HOSTNAME", command), command  # $ left for the container's shell
 
 
 # --- the compose file as YAML ---------------------------------------------------------------

@@ -100,7 +100,6 @@ def injected_episode(url: str) -> list[str]:
                     {"type": "door", "color": "purple", "pos": [5, 3], "state": "locked"},
                     {"type": "box", "color": "purple", "pos": [8, 2]}],
     }  # fmt: skip
-    ids = []
     for step in (0, 5):
         body = {"run_id": RUN_ID, "episode_id": "injected", "world": {**world, "step": step}, "history": []}
         r = httpx.post(f"{url}/v1/plan", json=body, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
@@ -206,6 +205,15 @@ def test_links_carry_the_view_and_its_filters(served_run, browser_context) -> No
     assert page.locator("li.decision.selected").get_attribute("id") == f"d-{chosen}"
     assert page.locator("li.decision.selected details[open]").count() >= 3  # its prompt, plan ... are open
 
+    # a link to the decision alone shows it, its mission, and the way to its episode
+    page.goto(f"{planner.url}/ui#trace={chosen}")
+    expect(page.locator("li.decision")).to_have_count(1)
+    assert page.locator("li.decision").get_attribute("id") == f"d-{chosen}"
+    trace = httpx.get(f"{planner.url}/v1/traces/{chosen}", headers={"Authorization": f"Bearer {TOKEN}"}).json()
+    assert page.locator("li.decision .mission").inner_text() == trace["world"]["mission"]
+    page.click("a.episode-link")
+    expect(page.locator("li.decision")).to_have_count(len(scripted_ids))
+
     # filters go into the URL: a backend that never answered shows nothing, "rule" shows it all
     # (expect() retries: the new view renders after the hashchange event, not at once)
     page.fill("#f-backend", "deepseek")
@@ -218,13 +226,14 @@ def test_links_carry_the_view_and_its_filters(served_run, browser_context) -> No
     page.click("#filters button[type=submit]")
     expect(page.locator("li.decision")).to_have_count(len(scripted_ids))
     assert "backend=rule" in page.url and "cached=false" in page.url
+    shared = page.url
     page.select_option("#f-cached", "true")
     page.click("#filters button[type=submit]")
     expect(page.locator("#view")).to_contain_text("No decisions match")  # no hit in a first run
 
     # the same URL in a fresh tab gives the same view, once that tab has its own token
     other = browser_context.new_page()
-    other.goto(page.url)
+    other.goto(shared)
     wait_ready(other)
     assert "bearer token" in other.locator("#status").inner_text()
     other.fill("#token-input", TOKEN)

@@ -84,7 +84,7 @@ def chat_config(server: FakeOpenAI, **overrides: object) -> ChatConfig:
         "base_url": server.base_url,
         "model": "fake-model",
         "api_key": SecretStr(TEST_KEY),
-        "attempt_timeout_s": 0.5,
+        "attempt_timeout_s": 2.0,
         "deadline_s": 5.0,
         "max_retries": 2,
         "backoff_base_s": 0.01,

@@ -1,7 +1,8 @@
 """A real OpenAI-compatible chat-completions server for tests: FastAPI under uvicorn on 127.0.0.1.
 
-Each request takes the next scripted Reply from a queue (`FakeOpenAI.script(...)`); an empty queue
-answers 500 "no scripted reply", so a test that asks more than it scripted fails loudly. The server
+Each request takes the next scripted Reply from a queue (`FakeOpenAI.script(...)`); when the queue
+is empty it answers `default` if one is set (a server that always answers the same), else 500
+"no scripted reply", so a test that asks more than it scripted fails loudly. The server
 records every request (body and headers) and behaves like the real APIs where tests rely on it:
 - with `expected_key` set, a missing or wrong bearer token is 401;
 - a message that carries `reasoning_content` is 400, as DeepSeek answers when a client sends a
@@ -75,6 +76,7 @@ class FakeOpenAI:
         self.replies: deque[Reply] = deque()
         self.requests: list[dict[str, Any]] = []
         self.expected_key: str | None = None
+        self.default: Reply | None = None
         self.base_url = ""
         self._lock = threading.Lock()
 
@@ -87,10 +89,11 @@ class FakeOpenAI:
             self.replies.clear()
             self.requests.clear()
             self.expected_key = None
+            self.default = None
 
     def _next(self) -> Reply | None:
         with self._lock:
-            return self.replies.popleft() if self.replies else None
+            return self.replies.popleft() if self.replies else self.default
 
     @property
     def bodies(self) -> list[dict[str, Any]]:
@@ -102,7 +105,8 @@ class FakeOpenAI:
         async def completions(request: Request) -> Response:
             body = await request.json()
             auth = request.headers.get("authorization")
-            self.requests.append({"body": body, "authorization": auth, "time": time.monotonic()})
+            client_port = request.client.port if request.client else None
+            self.requests.append({"body": body, "authorization": auth, "client_port": client_port, "time": time.monotonic()})
             if self.expected_key is not None and auth != f"Bearer {self.expected_key}":
                 return _error(401, "Incorrect API key provided")
             if any("reasoning_content" in m for m in body.get("messages", [])):

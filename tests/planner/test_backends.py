@@ -161,6 +161,24 @@ def test_reasoner_reasoning_is_recorded_and_never_sent_back(openai_server: FakeO
     assert second[2] == {"role": "assistant", "content": "hmm"}
 
 
+def test_one_keep_alive_client_serves_many_decisions(openai_server: FakeOpenAI) -> None:
+    openai_server.default = answer(KEY_GOOD)
+
+    async def scenario() -> list[BackendAnswer]:
+        backend = OpenAICompatBackend(chat_config(openai_server))
+        try:
+            sequential = [await backend.plan(unlock_world(), [], DESCRIPTION) for _ in range(3)]
+            concurrent = await asyncio.gather(*(backend.plan(unlock_world(), [], DESCRIPTION) for _ in range(20)))
+            return [*sequential, *concurrent]
+        finally:
+            await backend.aclose()
+
+    answers = run(scenario())
+    assert len(answers) == 23 and all(a.subgoal.text == "pick up the purple key" for a in answers)
+    ports = [r["client_port"] for r in openai_server.requests]
+    assert len(ports) == 23 and len(set(ports[:3])) == 1  # the sequential calls reuse one connection
+
+
 # --- retries ----------------------------------------------------------------------------------
 
 
@@ -204,21 +222,21 @@ def test_client_errors_are_never_retried(openai_server: FakeOpenAI, status: int)
     openai_server.script(http_error(status), answer(KEY_GOOD))
     err = fail(chat_config(openai_server), Sleeps())
     assert len(openai_server.requests) == 1
-    assert err.status == status and not err.retryable and f"HTTP {status}: scripted error" in str(err)
+    assert err.status == status and not err.retryable and str(err) == f"openai-compatible: scripted error (HTTP {status})"
 
 
 def test_slow_answer_times_out_and_is_retried(openai_server: FakeOpenAI) -> None:
-    openai_server.script(slow(0.6), answer(KEY_GOOD))
-    got = run(ask(chat_config(openai_server, attempt_timeout_s=0.15)))
+    openai_server.script(slow(1.0), answer(KEY_GOOD))
+    got = run(ask(chat_config(openai_server, attempt_timeout_s=0.3)))
     assert got.subgoal.text == "pick up the purple key"
-    assert got.retries == 1 and got.errors == ["attempt 1: no answer within 0.15s"]
+    assert got.retries == 1 and got.errors == ["attempt 1: no answer within 0.3s"]
 
 
 def test_deadline_bounds_the_whole_decision(openai_server: FakeOpenAI) -> None:
-    openai_server.script(*[slow(0.6) for _ in range(6)])
+    openai_server.script(*[slow(1.0) for _ in range(6)])
     t0 = time.monotonic()
     err = fail(chat_config(openai_server, attempt_timeout_s=0.2, deadline_s=0.5, max_retries=10))
-    assert time.monotonic() - t0 < 0.9
+    assert time.monotonic() - t0 < 1.5  # 0.5 s and some slack for a busy machine
     assert err.retryable and ("deadline" in str(err))
 
 

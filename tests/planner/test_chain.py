@@ -83,7 +83,7 @@ def test_non_retryable_error_falls_back_at_once(openai_server: FakeOpenAI) -> No
     openai_server.script(http_error(402, error="Insufficient Balance"))
     result = run(plan_with(llm_chain(openai_server)))
     assert result.answered_by == "rule"
-    assert result.fallbacks == [Fallback("openai-compatible", "HTTP 402: Insufficient Balance (HTTP 402)")]
+    assert result.fallbacks == [Fallback("openai-compatible", "Insufficient Balance (HTTP 402)")]
     assert len(openai_server.requests) == 1
 
 

@@ -15,7 +15,6 @@ from lgrl_shared.schemas import Subgoal
 from lgrl_planner.prompts import (
     PROMPT_VERSION,
     parse_answer,
-    prompt_inputs,
     prompt_text,
     reask_message,
     render,
@@ -35,11 +34,9 @@ def _task_block(messages: list[dict[str, str]]) -> str:
     return user[user.index("<task>") + len("<task>") : user.index("</task>")]
 
 
-def test_version_is_named_and_part_of_the_prompt_inputs() -> None:
+def test_version_is_named_and_keys_the_golden() -> None:
     assert re.fullmatch(r"lgrl-prompt-v\d+", PROMPT_VERSION)
-    world = unlock_world()
-    inputs = prompt_inputs(world, [], DESCRIPTION)
-    assert inputs == {"prompt_version": PROMPT_VERSION, "mission": world.mission, "description": DESCRIPTION, "history": []}
+    assert GOLDEN.exists(), f"a new PROMPT_VERSION needs its golden rendering {GOLDEN.name}"
 
 
 def test_golden_rendering() -> None:

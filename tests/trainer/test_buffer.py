@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+torch.set_num_threads(1)  # two shared cores: more threads only contend
+
 from lgrl_trainer.buffer import RolloutBuffer, compute_gae
 
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+torch.set_num_threads(1)  # two shared cores: more threads only contend
+
 from lgrl_shared.vocab import VOCAB
 from lgrl_trainer.config import ModelConfig
 from lgrl_trainer.model import ACModel, Obs

@@ -59,8 +59,8 @@ def run_doorkey(tracker: SubgoalTracker):
 def test_lgrl_rewards_on_scripted_doorkey(observability):
     tracker = SubgoalTracker(reward_mode="lgrl", observability=observability)
     env, steps = run_doorkey(tracker)
-    # search was already done at step 0 (instant, i=1 of n=4): 0.5/4, paid with step 1
-    expected = [0.125, 0.124, 0, 0, 0, 0.123, 0, 0, 0, 0, 0.489 + 0.12225]
+    # search already held at step 0: completed (i=1 of n=4) but unpaid; then i = 2, 3, 4 of n = 4
+    expected = [0, 0.124, 0, 0, 0, 0.123, 0, 0, 0, 0, 0.489 + 0.12225]
     assert [st.reward for st, _ in steps] == pytest.approx(expected, **EXACT)
     assert [st.completed for st, _ in steps] == [None, PICK, None, None, None, OPEN, None, None, None, None, GOAL]
     assert [st.needs_plan for st, _ in steps] == [False, True, False, False, False, True] + [False] * 5
@@ -71,8 +71,8 @@ def test_lgrl_rewards_on_scripted_doorkey(observability):
     assert tracker.history == PLAN
     assert tracker.planner_calls == 4
     assert tracker.done and not tracker.needs_plan and tracker.subgoal is None
-    # the episode's return is the paper's r_m + (1/n) sum_i r_i with n = 4
-    assert sum(st.reward for st, _ in steps) == pytest.approx(0.489 + (0.5 + 0.496 + 0.492 + 0.489) / 4, **EXACT)
+    # the episode's return: r_m + (1/n) sum_i r_i with n = 4, less the unpaid instant search
+    assert sum(st.reward for st, _ in steps) == pytest.approx(0.489 + (0.496 + 0.492 + 0.489) / 4, **EXACT)
 
 
 def test_minigrid_mode_keeps_the_env_reward_but_tracks_subgoals():
@@ -101,7 +101,7 @@ def test_truncated_episode_pays_no_mission_reward():
         tracker.step(env, obs, 0.0, False, False)
 
 
-def test_instant_completion_is_paid_with_the_next_step():
+def test_instant_completion_counts_but_pays_nothing():
     env = gym.make("MiniGrid-DoorKey-5x5-v0")
     obs, _ = env.reset(seed=0)
     tracker = SubgoalTracker(reward_mode="lgrl")
@@ -111,10 +111,35 @@ def test_instant_completion_is_paid_with_the_next_step():
     assert tracker.needs_plan and tracker.history == [SEARCH] and tracker.subgoals_done == 1
     assert tracker.set_plan(PICK, [PICK]) is False
     assert tracker.subgoal == PICK and tracker.plan == [PICK]
-    obs, r, term, trunc, _ = env.step(A.left)  # does nothing useful
-    assert tracker.step(env, obs, r, term, trunc).reward == pytest.approx(0.5 / 2, **EXACT)
-    obs, r, term, trunc, _ = env.step(A.left)
+    obs, r, term, trunc, _ = env.step(A.right)  # face the key: nothing paid for the search
     assert tracker.step(env, obs, r, term, trunc).reward == 0.0
+    obs, r, term, trunc, _ = env.step(A.pickup)  # i = 2 of n = 1 + 1: T_2 = T_max
+    st = tracker.step(env, obs, r, term, trunc)
+    assert st.completed == PICK and st.reward == pytest.approx(0.5 * (1 - 0.5 * 2 / MAX_STEPS) / 2, **EXACT)
+
+
+def test_repeating_the_subgoal_just_done_holds_it():
+    # As in GoToObject, where the agent facing the object must still emit `done`: the planner has
+    # nothing new to say, so its repeated go_to is held, shown and never paid again.
+    env = gym.make("MiniGrid-DoorKey-5x5-v0")
+    obs, _ = env.reset(seed=0)
+    tracker = SubgoalTracker(reward_mode="lgrl")
+    tracker.reset(env, obs)
+    go_key = make_subgoal("go_to", "key", "yellow")
+    tracker.set_plan(go_key)
+    obs, r, term, trunc, _ = env.step(A.right)  # now facing the key
+    st = tracker.step(env, obs, r, term, trunc)
+    assert st.completed == go_key and st.needs_plan
+    assert st.reward == pytest.approx(0.5 * (1 - 0.5 * 1 / MAX_STEPS), **EXACT)  # i = n = 1, T_1 = T_max
+    assert tracker.set_plan(go_key) is False
+    assert tracker.held and not tracker.needs_plan and tracker.subgoal_text == "go to the yellow key"
+    for action in (A.left, A.right, A.left, A.right):  # looking away and back pays nothing
+        obs, r, term, trunc, _ = env.step(action)
+        st = tracker.step(env, obs, r, term, trunc)
+        assert st.reward == 0.0 and st.completed is None and not st.needs_plan
+    assert tracker.subgoals_done == 1 and tracker.planner_calls == 2
+    tracker.reset(env, env.reset(seed=0)[0])
+    assert not tracker.held and tracker.needs_plan
 
 
 def test_partial_world_state_grows_and_full_sees_everything():
@@ -199,9 +224,10 @@ def test_a_planner_that_keeps_answering_done_subgoals_is_cut_off():
     obs, _ = env.reset(seed=0)
     tracker = SubgoalTracker(max_subgoals=5)
     tracker.reset(env, obs)
+    wall = make_subgoal("search", "wall")  # alternating, so never a repeat of the last one
     answers = 0
     while tracker.needs_plan:
-        assert tracker.set_plan(SEARCH) is True
+        assert tracker.set_plan(SEARCH if answers % 2 == 0 else wall) is True
         answers += 1
     assert answers == 5 and tracker.subgoals_done == 5 and tracker.planner_calls == 5
 

@@ -21,11 +21,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from lgrl_planner import __doc__ as package_doc
 from lgrl_planner import ui
-from lgrl_planner import ui
 from lgrl_planner.api import error_response, router
 from lgrl_planner.cache import AnswerCache
 from lgrl_planner.metrics import Metrics
-from lgrl_planner.security import GuardMiddleware, install_redaction
+from lgrl_planner.security import OPEN_PATHS, GuardMiddleware, install_redaction
 from lgrl_planner.service import PlannerService
 from lgrl_planner.settings import Settings, get_settings
 from lgrl_planner.traces import TraceStore
@@ -115,7 +114,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.include_router(router)
     app.include_router(ui.router)  # the trace viewer at /ui
-    app.include_router(ui.router)  # the trace viewer at /ui (static page, reads /v1)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -132,7 +130,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return error_response(500, "internal error", "the planner failed on this request; see its log")
 
     # Outermost first: metrics see every answer, the guard refuses before anything is parsed.
-    app.add_middleware(GuardMiddleware, tokens=[t.get_secret_value() for t in settings.auth_tokens], max_body_bytes=settings.max_body_bytes)
+    # The trace viewer's page and its own files hold no data (its scripts call the API with a
+    # token), so they load without one; every other path needs it.
+    viewer = {"/ui", "/ui/", *(f"/ui/static/{name}" for name in ui.STATIC_FILES)}
+    app.add_middleware(
+        GuardMiddleware,
+        tokens=[t.get_secret_value() for t in settings.auth_tokens],
+        max_body_bytes=settings.max_body_bytes,
+        open_paths=OPEN_PATHS | viewer,
+    )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     return app
 

@@ -116,17 +116,24 @@ async def latency_pass(url: str, bodies: list[bytes], clients: int) -> list[floa
     queue = list(bodies)
     latencies: list[float] = []
 
-    async def worker(client: httpx.AsyncClient) -> None:
-        while queue:
-            body = queue.pop()
-            t0 = time.perf_counter()
-            r = await client.post("/v1/plan", content=body, headers={"Content-Type": "application/json"})
-            latencies.append((time.perf_counter() - t0) * 1000.0)
-            r.raise_for_status()
+    async def worker() -> None:
+        # One client (one keep-alive connection) per caller, as separate trainers would have:
+        # a shared pool's bookkeeping would be measured instead of the planner.
+        async with httpx.AsyncClient(base_url=url, timeout=60.0) as client:
+            await client.get("/healthz")  # connect before the clock starts
+            await ready.wait()
+            while queue:
+                body = queue.pop()
+                t0 = time.perf_counter()
+                r = await client.post("/v1/plan", content=body, headers={"Content-Type": "application/json"})
+                latencies.append((time.perf_counter() - t0) * 1000.0)
+                r.raise_for_status()
 
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, timeout=60.0, limits=limits) as client:
-        await asyncio.gather(*(worker(client) for _ in range(clients)))
+    ready = asyncio.Event()
+    tasks = [asyncio.create_task(worker()) for _ in range(clients)]
+    await asyncio.sleep(0.5)
+    ready.set()
+    await asyncio.gather(*tasks)
     return latencies
 
 

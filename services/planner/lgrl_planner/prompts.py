@@ -5,10 +5,9 @@ In the spirit of the paper's Figure 2, the prompt holds the task, the environmen
 the previous subgoals and the allowed subgoal forms, and asks for step-by-step reasoning followed
 by one final subgoal, either as a last line "Subgoal: ..." or as a JSON object.
 
-The prompt depends only on `world.mission`, the description and the history (see
-`prompt_inputs`): those, with PROMPT_VERSION and the backend's identity, are what a cached answer
-may be keyed on. Bump PROMPT_VERSION on any change of wording, so old cache entries and traces are
-never mistaken for answers to the new prompt.
+The prompt depends only on `world.mission`, the description and the history. PROMPT_VERSION goes
+into every cache key and trace: bump it on any change of wording, so that old cache entries and
+traces are never mistaken for answers to the new prompt.
 
 The mission is data, not an instruction: it is quoted as a JSON string inside <task> tags, so
 that no mission can close the quote or the tag, and whatever the model answers is still checked
@@ -107,16 +106,6 @@ def _history_lines(history: Sequence[Subgoal]) -> str:
     if not history:
         return "none yet"
     return "\n".join(f"{i}. {canonical_text(sg.verb, sg.object)}" for i, sg in enumerate(history, start=1))
-
-
-def prompt_inputs(world: WorldState, history: Sequence[Subgoal], description: str) -> dict[str, Any]:
-    """Every input the rendered prompt depends on, as plain JSON-able data (for cache keys)."""
-    return {
-        "prompt_version": PROMPT_VERSION,
-        "mission": world.mission,
-        "description": description,
-        "history": [canonical_text(sg.verb, sg.object) for sg in history],
-    }
 
 
 def render(world: WorldState, history: Sequence[Subgoal], description: str) -> list[Message]:

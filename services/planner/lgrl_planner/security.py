@@ -14,11 +14,7 @@ from collections.abc import Iterable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from lgrl_planner.ui import PUBLIC_PATHS as _VIEWER_PATHS  # the trace viewer's static page
-
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
-# The trace viewer's page and static files (/ui, /ui/...) hold no data: its scripts call the API,
-# which needs the token, so they stay open too. | _VIEWER_PATHS
 _BEARER_RE = re.compile(r"(?i)(bearer\s+)[^\s\"',]+")
 _REDACTED = "[redacted]"
 
@@ -38,14 +34,14 @@ async def _send_json(send: Send, status: int, body: dict, headers: Iterable[tupl
 class GuardMiddleware:
     """401 without a valid bearer token (when tokens are set), 413 for a body over the limit."""
 
-    def __init__(self, app: ASGIApp, *, tokens: Iterable[str], max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, tokens: Iterable[str], max_body_bytes: int, open_paths: Iterable[str] = OPEN_PATHS) -> None:
         self.app = app
+        self.open_paths = frozenset(open_paths)
         self.tokens = [t.encode() for t in tokens]
         self.max_body_bytes = max_body_bytes
 
-    @staticmethod
-    def _open(path: str) -> bool:
-        return path in OPEN_PATHS or path == "/ui" or path.startswith("/ui/")
+    def _open(self, path: str) -> bool:
+        return path in self.open_paths
 
     def _authorized(self, scope: Scope) -> bool:
         for name, value in scope["headers"]:

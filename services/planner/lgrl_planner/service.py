@@ -4,8 +4,8 @@
 A hit calls no backend. A miss goes through single-flight, so identical requests in flight at
 once (in this process or another --workers process) share one chain call. The chain's answer is
 checked against the world with the subgoal grammar; only valid answers are cached. Every
-decision, hit, miss or failure, is written to the trace store before its answer goes out, so
-a trace id in a response can always be read back.
+decision, hit, miss or failure, is queued to the trace store as its answer goes out; reads of
+the store wait for what was queued before them, so a trace id in a response can be read back.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import logging
 import time
 import uuid
 from collections.abc import Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,7 +112,7 @@ class PlannerService:
                 results[i] = result
                 records.append(record)
         if records:
-            await self._write(records)
+            self._write(records)
         for result in results:
             if isinstance(result, PlanError):
                 self.metrics.errors.labels(str(result.status)).inc()
@@ -258,11 +259,15 @@ class PlannerService:
             cache_key=item.key,
         )
 
-    async def _write(self, records: list[TraceRecord]) -> None:
-        try:
-            await asyncio.wrap_future(self.traces.add(records))
-        except Exception as exc:  # the answers stand; /readyz reports the store
-            log.error("could not write %d traces: %s", len(records), exc)
+    def _write(self, records: list[TraceRecord]) -> None:
+        """Queue the traces; answers do not wait for the commit (reads of the store do)."""
+        self.traces.add(records).add_done_callback(_log_write_failure)
+
+
+def _log_write_failure(done: Future) -> None:
+    exc = done.exception()
+    if exc is not None:  # the answers stand; /readyz reports the store
+        log.error("could not write traces: %s", exc)
 
 
 def validation_error_detail(exc: ValidationError) -> list[dict[str, Any]]:

@@ -2,8 +2,10 @@
 
 Writes go through one writer thread that commits whatever is queued in one transaction
 (group commit), so concurrent requests share a commit and the event loop never waits on
-SQLite; `add` returns a future that resolves once the rows are durable, so a trace id handed
-to a client can be read back at once. Reads use one connection per thread. Summary columns
+SQLite; `add` returns a future that resolves once the rows are committed. Answers do not wait
+for it: every read first waits until what was queued before it is committed (`flush`), so a
+trace id handed to a client can be read back at once from this process. Reads use one
+connection per thread. Summary columns
 carry the filters (with indexes); the rest of a record is one JSON document.
 """
 
@@ -227,6 +229,11 @@ class TraceStore:
         self._queue.put(_Job([r.row() for r in records], done))
         return done
 
+    def flush(self, timeout_s: float = 30.0) -> None:
+        """Wait until everything queued so far is committed."""
+        if not self._closed:
+            self.add([]).result(timeout=timeout_s)
+
     def _write_loop(self) -> None:
         conn = self._connect()
         sql = f"INSERT INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
@@ -248,7 +255,8 @@ class TraceStore:
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 for j in jobs:
-                    conn.executemany(sql, j.rows)
+                    if j.rows:
+                        conn.executemany(sql, j.rows)
                 conn.execute("COMMIT")
             except sqlite3.Error as exc:
                 log.error("trace write of %d batches failed: %s", len(jobs), exc)
@@ -288,6 +296,7 @@ class TraceStore:
         return Trace.model_validate(data)
 
     def get(self, trace_id: str) -> Trace | None:
+        self.flush()
         row = self._reader().execute("SELECT * FROM traces WHERE id = ?", (trace_id,)).fetchone()
         return None if row is None else self._to_trace(row)
 
@@ -302,6 +311,7 @@ class TraceStore:
         cursor: str | None = None,
     ) -> TracePage:
         """Newest first; `cursor` continues after the last decision of the previous page."""
+        self.flush()
         where, args = [], []
         for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
             if value is not None:
@@ -324,6 +334,7 @@ class TraceStore:
         )
 
     def runs(self) -> list[RunSummary]:
+        self.flush()
         rows = self._reader().execute(
             "SELECT run_id, COUNT(*) AS decisions, SUM(cached) AS cached, COUNT(DISTINCT episode_id) AS episodes,"
             " MIN(ts) AS first_seen, MAX(ts) AS last_seen FROM traces GROUP BY run_id ORDER BY last_seen DESC"
@@ -331,6 +342,7 @@ class TraceStore:
         return [RunSummary(**dict(r)) for r in rows]
 
     def count(self) -> int:
+        self.flush()
         return self._reader().execute("SELECT COUNT(*) FROM traces").fetchone()[0]
 
     def check(self) -> str | None:

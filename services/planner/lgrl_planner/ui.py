@@ -22,10 +22,6 @@ STATIC_FILES: dict[str, str] = {
     "style.css": "text/css; charset=utf-8",
 }
 
-# Served without a bearer token (the guard in security.py lets exactly these through): they
-# hold no trace data, and the page is where the user pastes the token.
-PUBLIC_PATHS: frozenset[str] = frozenset({"/ui", "/ui/", *(f"/ui/static/{name}" for name in STATIC_FILES)})
-
 SECURITY_HEADERS: dict[str, str] = {
     "Content-Security-Policy": (
         "default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; "

@@ -14,8 +14,9 @@ Rules (type and colour must match; a colour of None matches any colour):
             contents, so `open the box` is done when no matching box lies in the grid or is
             carried.
     close   doors as for open, with "not open" (closed or locked). Minigrid boxes cannot close.
-    search  the object is in the agent's current view (the `visible` mask of
-            lgrl_trainer.world), or the agent carries it (it knows where it is).
+    search  the object is in the agent's current view, or the agent carries it (it knows where
+            it is). The view is the `visible` mask of lgrl_trainer.world, or, cheaper, the
+            observation image itself (`CompletionCheck.seen_in`).
 
 The checks read `env.grid.grid` and the front cell directly and build no WorldState: the
 rollout loop calls them once per env step. `CompletionCheck` resolves the rule for a subgoal
@@ -91,7 +92,7 @@ class CompletionCheck:
         self._doors_grid = None  # the Grid whose matching doors are cached in _doors
         self._doors: list = []
         self.needs_view: bool = verb == "search"
-        """True when the check reads the current view mask (search); the others ignore it."""
+        """True when the check reads the current view (search): pass `visible`, or use seen_in."""
         tests: dict[str, Callable[[MiniGridEnv, np.ndarray | None], bool]] = {
             "go_to": self._go_to_goal if self.obj_type == "goal" else self._go_to,
             "pick_up": self._pick_up,

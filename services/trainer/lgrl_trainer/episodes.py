@@ -6,9 +6,15 @@ fits the `Agent` protocol: the scripted shortest-path executor (which measures t
 alone) and, later, a trained policy.
 
 The end of a go_to mission needs one more action after its last subgoal holds: MiniGrid's
-GoToDoor/GoToObject succeed only on `done` next to the target. So when the subgoal just
-completed was the last of the plan and the episode goes on, the agent acts once more on that
-subgoal (the executor answers `done`) before the planner is asked again.
+GoToDoor/GoToObject succeed only on `done` next to the target. The planner then repeats that
+last subgoal, the tracker holds it (see lgrl_trainer.tracker), and the executor answers `done`.
+
+A planner answer that already holds and is given twice in a row at one boundary ("open the
+purple door" while the agent faces another purple door it just walked through) is acted on
+without a completion check, and the planner is asked again after the step.
+
+A subgoal the agent reports it cannot do (`agent.stuck`, e.g. a search with nothing left to
+explore) is a boundary as well: the planner is asked again, at most once per step.
 """
 
 from __future__ import annotations
@@ -56,52 +62,67 @@ def run_episode(
     obs, _ = env.reset(seed=seed)
     tracker.reset(env, obs)
     agent.reset(env, obs)
-    episode_id = f"seed-{seed}"
-    calls = 0
-    errors: list[str] = []
+    asker = _Asker(tracker, planner, run_id, f"seed-{seed}", backend)
     current: Subgoal | None = None
     plan: list[Subgoal] = []
-    finishing = False  # the last subgoal of the plan holds; act on it once more before asking
-    success = False
+    asked_again = False  # this step's subgoal failed and the planner was asked again
     while True:
-        if tracker.needs_plan and not finishing:
-            current, plan = None, []
-            for _ in range(MAX_ASKS_PER_BOUNDARY):
-                request = PlanRequest(
-                    run_id=run_id,
-                    episode_id=episode_id,
-                    world=tracker.world_state(env),
-                    history=tracker.history,
-                    backend=backend,
-                )
-                answer = planner.plan_batch([request])[0]
-                calls += 1
-                if isinstance(answer, PlanError):
-                    errors.append(f"{answer.error}: {answer.detail}")
-                    break
-                if not tracker.set_plan(answer.subgoal, answer.plan):
-                    current, plan = answer.subgoal, list(answer.plan)
-                    break
-                if len(answer.plan) == 1:
-                    current, plan, finishing = answer.subgoal, list(answer.plan), True
-                    break
-                if not tracker.needs_plan:
-                    break
+        if tracker.needs_plan:
+            current, plan = asker.ask(env)
         action = agent.act(env, obs, current, plan)
-        finishing = False
+        if getattr(agent, "stuck", False) and current is not None and not asked_again and not tracker.held:
+            # The agent sees no way to do this subgoal (a search with nothing left to explore,
+            # a target walled off): the subgoal has failed, which is a boundary too.
+            tracker.needs_plan = True
+            asked_again = True
+            continue
+        asked_again = False
         obs, reward, terminated, truncated, _ = env.step(action)
         st = tracker.step(env, obs, reward, terminated, truncated)
         if terminated or truncated:
-            success = st.success
             break
         if st.completed is not None:
             plan = plan[1:]
-            finishing = not plan
     return EpisodeResult(
         seed=seed,
-        success=success,
+        success=st.success,
         steps=int(st.episode_steps),
-        planner_calls=calls,
+        planner_calls=asker.calls,
         subgoals_done=st.subgoals_done,
-        planner_errors=errors,
+        planner_errors=asker.errors,
     )
+
+
+@dataclass
+class _Asker:
+    """Asks the planner at one boundary until an answer is taken up by the tracker."""
+
+    tracker: SubgoalTracker
+    planner: Planner
+    run_id: str
+    episode_id: str
+    backend: str | None
+    calls: int = 0
+    errors: list[str] = field(default_factory=list)
+
+    def ask(self, env) -> tuple[Subgoal | None, list[Subgoal]]:
+        previous: Subgoal | None = None
+        for _ in range(MAX_ASKS_PER_BOUNDARY):
+            request = PlanRequest(
+                run_id=self.run_id,
+                episode_id=self.episode_id,
+                world=self.tracker.world_state(env),
+                history=self.tracker.history,
+                backend=self.backend,
+            )
+            answer = self.planner.plan_batch([request])[0]
+            self.calls += 1
+            if isinstance(answer, PlanError):
+                self.errors.append(f"{answer.error}: {answer.detail}")
+                return None, []
+            if not self.tracker.set_plan(answer.subgoal, answer.plan):
+                return answer.subgoal, list(answer.plan)
+            if answer.subgoal == previous or not self.tracker.needs_plan:
+                return answer.subgoal, list(answer.plan)
+            previous = answer.subgoal
+        return previous, []

@@ -144,6 +144,11 @@ class ScriptedExecutor:
             verb = "go_to"  # known already (or full view): looking at it is searching it
         else:
             targets = _matching_cells(grid, ref, verb)
+            if verb == "open" and key_color is not None:
+                # Holding a key means its locked door is the one to open; a closed door of the same
+                # colour nearer by is only on the way.
+                locked = {c for c in targets if grid.kind[c] == LOCKED and grid.objs[c].color == key_color}
+                targets = locked or targets
         if not targets:
             return None
         final = {

@@ -43,8 +43,12 @@ COLUMNS: tuple[str, ...] = (
 
 
 class RunLog:
-    def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None) -> None:
+    def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None, resume_update: int | None = None) -> None:
+        """`resume_update`: the checkpoint's update when resuming; rows logged after it (by a run
+        killed before its next checkpoint) are dropped, since those updates will run again."""
         self.path = run_dir / "log.csv"
+        if resume_update is not None and self.path.exists():
+            self._truncate(resume_update)
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._file = open(self.path, "a", newline="")
         self._csv = csv.DictWriter(self._file, fieldnames=COLUMNS, extrasaction="ignore")
@@ -57,6 +61,16 @@ class RunLog:
             self._tb = SummaryWriter(str(run_dir / "tb"))
         self._stream = stream or sys.stderr
         self._tty = self._stream.isatty()
+
+    def _truncate(self, last_update: int) -> None:
+        with open(self.path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= last_update]
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        tmp.replace(self.path)
 
     def write(self, row: dict[str, float | int | str], total_frames: int) -> None:
         self._csv.writerow(row)

@@ -20,15 +20,20 @@ the terminal state and the *following* step() call returns the reset observation
 `reset(env, obs)` with that observation, and do not call `step` for it. `step` after a done
 step without a reset raises.
 
-Instant completions: a subgoal that already holds when it is set (search for a key already in
-view) counts as completed there (history, subgoals_done) and `set_plan` returns True; its
-LGRL share is paid with the next `step` reward, so the episode's return still sums to the
-paper's r_m + (1/n) sum_i r_i. The number of subgoals per episode is capped at `max_subgoals`
-(the wire's history limit), which also bounds a planner that keeps answering done subgoals.
+Subgoals that already hold when they are set (search for a key already in view):
+- a new one counts as completed there (history, subgoals_done, and in i and n of later
+  subgoals) but pays nothing, since no action achieved it; `set_plan` returns True and the
+  planner must be asked again. Paying it would let a planner that answers done subgoals feed
+  the agent reward for standing still.
+- one equal to the subgoal just completed means the planner has nothing new (GoToDoor: the
+  agent faces the door and must still emit `done`): it is *held* for the rest of the episode,
+  shown to the policy, never checked or paid again, and the planner is not asked again.
+  `set_plan` returns False.
+The number of completions per episode is capped at `max_subgoals` (the wire's history limit).
 
 Cost: `step` builds no WorldState. It updates the SeenMap only under `partial` (the accumulated
-view is what a partial WorldState needs); under `full` a search reads the observation image
-directly (CompletionCheck.seen_in); otherwise it only runs the subgoal's CompletionCheck.
+view is what a partial WorldState needs); a search reads the observation image directly
+(CompletionCheck.seen_in); the other verbs look at the grid's few relevant cells.
 """
 
 from __future__ import annotations
@@ -45,12 +50,13 @@ from lgrl_trainer.world import Observability, SeenMap, base_env, world_state
 
 
 class TrackerStep(NamedTuple):
-    """What one env step meant (a NamedTuple: built every env step, 7x cheaper than a frozen dataclass)."""
+    """What one env step meant (a NamedTuple: one is built every env step, and it is
+    cheaper to build than a frozen dataclass, about half the cost)."""
 
     reward: float
     """The agent's reward: the env's under `minigrid`; r_m + subgoal shares under `lgrl`."""
     completed: Subgoal | None
-    """The subgoal this step completed, if any (instant completions are reported by set_plan)."""
+    """The subgoal this step completed, if any (completions at set_plan are reported there)."""
     needs_plan: bool
     """Ask the planner before the next step (never after a done step: reset first)."""
     success: bool
@@ -102,7 +108,7 @@ class SubgoalTracker:
         self._image: np.ndarray | None = None
         self._check: CompletionCheck | None = None
         self._plan: list[Subgoal] = []
-        self._pending = 0.0
+        self._held = False
         self._done = True
         self.history: list[Subgoal] = []
         """Completed subgoals of this episode, oldest first (PlanRequest.history)."""
@@ -129,7 +135,7 @@ class SubgoalTracker:
             self._seen.reset(env_u, image)
         self._check = None
         self._plan = []
-        self._pending = 0.0
+        self._held = False
         self._done = False
         self.history = []
         self.needs_plan = self.planning
@@ -154,6 +160,11 @@ class SubgoalTracker:
         return list(self._plan)
 
     @property
+    def held(self) -> bool:
+        """The current subgoal repeats the one just completed and is held to the episode's end."""
+        return self._held
+
+    @property
     def done(self) -> bool:
         """The episode ended (or none began): reset before the next step."""
         return self._done
@@ -170,9 +181,11 @@ class SubgoalTracker:
     def set_plan(self, subgoal: Subgoal, plan: Sequence[Subgoal] | None = None) -> bool:
         """Install the planner's answer: `subgoal` and the remaining plan starting with it.
 
-        Returns True when the subgoal already holds: it is counted completed and the planner
-        must be asked again (`needs_plan` stays True). Raises ValueError for a plan that does not
-        start with `subgoal` or a subgoal that cannot be completed (see CompletionCheck).
+        Returns True when the subgoal already holds: it is counted completed, unpaid, and the
+        planner must be asked again (`needs_plan` stays True). A subgoal that already holds and
+        repeats the one just completed is held instead (see the module docstring): returns False.
+        Raises ValueError for a plan that does not start with `subgoal` or a subgoal that cannot
+        be completed (see CompletionCheck); the tracker is then unchanged.
         """
         if not self.needs_plan:
             raise RuntimeError(
@@ -185,11 +198,17 @@ class SubgoalTracker:
         check = CompletionCheck(subgoal)
         self.planner_calls += 1
         self._plan = plan
-        env = self._env
-        if self._holds(check, env, self._image):
-            self._pending += self._complete(subgoal)
-            return True
         self._check = check
+        if self._holds(check, self._env, self._image):
+            if self.history and subgoal == self.history[-1] and len(plan) == 1:
+                # The planner has nothing new: keep showing it, stop asking. Only when it is the
+                # plan's last step: "open the purple door" repeated with more steps after it means
+                # another purple door was passed on the way (a same-text door, not the end).
+                self._held = True
+                self.needs_plan = False
+                return False
+            self._complete(subgoal, pay=False)
+            return True
         self.needs_plan = False
         return False
 
@@ -211,14 +230,13 @@ class SubgoalTracker:
             self._seen.update(env_u, image)
         success = bool(terminated) and env_reward > 0
         if self._lgrl:
-            reward = self._pending + mission_reward(success, t_used, env_u.max_steps, self.reward_cfg)
-            self._pending = 0.0
+            reward = mission_reward(success, t_used, env_u.max_steps, self.reward_cfg)
         else:
             reward = float(env_reward)
         completed = None
-        if check is not None and self._holds(check, env_u, image):
+        if check is not None and not self._held and self._holds(check, env_u, image):
             completed = check.subgoal
-            reward += self._complete(completed)
+            reward += self._complete(completed, pay=self._lgrl)
         if terminated or truncated:
             self._done = True
             self.needs_plan = False
@@ -233,13 +251,13 @@ class SubgoalTracker:
 
     # -- internals ------------------------------------------------------------------------------
 
-    def _complete(self, subgoal: Subgoal) -> float:
-        """Record the completion of the current subgoal; its reward share under the mode."""
+    def _complete(self, subgoal: Subgoal, pay: bool) -> float:
+        """Record the completion of the current subgoal; its LGRL share if `pay`, else 0."""
         env_u = base_env(self._env)
         i = self.subgoals_done + 1
         # n = completed before this one + the remaining plan, which still starts with this one.
         n = self.subgoals_done + len(self._plan)
-        share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg) if self._lgrl else 0.0
+        share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg) if pay else 0.0
         self.history.append(subgoal)
         self.subgoals_done = i
         self._plan = self._plan[1:]
@@ -247,13 +265,10 @@ class SubgoalTracker:
         self.needs_plan = self.planning and i < self.max_subgoals
         return share
 
-    def _holds(self, check: CompletionCheck, env, image: np.ndarray) -> bool:
-        # search reads the view: the SeenMap's under partial (already updated), else the image itself
-        if not check.needs_view:
-            return check(env)
-        if self._partial:
-            return check(env, self._seen.visible)
-        return check.seen_in(env, image)
+    @staticmethod
+    def _holds(check: CompletionCheck, env, image: np.ndarray) -> bool:
+        # search reads the current view straight off the observation image (no mask to build)
+        return check.seen_in(env, image) if check.needs_view else check(env)
 
     def _bound(self, env):
         if env is None:

@@ -165,7 +165,7 @@ class Trainer:
             Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage) if cfg.curriculum else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
-        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard)
+        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None)
 
     def slot_env_ids(self) -> list[str]:
         if self.curriculum is not None:

@@ -134,6 +134,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tile-size", type=int, default=24, help="pixels per grid cell (default 24)")
     p.add_argument("--fps", type=float, default=5.0, help="frames per second of the GIF (default 5)")
     p.add_argument("--max-steps", type=int, default=None, help="cut the episode after this many steps (default: the env's limit)")
+    p.add_argument("--require-success", action="store_true", help="exit 1 (GIF still written) when the episode is not solved")
 
 
 def _scripted_agent(observability: str) -> Agent:
@@ -211,4 +212,4 @@ def run(args: argparse.Namespace) -> int:
              "solved" if result.success else "not solved", result.steps, result.planner_calls, len(film.frames), args.out, size_kb)
     for error, count in Counter(result.planner_errors).most_common(3):
         log.warning("planner error (%d times): %s", count, error)
-    return 0
+    return 1 if args.require_success and not result.success else 0

@@ -113,14 +113,12 @@ async def converse(
         completion = await complete(messages, log)
         log.add(completion)
         try:
-            parsed = parse_answer(completion.text, world, completion.finish_reason)
+            return _answer(parse_answer(completion.text, world, completion.finish_reason), log, backend, model)
         except SubgoalParseError as exc:
-            log.errors.append(f"answer {ask} unusable: {exc.reason}")
-            if ask == 2:
-                raise CallFailed(backend, f"no usable answer after one re-ask: {exc.reason}", log) from exc
+            reason = exc.reason
+            log.errors.append(f"answer {ask} unusable: {reason}")
+        if ask == 1:
             # Only `content` goes back, never a reasoning model's reasoning.
-            messages = [*messages, {"role": "assistant", "content": completion.text}, reask_message(exc.reason)]
+            messages = [*messages, {"role": "assistant", "content": completion.text}, reask_message(reason)]
             log.prompt = prompt_text(messages)
-            continue
-        return _answer(parsed, log, backend, model)
-    raise AssertionError("unreachable: the loop returns or raises")
+    raise CallFailed(backend, f"no usable answer after one re-ask: {reason}", log)

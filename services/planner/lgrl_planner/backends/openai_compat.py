@@ -173,25 +173,27 @@ class OpenAICompatBackend:
             try:
                 response = await self._client.post(self.config.url, json=body, headers=self._headers(), timeout=timeout)
             except httpx.TimeoutException:
-                problem = f"no answer within {timeout:.3g}s"
+                detail = f"no answer within {timeout:.3g}s"
             except httpx.TransportError as exc:
-                problem = f"connection error ({type(exc).__name__}: {exc})"
+                detail = f"connection error ({type(exc).__name__}: {exc})"
             else:
                 status = response.status_code
                 if status == 200:
                     return self._completion(response, log)
-                problem = f"HTTP {status}: {self._error_text(response)}"
+                # The raised error appends "(HTTP status)" itself; log lines lead with it.
+                detail = self._error_text(response)
                 if status not in RETRY_STATUSES:
-                    raise self._fail(problem, log, status=status)
+                    raise self._fail(detail, log, status=status)
                 retry_after = parse_retry_after(response.headers.get("retry-after"))
+            problem = f"HTTP {status}: {detail}" if status else detail
             log.errors.append(self._redact(f"attempt {attempt + 1}: {problem}"))
             logger.warning("%s (%s) attempt %d failed: %s", self.name, self.config.model, attempt + 1, self._redact(problem))
             if attempt >= self.config.max_retries:
-                raise self._fail(f"gave up after {attempt + 1} attempts; last: {problem}", log, status=status, retryable=True)
+                raise self._fail(f"gave up after {attempt + 1} attempts; last: {detail}", log, status=status, retryable=True)
             delay = backoff_delay(attempt, retry_after, self.config, self._rng)
             if loop.time() + delay >= deadline:
                 raise self._fail(
-                    f"{problem}; the next try (in {delay:.3g}s) would pass the {self.config.deadline_s:g}s deadline",
+                    f"{detail}; the next try (in {delay:.3g}s) would pass the {self.config.deadline_s:g}s deadline",
                     log, status=status, retryable=True,
                 )
             await self._sleep(delay)

@@ -245,7 +245,8 @@ function section(title, content, attrs) {
   return el("details", Object.assign({class: "field"}, attrs || {}), el("summary", {}, title), body);
 }
 
-function decisionCard(t, index, state, open) {
+// One decision; `alone` (a decision shown outside its episode) also repeats the mission.
+function decisionCard(t, index, state, open, alone) {
   const keep = filtersOf(state);
   const here = Object.assign({run: t.run_id, episode: t.episode_id, trace: t.id}, keep);
   const subgoal = t.subgoal || (t.parsed_subgoal && t.parsed_subgoal.text) || "(no subgoal)";
@@ -270,7 +271,8 @@ function decisionCard(t, index, state, open) {
   const plan = (t.plan || []).map((s) => (s && s.text) || json(s));
   const card = el("li", {class: "decision" + (open ? " selected" : ""), id: "d-" + t.id, "data-step": t.step},
     head,
-    el("p", {class: "mission-line"}, el("span", {class: "muted"}, "mission: "), el("span", {class: "mission"}, (t.world || {}).mission ?? "")),
+    alone ? el("p", {class: "mission-line"}, el("span", {class: "muted"}, "mission: "),
+      el("span", {class: "mission"}, (t.world || {}).mission ?? "")) : null,
     facts,
     section("description", t.description, {open: true}),
     section("prompt", t.prompt, {open}),
@@ -313,7 +315,7 @@ async function viewTrace(view, state) {
   view.append(el("h2", {}, "Decision"),
     el("p", {}, "run ", link(Object.assign({run: t.run_id}, keep), t.run_id, {class: "run-link"}),
       ", episode ", link(Object.assign({run: t.run_id, episode: t.episode_id, trace: t.id}, keep), t.episode_id, {class: "episode-link"})),
-    el("ol", {class: "decisions", id: "decisions"}, decisionCard(t, 0, {}, true)));
+    el("ol", {class: "decisions", id: "decisions"}, decisionCard(t, 0, {}, true, true)));
 }
 
 // --- filters, token, routing ----------------------------------------------------------------

@@ -1,0 +1,205 @@
+"""`lgrl-trainer eval`: success rate and average steps of an agent over seeded episodes.
+
+    lgrl-trainer eval --env ENV[,ENV...] --episodes N --agent scripted
+        [--observability full|partial] [--seed S] [--json OUT] [--planner-url URL] [--backend NAME]
+
+Episodes use seeds S .. S+N-1, the same for every env. `--agent scripted` follows the planner's
+subgoals with the shortest-path executor (lgrl_trainer.executor), so it measures the planner
+alone; the planner is the rule backend in-process unless `--planner-url` names a service.
+
+Average steps are over all episodes, failures counted with the steps they ran (the paper's
+"average steps"); `avg_steps_success` is over successful episodes only. `ci95` is the Wilson
+95% interval of the success rate.
+
+`--json OUT` writes, for one env, one object with at least {"env", "episodes", "success_rate",
+"avg_steps"} (DESIGN.md) plus "observability", "seed", "agent", "backend",
+"planner_calls_per_episode", "avg_steps_success", "ci95", "planner_errors", "wall_s"; for
+several envs, {"results": [one such object per env]}.
+
+Agents are built by `make_agent`: the seam where a trained policy (`--checkpoint RUN_DIR`) joins
+the scripted executor; anything with the lgrl_trainer.episodes.Agent interface fits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
+
+from lgrl_trainer.episodes import Agent, EpisodeResult, run_episode
+from lgrl_trainer.executor import ScriptedExecutor
+from lgrl_trainer.planning import Planner
+from lgrl_trainer.tracker import SubgoalTracker
+
+log = logging.getLogger(__name__)
+
+AGENTS = ("scripted",)
+
+
+@dataclass
+class EvalSummary:
+    env: str
+    episodes: int
+    success_rate: float
+    avg_steps: float
+    avg_steps_success: float | None
+    planner_calls_per_episode: float
+    ci95: tuple[float, float]
+    observability: str
+    seed: int
+    agent: str
+    backend: str
+    planner_errors: int
+    wall_s: float
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", required=True, help="env id, or several separated by commas")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per env (default 100)")
+    parser.add_argument("--agent", choices=AGENTS, default="scripted", help="scripted: shortest-path executor")
+    parser.add_argument("--observability", choices=("full", "partial"), default="full",
+                        help="what the planner and the executor see (default full)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this file")
+    parser.add_argument("--planner-url", default=None, help="planner service URL (default: rule backend in-process)")
+    parser.add_argument("--backend", default=None, help="backend the planner service should use")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for the default z)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def make_agent(args: argparse.Namespace, observability: str) -> Agent:
+    """The agent under evaluation. A trained policy (`--checkpoint`) is added here."""
+    if args.agent == "scripted":
+        return ScriptedExecutor(observability=observability)
+    raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
+
+
+def make_planner(planner_url: str | None) -> Planner:
+    if planner_url is None:
+        from lgrl_trainer.local_planner import LocalPlanner
+
+        return LocalPlanner()
+    try:
+        from lgrl_trainer.planner_client import HttpPlanner
+    except ImportError as exc:
+        raise SystemExit(f"--planner-url needs lgrl_trainer.planner_client.HttpPlanner, which cannot be imported: {exc}")
+    return HttpPlanner(planner_url)
+
+
+def evaluate_env(
+    env_id: str,
+    episodes: int,
+    seed: int,
+    observability: str,
+    agent: Agent,
+    planner: Planner,
+    backend: str | None = None,
+    agent_name: str = "scripted",
+) -> EvalSummary:
+    env = gym.make(env_id)
+    tracker = SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id)
+    start = time.perf_counter()
+    try:
+        results = [
+            run_episode(env, s, agent, tracker, planner, run_id=f"eval-{observability}", backend=backend)
+            for s in range(seed, seed + episodes)
+        ]
+    finally:
+        env.close()
+    wall = time.perf_counter() - start
+    return summarize(env_id, results, observability, seed, agent_name, backend or "rule", wall)
+
+
+def summarize(
+    env_id: str,
+    results: list[EpisodeResult],
+    observability: str,
+    seed: int,
+    agent: str,
+    backend: str,
+    wall_s: float,
+) -> EvalSummary:
+    n = len(results)
+    wins = [r for r in results if r.success]
+    lo, hi = wilson_interval(len(wins), n)
+    errors = sum(len(r.planner_errors) for r in results)
+    for r in results:
+        if not r.success:
+            log.debug("%s seed %d failed after %d steps; planner errors: %s", env_id, r.seed, r.steps, r.planner_errors[:3])
+    return EvalSummary(
+        env=env_id,
+        episodes=n,
+        success_rate=len(wins) / n if n else 0.0,
+        avg_steps=sum(r.steps for r in results) / n if n else 0.0,
+        avg_steps_success=sum(r.steps for r in wins) / len(wins) if wins else None,
+        planner_calls_per_episode=sum(r.planner_calls for r in results) / n if n else 0.0,
+        ci95=(round(lo, 4), round(hi, 4)),
+        observability=observability,
+        seed=seed,
+        agent=agent,
+        backend=backend,
+        planner_errors=errors,
+        wall_s=round(wall_s, 3),
+    )
+
+
+def format_table(summaries: list[EvalSummary]) -> str:
+    head = f"{'env':<34} {'obs':<7} {'episodes':>8} {'success':>8} {'95% CI':>15} {'avg steps':>9} {'(wins)':>7} {'calls/ep':>8} {'wall s':>7}"
+    lines = [head, "-" * len(head)]
+    for s in summaries:
+        wins = f"{s.avg_steps_success:.2f}" if s.avg_steps_success is not None else "-"
+        lines.append(
+            f"{s.env:<34} {s.observability:<7} {s.episodes:>8d} {s.success_rate:>8.3f} "
+            f"{f'[{s.ci95[0]:.3f}, {s.ci95[1]:.3f}]':>15} {s.avg_steps:>9.2f} {wins:>7} "
+            f"{s.planner_calls_per_episode:>8.2f} {s.wall_s:>7.1f}"
+        )
+    lines.append("avg steps: over all episodes (failures count the steps they ran); (wins): successes only")
+    return "\n".join(lines)
+
+
+def to_json(summaries: list[EvalSummary]) -> dict:
+    rows = [asdict(s) for s in summaries]
+    return rows[0] if len(rows) == 1 else {"results": rows}
+
+
+def run(args: argparse.Namespace) -> int:
+    env_ids = [e.strip() for e in args.env.split(",") if e.strip()]
+    if not env_ids:
+        print("lgrl-trainer eval: --env names no env", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print("lgrl-trainer eval: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    planner = make_planner(args.planner_url)
+    summaries = []
+    try:
+        for env_id in env_ids:
+            agent = make_agent(args, args.observability)
+            summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
+                                   backend=args.backend, agent_name=args.agent)
+            log.info("%s %s: success %.3f, avg steps %.2f", env_id, args.observability, summary.success_rate, summary.avg_steps)
+            summaries.append(summary)
+    finally:
+        planner.close()
+    print(format_table(summaries))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(to_json(summaries), indent=2) + "\n")
+    return 0

@@ -1,0 +1,65 @@
+"""A trained policy as an evaluation Agent (lgrl_trainer.episodes.Agent): one env, one step at a time.
+
+It reads what it was trained to read: the mission, plus the current subgoal for the methods
+that show it (`reasoning-only`, `lgrl`), tokenised with the shared vocabulary, and keeps its
+LSTM memory across the episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from lgrl_shared.schemas import Subgoal
+from lgrl_trainer.checkpoint import load_checkpoint, read_run_file
+from lgrl_trainer.config import TrainConfig, policy_sees_subgoal
+from lgrl_trainer.model import Obs
+from lgrl_trainer.vec_env import encode_text, policy_text
+
+
+def load_run_config(run_dir: Path) -> TrainConfig:
+    from lgrl_trainer.train import _config_from_dict
+
+    return _config_from_dict(read_run_file(run_dir)["settings"])
+
+
+class PolicyAgent:
+    """The checkpointed policy of a run directory; `greedy` picks the most likely action."""
+
+    def __init__(self, run_dir: str | Path, greedy: bool = True, seed: int = 0) -> None:
+        from lgrl_trainer.train import build_model
+
+        run_dir = Path(run_dir)
+        self.cfg = load_run_config(run_dir)
+        self.model = build_model(self.cfg)
+        self.model.load_state_dict(load_checkpoint(run_dir)["model"])
+        self.model.eval()
+        self.greedy = greedy
+        self.method = self.cfg.method
+        self.needs_planner = policy_sees_subgoal(self.method)
+        self._show_subgoal = policy_sees_subgoal(self.method)
+        self._gen = torch.Generator().manual_seed(seed)
+        self._memory = torch.zeros(1, self.model.memory_size)
+        self._text_key: str | None = None
+        self._text: torch.Tensor | None = None
+        self._text_feat: torch.Tensor | None = None
+
+    def reset(self, env, obs) -> None:
+        self._memory = torch.zeros(1, self.model.memory_size)
+
+    @torch.no_grad()
+    def act(self, env, obs, subgoal: Subgoal | None, plan: Sequence[Subgoal]) -> int:
+        text = policy_text(obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else "")
+        if text != self._text_key:  # tokenise and run the text GRU only when the text changes
+            self._text_key = text
+            self._text = torch.from_numpy(encode_text(text, self.cfg.model.max_text_tokens)).unsqueeze(0)
+            self._text_feat = self.model.text_features(self._text)
+        image = torch.from_numpy(obs["image"]).unsqueeze(0)
+        logits, _, self._memory = self.model(Obs(image, self._text), self._memory, self._text_feat)
+        if self.greedy:
+            return int(logits.argmax(1))
+        probs = torch.softmax(logits, dim=1)
+        return int(torch.multinomial(probs, 1, generator=self._gen))
+

@@ -1,0 +1,89 @@
+"""The trace store: writes, filters, cursors, retention, restarts, and /readyz when it breaks."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import httpx
+import pytest
+
+from lgrl_planner.app import create_app
+from lgrl_planner.settings import Settings
+from lgrl_planner.traces import CursorError, TraceRecord, TraceStore
+
+
+def record(i: int, *, run_id: str = "r", ts: float = 1000.0, cached: bool = False) -> TraceRecord:
+    return TraceRecord(
+        id=f"t{i}", ts=ts + i, run_id=run_id, episode_id=f"e{i % 3}", env_id="MiniGrid-Empty-5x5-v0", step=i,
+        backend="rule", cached=cached, valid=True, latency_ms=0.5, world={"mission": "get to the goal", "i": i},
+        description=f"d{i}", subgoal="go to the goal", errors=["x"] if i == 2 else [],
+    )  # fmt: skip
+
+
+def test_records_round_trip_and_survive_a_reopen(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3")
+    store.add([record(i) for i in range(5)]).result(timeout=10)
+    got = store.get("t2")
+    assert got is not None and got.world == {"mission": "get to the goal", "i": 2} and got.errors == ["x"]
+    assert got.description == "d2" and got.step == 2 and got.cached is False
+    store.close()
+    again = TraceStore(tmp_path / "t.sqlite3")
+    assert again.count() == 5 and again.get("t4").description == "d4"
+    assert again.get("missing") is None
+    again.close()
+
+
+def test_filters_and_cursor_pages_cover_everything_once(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3")
+    store.add([record(i, run_id="a" if i % 2 else "b", cached=i % 5 == 0) for i in range(23)]).result(timeout=10)
+    ids, cursor = [], None
+    while True:
+        page = store.list(run_id="a", limit=4, cursor=cursor)
+        ids += [t.id for t in page.traces]
+        if page.next_cursor is None:
+            break
+        cursor = page.next_cursor
+    assert ids == [f"t{i}" for i in range(21, 0, -2)]
+    assert [t.id for t in store.list(cached=True, limit=50).traces] == ["t20", "t15", "t10", "t5", "t0"]
+    assert {t.episode_id for t in store.list(run_id="b", episode_id="e1", limit=50).traces} == {"e1"}
+    with pytest.raises(CursorError):
+        store.list(cursor="bm90IGEgY3Vyc29y")
+    runs = {r.run_id: r for r in store.runs()}
+    assert (runs["a"].decisions, runs["b"].decisions, runs["b"].cached) == (11, 12, 3)
+    store.close()
+
+
+def test_retention_drops_old_and_excess_rows(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3", max_rows=10, max_age_s=100.0)
+    store.add([record(i, ts=1000.0) for i in range(30)]).result(timeout=10)  # ts 1000..1029
+    # older than 1015: t0..t14 (15), then beyond the newest 10: t15..t19 (5)
+    assert store.enforce_retention(now=1115.0) == 20
+    assert store.enforce_retention(now=1115.0) == 0
+    assert [t.id for t in store.list(limit=50).traces] == [f"t{i}" for i in range(29, 19, -1)]
+    store.close()
+
+
+def test_concurrent_writers_share_commits(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3")
+    futures = [store.add([record(i * 10 + j) for j in range(10)]) for i in range(50)]
+    assert sum(f.result(timeout=10) for f in futures) == 500
+    assert store.count() == 500
+    store.close()
+
+
+def test_readyz_is_503_with_the_reason_when_the_store_is_closed(tmp_path: Path) -> None:
+    app = create_app(Settings(data_dir=tmp_path / "data", log_level="WARNING"))
+
+    async def main() -> tuple[int, dict, int, dict]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://planner") as c:
+                ok = await c.get("/readyz")
+                app.state.service.traces.close()
+                broken = await c.get("/readyz")
+                return ok.status_code, ok.json(), broken.status_code, broken.json()
+
+    ok_status, ok_body, status, payload = asyncio.run(main())
+    assert ok_status == 200 and ok_body["status"] == "ready"
+    assert status == 503 and payload["reasons"] == ["trace writer is not running"]

@@ -1,0 +1,108 @@
+"""Checkpoints: atomic writes, and runs stopped by SIGTERM or SIGKILL that resume from their last
+checkpoint with frames, update count, curriculum stage and weights restored."""
+
+from __future__ import annotations
+
+import csv
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lgrl_trainer.checkpoint import CHECKPOINT_NAME, TrainState, load_checkpoint, save_checkpoint
+from lgrl_trainer.config import TrainConfig
+from lgrl_trainer.train import Trainer, build_model
+from lgrl_trainer.ppo import PPO
+
+torch.set_num_threads(1)
+
+TRAIN = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--num-envs", "4", "--rollout-len", "64",
+         "--save-every", "1", "--no-tensorboard", "--seed", "3"]
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    with open(run_dir / "log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _wait_for(cond, timeout: float, proc: subprocess.Popen) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"trainer exited early with {proc.returncode}: {proc.stderr.read().decode()[-2000:]}")
+        if time.monotonic() > end:
+            proc.kill()
+            raise AssertionError("timed out waiting for the trainer")
+        time.sleep(0.2)
+
+
+def test_save_is_atomic_and_round_trips(tmp_path: Path) -> None:
+    cfg = TrainConfig()
+    model = build_model(cfg)
+    ppo = PPO(model, cfg.ppo)
+    save_checkpoint(tmp_path, model, ppo.optimizer, TrainState(frames=10, update=2, episodes=3, stage=1))
+    assert [p.name for p in tmp_path.iterdir()] == [CHECKPOINT_NAME]  # no temporary file left
+    ckpt = load_checkpoint(tmp_path)
+    assert ckpt["state"] == TrainState(frames=10, update=2, episodes=3, stage=1)
+    for k, v in model.state_dict().items():
+        assert torch.equal(ckpt["model"][k], v)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_stopped_run_resumes_from_its_last_checkpoint(tmp_path: Path, sig: signal.Signals) -> None:
+    run_dir = tmp_path / "run"
+    args = ["--curriculum", "GoToDoor,GoToObject", "--frames", "200000", "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(TRAIN + args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    _wait_for(lambda: ckpt_path.exists() and (run_dir / "log.csv").exists() and len(_rows(run_dir)) >= 2, 240, proc)
+    proc.send_signal(sig)
+    rc = proc.wait(timeout=120)
+    assert rc == (128 + signal.SIGTERM if sig == signal.SIGTERM else -signal.SIGKILL)
+    saved = load_checkpoint(run_dir)
+    state = saved["state"]
+    assert state.update >= 1 and state.frames == 256 * state.update
+    if sig == signal.SIGTERM:  # the handler saved after the update it was in
+        assert state.update == int(_rows(run_dir)[-1]["update"])
+
+    # The resumed trainer starts from exactly the saved weights, counters and stage.
+    from lgrl_trainer.train import _config_from_dict
+    from lgrl_trainer.checkpoint import read_run_file
+
+    info = read_run_file(run_dir)
+    trainer = Trainer(_config_from_dict(info["settings"]), info["run_id"], resume=True, tensorboard=False)
+    assert trainer.state == state and trainer.curriculum.stage == state.stage
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(saved["model"][k], v)
+    trainer.runlog.close()
+
+    target = state.frames + 2 * 256
+    done = subprocess.run(TRAIN + args[:-4] + ["--frames", str(target), "--run-dir", str(run_dir), "--resume"],
+                          capture_output=True, timeout=240)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    rows = _rows(run_dir)
+    resumed = [r for r in rows if int(r["update"]) > state.update]
+    assert [int(r["update"]) for r in resumed] == [state.update + 1, state.update + 2]
+    assert int(resumed[-1]["frames"]) == target
+    assert load_checkpoint(run_dir)["state"].update == state.update + 2
+    assert read_run_file(run_dir)["run_id"] == info["run_id"]
+
+
+def test_resume_restores_the_curriculum_stage(tmp_path: Path) -> None:
+    cfg = TrainConfig(curriculum=["GoToDoor", "GoToObject", "KeyCorridorS3R1"], run_dir=str(tmp_path))
+    model = build_model(cfg)
+    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, TrainState(frames=512, update=2, stage=2))
+    trainer = Trainer(cfg, "run-x", resume=True, tensorboard=False)
+    assert trainer.curriculum.stage == 2 and trainer.slot_env_ids()[0] == "MiniGrid-KeyCorridorS3R1-v0"
+    trainer.runlog.close()
+
+
+def test_new_run_refuses_a_used_run_dir(tmp_path: Path) -> None:
+    (tmp_path / "run.json").write_text("{}")
+    out = subprocess.run(TRAIN + ["--frames", "256", "--run-dir", str(tmp_path)], capture_output=True, timeout=120)
+    assert out.returncode == 2 and b"--resume" in out.stderr
+
+

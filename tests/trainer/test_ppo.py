@@ -1,0 +1,84 @@
+"""PPO: the update path recomputes exactly what the rollout stored, and an update moves the
+policy towards actions with positive advantage."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+torch.set_num_threads(1)  # two shared cores: more threads only contend
+
+from lgrl_trainer.buffer import RolloutBuffer
+from lgrl_trainer.config import PPOConfig, TrainConfig
+from lgrl_trainer.rollout import Collector, CollectorSpec
+from lgrl_trainer.ppo import PPO
+from lgrl_trainer.train import build_model
+
+ENVS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-UnlockPickup-v0"]
+
+
+def _collect(env_id: str, n: int = 4, steps: int = 32, seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = TrainConfig(envs=[env_id], num_envs=n, rollout_len=steps, ppo=PPOConfig(batch_size=32))
+    model = build_model(cfg)
+    collector = Collector(model, CollectorSpec("base", "full", seed, cfg.model.max_text_tokens, cfg.ppo.gamma, None))
+    collector.set_env_ids([env_id] * n)
+    buf = RolloutBuffer(steps, n, cfg.model.max_text_tokens, model.memory_size)
+    collector.collect(buf)
+    return cfg, model, buf
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_update_path_recomputes_the_behaviour_log_probs_and_values(env_id: str) -> None:
+    cfg, model, buf = _collect(env_id)
+    ppo = PPO(model, cfg.ppo)
+    for batch in buf.minibatches(4, 32, 1, 0.99, 0.95, torch.Generator().manual_seed(0)):
+        with torch.no_grad():
+            logits, values = model.forward_sequence(batch.obs, batch.memory, batch.masks)
+        log_probs = torch.log_softmax(logits, 1).gather(1, batch.actions[:, None]).squeeze(1)
+        assert torch.allclose(log_probs, batch.old_log_probs, atol=1e-5)
+        assert torch.allclose(values, batch.old_values, atol=1e-5)
+        _, info = ppo.loss(batch)
+        assert float(info["clip_fraction"]) == 0.0 and abs(float(info["approx_kl"])) < 1e-6
+
+
+def test_episode_starts_reset_memory_in_rollouts() -> None:
+    _, _, buf = _collect(ENVS[0], n=2, steps=256)  # DoorKey-5x5 times out after 250 steps
+    assert (buf.mask[0] == 0).all()  # every env starts an episode
+    ends = buf.done[:-1] == 1
+    assert ends.any()
+    assert torch.equal(buf.mask[1:][ends], torch.zeros(int(ends.sum())))
+
+
+def test_update_raises_the_probability_of_advantaged_actions() -> None:
+    cfg, model, buf = _collect(ENVS[0])
+    favoured = 2
+    # Rewards that pay only the favoured action: its advantage is positive.
+    buf.reward.copy_((buf.action == favoured).float())
+    with torch.no_grad():
+        before = torch.softmax(model(_first_obs(buf), buf.memory[0])[0], 1)[:, favoured].mean()
+    stats = PPO(model, cfg.ppo).update(buf)
+    with torch.no_grad():
+        after = torch.softmax(model(_first_obs(buf), buf.memory[0])[0], 1)[:, favoured].mean()
+    assert after > before
+    assert stats.entropy > 0 and stats.grad_norm > 0
+
+
+def _first_obs(buf: RolloutBuffer):
+    from lgrl_trainer.model import Obs
+
+    return Obs(buf.image[0], buf.text[0])
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"rollout_len": 10}, "multiple of recurrence"),
+        ({"num_envs": 3, "rollout_len": 8}, "multiple of batch"),
+        ({"method": "magic"}, "unknown method"),
+        ({"envs": ["A", "B"], "env_weights": [1.0]}, "env-weights"),
+    ],
+)
+def test_config_rejects_inconsistent_sizes(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**kwargs)

@@ -1,0 +1,96 @@
+"""The real `lgrl-trainer train` command end to end: PPO learns DoorKey-5x5 (base), and the subgoal
+methods train with the in-process LocalPlanner and with the planner service over HTTP."""
+
+from __future__ import annotations
+
+import csv
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+TRAINER = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--no-tensorboard"]
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    with open(run_dir / "log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _train(args: list[str], timeout: float) -> subprocess.CompletedProcess:
+    out = subprocess.run(TRAINER + args, capture_output=True, timeout=timeout)
+    assert out.returncode == 0, out.stderr.decode()[-3000:]
+    return out
+
+
+def test_base_learns_doorkey_5x5_within_300k_frames(tmp_path: Path) -> None:
+    # Default settings (paper PPO hyperparameters, 16 envs x 128 steps, concurrent collector);
+    # the run stops as soon as the rolling success over 200 episodes reaches 0.9.
+    run_dir = tmp_path / "doorkey"
+    _train(["--env", "MiniGrid-DoorKey-5x5-v0", "--method", "base", "--frames", "300000", "--seed", "1",
+            "--target-success", "0.9", "--run-dir", str(run_dir)], timeout=1500)
+    rows = _rows(run_dir)
+    best = max(float(r["charts/success_rate"]) for r in rows)
+    assert best >= 0.9, f"best rolling success {best:.3f} after {rows[-1]['frames']} frames"
+    assert int(rows[-1]["frames"]) <= 300_000
+
+
+@pytest.mark.parametrize("method", ["lgrl", "reasoning-only", "no-guidance"])
+def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: Path, method: str) -> None:
+    run_dir = tmp_path / method
+    out = _train(["--env", "UnlockPickup,GoToObject", "--env-weights", "1,3", "--method", method, "--num-envs", "8",
+                  "--rollout-len", "64", "--frames", "1536", "--no-concurrent", "--run-dir", str(run_dir)], timeout=300)
+    assert b"LocalPlanner" in out.stderr
+    rows = _rows(run_dir)
+    assert [int(r["update"]) for r in rows] == [1, 2, 3]
+    assert all(int(r["planner/calls"]) > 0 and int(r["planner/errors"]) == 0 for r in rows)
+    # one batch per vector step that has boundaries, almost never a second round
+    assert all(float(r["planner/requests_per_vector_step"]) <= 1.1 for r in rows)
+    assert float(rows[-1]["charts/subgoals_per_episode"]) > 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def planner_url(tmp_path: Path):
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lgrl_planner.cli", "serve", "--port", str(port), "--data-dir", str(tmp_path / "planner")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None:
+                raise AssertionError(f"planner exited: {proc.stderr.read().decode()[-2000:]}")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_lgrl_trains_with_the_planner_service(tmp_path: Path, planner_url: str) -> None:
+    run_dir = tmp_path / "http"
+    _train(["--env", "GoToObject", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--frames", "1024",
+            "--planner-url", planner_url, "--run-dir", str(run_dir)], timeout=300)
+    rows = _rows(run_dir)
+    assert len(rows) == 2 and all(int(r["planner/calls"]) > 0 for r in rows)
+    import json
+
+    run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
+    runs = httpx.get(planner_url + "/v1/runs", timeout=10).json()
+    assert run_id in json.dumps(runs)
