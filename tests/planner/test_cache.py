@@ -48,7 +48,7 @@ def mutations(world: dict) -> list[tuple[str, dict, dict, str, list]]:
         ("mission", IDENTITY, {**world, "mission": "go to the red ball"}, "desc", HISTORY),
         ("observability", IDENTITY, {**world, "observability": "partial" if world["observability"] == "full" else "full"}, "desc", HISTORY),
         ("description", IDENTITY, world, "desc.", HISTORY),
-        ("step", IDENTITY, {**world, "step": world["step"] + 1}, "desc", HISTORY),
+        ("agent pos", IDENTITY, {**world, "agent": {**agent, "pos": [agent["pos"][0] + 1, agent["pos"][1]]}}, "desc", HISTORY),
         ("agent dir", IDENTITY, {**world, "agent": {**agent, "dir": "north" if agent["dir"] != "north" else "south"}}, "desc", HISTORY),
         ("history shorter", IDENTITY, world, "desc", HISTORY[:1]),
         ("history order", IDENTITY, world, "desc", HISTORY[::-1]),
@@ -69,6 +69,14 @@ def test_changing_any_input_changes_the_key(worlds, index) -> None:
         assert key != base, f"changing {name} kept the key"
         keys.add(key)
     assert len(keys) == len(mutations(world)) + 1  # and all the changed keys differ from each other
+
+
+@pytest.mark.parametrize("index", [0, 40])
+def test_step_counters_do_not_change_the_key(worlds, index) -> None:
+    """The same situation reached at another step plans the same, so it must hit."""
+    world = worlds[index]
+    later = {**world, "step": world["step"] + 17, "max_steps": world["max_steps"] * 2}
+    assert key_of(IDENTITY, world, "desc", HISTORY) == key_of(IDENTITY, later, "desc", HISTORY)
 
 
 @pytest.mark.parametrize("seed", range(5))

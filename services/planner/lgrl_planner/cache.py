@@ -3,8 +3,10 @@
 Key: sha256 of the canonical JSON (sorted keys, compact separators) of everything that can
 change an answer: the backend identity from the chain (backend, model, decoding parameters,
 prompt version), and every input of the prompt (mission, observability, rendered description,
-whole history), followed by the world state's own canonical JSON, since the rule backend plans
-on the world and not only on its description.
+whole history), followed by the world state's own canonical JSON without its step counters,
+since the rule backend plans on the world and not only on its description. `step` and
+`max_steps` enter no prompt and no plan, so leaving them out lets an agent that comes back to
+the same situation later in an episode (or in another episode) hit.
 
 Single-flight: identical requests in flight at once make one backend call. Within a process
 the first caller owns an asyncio future that the others await. Across `--workers` processes
@@ -47,18 +49,19 @@ def world_json(world: WorldState) -> str:
     return world.model_dump_json()
 
 
+_NOT_PLANNED_ON = {"step", "max_steps"}
+
+
 def cache_key(
     identity: Mapping[str, Any],
     world: WorldState,
     description: str,
     history: Sequence[Subgoal],
-    *,
-    world_text: str | None = None,
 ) -> str:
     """The cache key of one decision; equal inputs give equal keys whatever their key order.
 
     sha256 over the canonical JSON of identity and prompt inputs, then a newline, then the
-    world's canonical JSON (`world_text`, when the caller has it already, saves encoding it twice).
+    world's canonical JSON less its step counters.
     """
     payload = {
         "identity": dict(identity),
@@ -69,7 +72,7 @@ def cache_key(
     }
     digest = hashlib.sha256(canonical_json(payload).encode())
     digest.update(b"\n")
-    digest.update((world_text if world_text is not None else world_json(world)).encode())
+    digest.update(world.model_dump_json(exclude=_NOT_PLANNED_ON).encode())
     return digest.hexdigest()
 
 

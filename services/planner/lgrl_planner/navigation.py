@@ -112,8 +112,11 @@ def cheapest_way(grid: GridModel, start: Pos, target: Pos) -> Way | None:
     Obstacles may be crossed at OBSTACLE_COST each, so the way with the fewest obstacles wins and
     the first obstacle on it is the next thing to deal with. None if the target is walled off.
     """
-    if any(n == start for n in grid.neighbours(target)):
+    approach = set(grid.neighbours(target))
+    if start in approach:
         return Way(cells=[], obstacles=[], unseen=0, cost=0)
+    costs = _entry_costs(grid)
+    w, h = grid.width, grid.height
     dist: dict[Pos, int] = {start: 0}
     prev: dict[Pos, Pos] = {}
     heap: list[tuple[int, Pos]] = [(0, start)]
@@ -122,13 +125,14 @@ def cheapest_way(grid: GridModel, start: Pos, target: Pos) -> Way | None:
         d, pos = heapq.heappop(heap)
         if d > dist[pos]:
             continue
-        if pos != start and target in set(grid.neighbours(pos)):
+        if pos in approach:
             goal = pos
             break
-        for n in grid.neighbours(pos):
-            if n == target:
+        x, y = pos
+        for n in ((x + 1, y), (x, y + 1), (x - 1, y), (x, y - 1)):
+            if not (0 <= n[0] < w and 0 <= n[1] < h) or n == target:
                 continue
-            c = grid.entry_cost(n)
+            c = costs[n[1]][n[0]]
             if c is None:
                 continue
             nd = d + c
@@ -145,6 +149,10 @@ def cheapest_way(grid: GridModel, start: Pos, target: Pos) -> Way | None:
     obstacles = [c for c in cells if grid.is_obstacle(c)]
     unseen = sum(1 for c in cells if grid.code(c) == "?")
     return Way(cells=cells, obstacles=obstacles, unseen=unseen, cost=dist[goal])
+
+
+def _entry_costs(grid: GridModel) -> list[list[int | None]]:
+    return [[grid.entry_cost((x, y)) for x in range(grid.width)] for y in range(grid.height)]
 
 
 def reachable(grid: GridModel, start: Pos, *, through_unseen: bool = False) -> set[Pos]:

@@ -127,7 +127,7 @@ class PlannerService:
         world = world_json(request.world)
         description = describe(request.world)
         identity = self.identity(request.backend or self.settings.backend, chain)
-        key = cache_key(identity, request.world, description, request.history, world_text=world)
+        key = cache_key(identity, request.world, description, request.history)
         return _Item(request, t0, world, description, chain, key)
 
     def _reuse(self, item: _Item, hit: CachedAnswer) -> tuple[PlanResponse, TraceRecord]:
@@ -153,7 +153,9 @@ class PlannerService:
         async def compute() -> CachedAnswer | None:
             result, record, answer = await self._call_chain(item)
             own.append((result, record))
-            if answer is not None:
+            # A fallback's answer is shared with callers waiting now, but not cached: the key is
+            # the primary backend's, and a passing outage must not pin the fallback's answer.
+            if answer is not None and answer.backend == item.chain.primary.name:
                 self.cache.put(item.key, answer)
             return answer
 

@@ -71,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this file")
     parser.add_argument("--planner-url", default=None, help="planner service URL (default: rule backend in-process)")
     parser.add_argument("--backend", default=None, help="backend the planner service should use")
+    parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--greedy", dest="greedy", action="store_true", default=True, help="policy: most likely action (default)")
+    mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -86,6 +90,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 def make_agent(args: argparse.Namespace, observability: str) -> Agent:
     """The agent under evaluation. A trained policy (`--checkpoint`) is added here."""
+    if getattr(args, "checkpoint", None):
+        from lgrl_trainer.policy_agent import PolicyAgent
+
+        return PolicyAgent(args.checkpoint, greedy=args.greedy, seed=args.seed)
     if args.agent == "scripted":
         return ScriptedExecutor(observability=observability)
     raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
@@ -193,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
         for env_id in env_ids:
             agent = make_agent(args, args.observability)
             summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
-                                   backend=args.backend, agent_name=args.agent)
+                                   backend=args.backend, agent_name="policy" if args.checkpoint else args.agent)
             log.info("%s %s: success %.3f, avg steps %.2f", env_id, args.observability, summary.success_rate, summary.avg_steps)
             summaries.append(summary)
     finally:

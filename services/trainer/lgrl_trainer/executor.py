@@ -35,8 +35,8 @@ FREE, CLOSED, LOCKED, BLOCKED, UNSEEN = range(5)
 # Toggling a door ends MiniGrid-GoToDoor/GoToObject episodes, so a go_to crosses a door only when
 # there is no other way.
 GO_TO_DOOR_PENALTY = 50
-DOOR_NEAR_DROP_PENALTY = 8  # a dropped object next to a door narrows the way through it
-CUT_OFF_DROP_PENALTY = 30  # a drop that cuts cells off the agent's region, none of them needed
+DOOR_NEAR_DROP_PENALTY = 4  # a dropped object next to a door narrows the way through it
+CUT_OFF_DROP_PENALTY = 6  # a drop that cuts cells off the agent's region, none of them needed
 
 
 @dataclass

@@ -73,6 +73,7 @@ class _Planning:
     carrying: ObjectRef | None
     partial: bool
     steps: list[Subgoal] = field(default_factory=list)
+    dropped: list[ObjectRef] = field(default_factory=list)  # put down by this plan, off the grid copy
 
     @classmethod
     def start(cls, world: WorldState) -> _Planning:
@@ -170,7 +171,13 @@ class _Planning:
         if door.state == "locked" and not (self.carrying == ObjectRef(type="key", color=door.color)):
             key_ref = ObjectRef(type="key", color=door.color)
             key = self._locate(key_ref)
-            if key is None:
+            if key is None and key_ref in self.dropped:
+                # Put down earlier in this plan to free the hands (lies where it blocks nothing).
+                self.dropped.remove(key_ref)
+                self._hands_free()
+                self.steps.append(_subgoal("pick_up", key_ref))
+                self.carrying = key_ref
+            elif key is None:
                 self._search_for(key_ref, unlock_first=False)
                 self._hands_free()
                 self.steps.append(_subgoal("pick_up", key_ref))
@@ -198,6 +205,7 @@ class _Planning:
     def _hands_free(self) -> None:
         if self.carrying is not None:
             self.steps.append(_subgoal("drop", self.carrying))
+            self.dropped.append(self.carrying)
             self.carrying = None
 
     def _search_for(self, ref: ObjectRef, *, unlock_first: bool) -> None:
