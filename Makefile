@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install browser demo test bench bench-planner bench-trainer docs-img scripted-eval clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -16,11 +16,37 @@ $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer
 
 install: $(STAMP)
 
+# Debian's Chromium for the trace viewer's browser test (the test also tries this itself).
+browser:
+	@test -x /usr/bin/chromium || { command -v apt-get >/dev/null && apt-get update -q && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; } || \
+	  echo "chromium not installed: the browser test will try again, else skip with the reason"
+
 demo: install
 	$(BIN)/python -m lgrl_trainer.demo
 
-test: install
+test: install browser
 	$(BIN)/pytest -q tests
+
+bench: bench-planner bench-trainer
+
+bench-planner: install
+	$(BIN)/lgrl-planner bench
+
+bench-trainer: install
+	$(BIN)/lgrl-trainer bench --env MiniGrid-UnlockPickup-v0 --json results/bench/unlockpickup.json
+
+# The scripted (planner-only) evaluation of the grounding issue: 1000 seeds, full and partial.
+SCRIPTED_ENVS := MiniGrid-GoToDoor-8x8-v0,MiniGrid-GoToObject-8x8-N2-v0,BabyAI-GoToObj-v0,MiniGrid-KeyCorridorS3R1-v0,MiniGrid-KeyCorridorS3R2-v0,MiniGrid-KeyCorridorS3R3-v0,MiniGrid-KeyCorridorS4R3-v0,MiniGrid-KeyCorridorS5R3-v0,MiniGrid-KeyCorridorS6R3-v0,MiniGrid-UnlockPickup-v0,MiniGrid-BlockedUnlockPickup-v0,MiniGrid-DoorKey-8x8-v0,MiniGrid-Unlock-v0
+scripted-eval: install
+	for o in full partial; do \
+	  $(BIN)/lgrl-trainer --log-level WARNING eval --env $(SCRIPTED_ENVS) --episodes 1000 --seed 0 \
+	    --agent scripted --observability $$o --json results/scripted_eval/$$o.json > results/scripted_eval/$$o.txt || exit 1; \
+	done
+
+docs-img: install
+	$(BIN)/python scripts/make_screenshot.py --out docs/img/trace-viewer.png
+	$(BIN)/lgrl-trainer visualize --agent scripted --env KeyCorridorS3R3 --seed 3 --require-success --out docs/img/keycorridor.gif
 
 clean:
 	rm -rf $(VENV) .pytest_cache

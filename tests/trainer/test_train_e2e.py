@@ -4,6 +4,7 @@ methods train with the in-process LocalPlanner and with the planner service over
 from __future__ import annotations
 
 import csv
+import json
 import socket
 import subprocess
 import sys
@@ -52,6 +53,17 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
     assert all(float(r["planner/requests_per_vector_step"]) <= 1.1 for r in rows)
     assert float(rows[-1]["charts/subgoals_per_episode"]) > 0
 
+    # The trained policy evaluates through `lgrl-trainer eval --checkpoint`, subgoals from the planner.
+    out_json = tmp_path / "eval.json"
+    ev = subprocess.run([sys.executable, "-m", "lgrl_trainer.cli", "eval", "--checkpoint", str(run_dir), "--env", "GoToObject",
+                         "--episodes", "5", "--json", str(out_json)], capture_output=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr.decode()[-3000:]
+    result = json.loads(out_json.read_text())
+    text = json.dumps(result)
+    for key in ("success_rate", "avg_steps", "episodes"):
+        assert key in text
+    assert b"success" in ev.stdout
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -89,8 +101,18 @@ def test_lgrl_trains_with_the_planner_service(tmp_path: Path, planner_url: str) 
             "--planner-url", planner_url, "--run-dir", str(run_dir)], timeout=300)
     rows = _rows(run_dir)
     assert len(rows) == 2 and all(int(r["planner/calls"]) > 0 for r in rows)
-    import json
-
     run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
     runs = httpx.get(planner_url + "/v1/runs", timeout=10).json()
     assert run_id in json.dumps(runs)
+
+
+@pytest.mark.parametrize("concurrent", ["--concurrent", "--no-concurrent"])
+def test_unreachable_planner_past_its_deadline_checkpoints_and_exits_non_zero(tmp_path: Path, concurrent: str) -> None:
+    run_dir = tmp_path / "down"
+    url = f"http://127.0.0.1:{_free_port()}"  # nothing listens there
+    out = subprocess.run(TRAINER + ["--env", "GoToObject", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "32",
+                                    "--frames", "1024", "--planner-url", url, "--planner-deadline", "1", concurrent,
+                                    "--run-dir", str(run_dir)], capture_output=True, timeout=300)
+    assert out.returncode == 3, out.stderr.decode()[-3000:]
+    assert (run_dir / "checkpoint.pt").exists()
+    assert b"--resume" in out.stderr and url.encode() in out.stderr

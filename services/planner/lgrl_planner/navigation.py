@@ -22,7 +22,7 @@ Pos = tuple[int, int]
 STEP_COST = 1
 CLOSED_DOOR_COST = 1  # the toggle before walking through
 UNSEEN_COST = 2
-OBSTACLE_COST = 1000  # an obstacle is worth more than any detour on a 64x64 grid... almost: see cheapest_way
+OBSTACLE_COST = 1000  # dearer than any detour on the grids planned here, so the way with fewest obstacles wins
 
 _MOVABLE = frozenset({"key", "ball", "box"})
 

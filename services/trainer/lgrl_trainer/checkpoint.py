@@ -85,7 +85,10 @@ def save_checkpoint(
     state: TrainState,
     extra: dict[str, Any] | None = None,
 ) -> Path:
+    from lgrl_shared.vocab import VOCAB
+
     payload = {
+        "vocab": {"version": VOCAB.version, "fingerprint": VOCAB.fingerprint},
         "model": model.state_dict(),
         "optimizer": optimizer.state_dict(),
         "state": state.__dict__.copy(),
@@ -111,3 +114,15 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any]:
     payload = torch.load(path, map_location="cpu", weights_only=False)
     payload["state"] = TrainState(**payload["state"])
     return payload
+
+
+def check_vocab(payload: dict[str, Any], run_dir: Path) -> None:
+    """Token ids in the checkpoint's embedding must mean the same words as now."""
+    from lgrl_shared.vocab import VOCAB
+
+    saved = payload.get("vocab")
+    if saved is not None and saved["fingerprint"] != VOCAB.fingerprint:
+        raise ValueError(
+            f"the checkpoint in {run_dir} was trained with vocabulary {saved['version']} ({saved['fingerprint']}), "
+            f"this build has {VOCAB.version} ({VOCAB.fingerprint}): its token ids would mean other words"
+        )

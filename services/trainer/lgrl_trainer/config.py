@@ -102,9 +102,11 @@ class TrainConfig:
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
     frames: int = 300_000
-    num_envs: int = 16
-    rollout_len: int = 128
-    """steps per env per update; frames per update = num_envs * rollout_len."""
+    num_envs: int = 64
+    """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""
+    rollout_len: int = 32
+    """steps per env per update; frames per update = num_envs * rollout_len (2,048 by default, as
+    rl-starter-files' 16 x 128, with the same 8 minibatches x 4 epochs per update)."""
     seed: int = 1
     run_dir: str = "runs/default"
     planner_url: str | None = None

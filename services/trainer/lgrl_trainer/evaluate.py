@@ -73,8 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default=None, help="backend the planner service should use")
     parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--greedy", dest="greedy", action="store_true", default=True, help="policy: most likely action (default)")
-    mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions")
+    mode.add_argument("--greedy", dest="greedy", action="store_true", default=False, help="policy: most likely action")
+    mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions as in training (default)")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from lgrl_shared.schemas import Subgoal
-from lgrl_trainer.checkpoint import load_checkpoint, read_run_file
+from lgrl_trainer.checkpoint import check_vocab, load_checkpoint, read_run_file
 from lgrl_trainer.config import TrainConfig, policy_sees_subgoal
 from lgrl_trainer.model import Obs
 from lgrl_trainer.vec_env import encode_text, policy_text
@@ -31,10 +31,15 @@ class PolicyAgent:
     def __init__(self, run_dir: str | Path, greedy: bool = True, seed: int = 0) -> None:
         from lgrl_trainer.train import build_model
 
+        # Batch-1 steps: extra threads only add synchronisation (36 ms vs 0.3 ms per LSTM step
+        # measured on the two shared cores here).
+        torch.set_num_threads(1)
         run_dir = Path(run_dir)
         self.cfg = load_run_config(run_dir)
         self.model = build_model(self.cfg)
-        self.model.load_state_dict(load_checkpoint(run_dir)["model"])
+        ckpt = load_checkpoint(run_dir)
+        check_vocab(ckpt, run_dir)
+        self.model.load_state_dict(ckpt["model"])
         self.model.eval()
         self.greedy = greedy
         self.method = self.cfg.method

@@ -198,6 +198,7 @@ def _collector_main(conn, model: ACModel, spec: CollectorSpec, buffers: list[Rol
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s[collector]: %(message)s")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner owns shutdown (checkpoint first)
     torch.set_num_threads(threads)
+    torch.manual_seed(spec.seed)  # action sampling: a fresh process would start from torch's fixed default seed
     collector = None
     try:
         collector = Collector(model, spec)

@@ -27,7 +27,16 @@ import numpy as np
 import torch
 
 from lgrl_trainer.buffer import RolloutBuffer
-from lgrl_trainer.checkpoint import TrainState, load_checkpoint, new_run_id, read_run_file, save_checkpoint, write_run_file
+from lgrl_trainer.checkpoint import (
+    TrainState,
+    check_vocab,
+    load_checkpoint,
+    new_run_id,
+    read_run_file,
+    save_checkpoint,
+    set_rng_states,
+    write_run_file,
+)
 from lgrl_trainer.config import METHODS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
 from lgrl_trainer.curriculum import Curriculum
 from lgrl_trainer.model import ACModel
@@ -152,11 +161,10 @@ class Trainer:
         self.state = TrainState()
         if resume:
             ckpt = load_checkpoint(self.run_dir)
+            check_vocab(ckpt, self.run_dir)
             self.model.load_state_dict(ckpt["model"])
             self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
             self.state = ckpt["state"]
-            from lgrl_trainer.checkpoint import set_rng_states
-
             set_rng_states(ckpt["rng"])
             if "ppo_generator" in ckpt["extra"]:
                 self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
