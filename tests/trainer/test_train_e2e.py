@@ -55,7 +55,7 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
 
     # The trained policy evaluates through `lgrl-trainer eval --checkpoint`, subgoals from the planner.
     out_json = tmp_path / "eval.json"
-    ev = subprocess.run([sys.executable, "-m", "lgrl_trainer.cli", "eval", "--checkpoint", str(run_dir), "--env", "GoToObject",
+    ev = subprocess.run([sys.executable, "-m", "lgrl_trainer.cli", "eval", "--checkpoint", str(run_dir), "--env", "MiniGrid-GoToObject-6x6-N2-v0",
                          "--episodes", "5", "--json", str(out_json)], capture_output=True, timeout=300)
     assert ev.returncode == 0, ev.stderr.decode()[-3000:]
     result = json.loads(out_json.read_text())

@@ -2,33 +2,47 @@
 backend, cache misses then hits) and /v1/plan latency at N concurrent clients.
 
 It starts `lgrl-planner serve` in a subprocess on a free port with a temporary data dir, drives
-it with asyncio + httpx from this process, prints the figures (and writes them as JSON with
---json), and stops it. Requests are real WorldStates recorded from Minigrid envs
-(tests/fixtures/worlds.json); each distinct (world, step) is a distinct cache key, so the first
-pass misses and the second pass of the same bodies hits.
+it from this process, prints the figures (and writes them as JSON with --json), and stops it.
+Requests are real WorldStates recorded from Minigrid envs (tests/fixtures/worlds.json). The
+cache key leaves out the step counters (an agent back in the same situation hits), so to make
+every request of a miss pass a distinct key, its env_id carries a tag ("...#b17") that neither
+the description nor the rule planner reads: a miss costs exactly a real decision. The hit pass
+sends the same bodies again.
+
+The client shares the machine's cores with the planner, so its cost is measured and printed:
+CPU milliseconds per request of this process and of the planner's processes, per pass. The
+default client (lgrl_planner.loadgen) writes pre-built request bytes on keep-alive connections;
+`--client httpx` drives the same load through httpx, to show what a heavier client costs.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
+import os
 import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from contextlib import contextmanager
+from collections.abc import Awaitable, Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
+
+from lgrl_planner.loadgen import Connection, get_request, post_request
 
 log = logging.getLogger(__name__)
 
 DEFAULT_WORLDS = Path(__file__).resolve().parents[3] / "tests" / "fixtures" / "worlds.json"
+CLIENTS = ("raw", "httpx")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clients", type=int, default=32, help="concurrent /v1/plan clients (default 32)")
     p.add_argument("--requests", type=int, default=3200, help="/v1/plan requests per latency pass (default 3200)")
     p.add_argument("--backend", default="rule", help="planner backend (default rule)")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the planner (default 1)")
+    p.add_argument("--client", choices=CLIENTS, default="raw", help="raw: lgrl_planner.loadgen (default); httpx: httpx.AsyncClient")
+    p.add_argument("--url", default=None, help="measure this running planner instead of starting one (its cache must be empty)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.add_argument("--log-level", default="WARNING", help="log level of this command and of the planner it starts")
 
@@ -49,16 +66,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@contextmanager
-def planner_process(data_dir: Path, *, port: int, backend: str = "rule", log_level: str = "WARNING", extra: list[str] | None = None) -> Iterator[str]:
-    """A `lgrl-planner serve` subprocess on 127.0.0.1:port; yields its base URL once /healthz answers."""
+@contextlib.contextmanager
+def planner_process(
+    data_dir: Path, *, port: int, backend: str = "rule", log_level: str = "WARNING", extra: list[str] | None = None
+) -> Iterator[tuple[str, int]]:
+    """A `lgrl-planner serve` subprocess on 127.0.0.1:port; yields (base URL, pid) once /healthz answers."""
     cmd = [sys.executable, "-m", "lgrl_planner.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
            "--backend", backend, "--data-dir", str(data_dir), "--log-level", log_level, *(extra or [])]  # fmt: skip
     proc = subprocess.Popen(cmd)
     url = f"http://127.0.0.1:{port}"
     try:
         wait_until_up(url, proc)
-        yield url
+        yield url, proc.pid
     finally:
         proc.terminate()
         try:
@@ -74,7 +93,7 @@ def wait_until_up(url: str, proc: subprocess.Popen | None = None, timeout_s: flo
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"the planner exited with status {proc.returncode} before it was up")
         try:
-            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
+            if httpx.get(url + "/readyz", timeout=1.0).status_code == 200:
                 return
         except httpx.TransportError:
             pass
@@ -82,59 +101,131 @@ def wait_until_up(url: str, proc: subprocess.Popen | None = None, timeout_s: flo
     raise RuntimeError(f"the planner at {url} did not come up within {timeout_s:g}s")
 
 
-def request_bodies(worlds: list[dict[str, Any]], n: int, *, offset: int = 0) -> list[dict[str, Any]]:
-    """n distinct PlanRequests: world i % len(worlds) at a step that makes each key unique."""
+def process_tree_cpu_s(root: int | None) -> float:
+    """User + system CPU seconds of `root` and its live descendants (uvicorn's workers), from /proc."""
+    if root is None or not Path("/proc").is_dir():
+        return 0.0
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the process ended meanwhile
+        stats[int(entry.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    tree, grew = {root}, True
+    while grew:
+        grew = False
+        for pid, (ppid, _) in stats.items():
+            if ppid in tree and pid not in tree:
+                tree.add(pid)
+                grew = True
+    return sum(stats[pid][1] for pid in tree if pid in stats)
+
+
+def tagged_bodies(worlds: list[dict[str, Any]], n: int, *, offset: int = 0) -> list[dict[str, Any]]:
+    """n PlanRequests with n distinct cache keys: world i % len(worlds), env_id tagged with i."""
     out = []
     for i in range(offset, offset + n):
         world = dict(worlds[i % len(worlds)])
+        world["env_id"] = f"{world['env_id']}#b{i}"
         world["step"] = (i // len(worlds)) % world["max_steps"]
         out.append({"run_id": "bench", "episode_id": f"ep-{i % len(worlds)}", "world": world})
     return out
 
 
-async def batch_pass(url: str, bodies: list[bytes], clients: int) -> tuple[float, int]:
-    """(seconds, answered) to send every batch body, `clients` at a time."""
-    queue = list(bodies)
-    answered = 0
+# A "poster" sends one POST body to a path and returns the response body; one per connection.
+Poster = Callable[[str, bytes], Awaitable[bytes]]
 
-    async def worker(client: httpx.AsyncClient) -> None:
-        nonlocal answered
+
+class _Clients:
+    """Opens connections of the chosen client kind: each yields a Poster."""
+
+    def __init__(self, url: str, kind: str) -> None:
+        parts = urlsplit(url)
+        self.url, self.kind = url, kind
+        self.host, self.port = parts.hostname or "127.0.0.1", parts.port or 80
+        self.hostport = f"{self.host}:{self.port}"
+
+    async def open(self, stack: contextlib.AsyncExitStack) -> Poster:
+        if self.kind == "httpx":
+            # One client (one keep-alive connection) per caller, as separate trainers would have.
+            client = await stack.enter_async_context(httpx.AsyncClient(base_url=self.url, timeout=60.0))
+            await client.get("/healthz")
+
+            async def post_httpx(path: str, body: bytes) -> bytes:
+                r = await client.post(path, content=body, headers={"Content-Type": "application/json"})
+                r.raise_for_status()
+                return r.content
+
+            return post_httpx
+        conn = await stack.enter_async_context(Connection(self.host, self.port))
+        await conn.check(get_request("/healthz", self.hostport))
+
+        async def post_raw(path: str, body: bytes) -> bytes:
+            return (await conn.check(post_request(path, body, self.hostport))).body
+
+        return post_raw
+
+
+@dataclass
+class Pass:
+    """One measured pass: wall seconds, CPU seconds of the client and of the server, and answers."""
+
+    wall_s: float
+    client_cpu_s: float
+    server_cpu_s: float
+    requests: int
+    decisions: int
+    cached: int
+    latencies_ms: list[float]
+
+    def figures(self, prefix: str) -> dict[str, Any]:
+        out = {
+            f"{prefix}_decisions_per_s": self.decisions / self.wall_s,
+            f"{prefix}_cached": self.cached,
+            f"{prefix}_client_cpu_ms_per_request": 1000.0 * self.client_cpu_s / self.requests,
+            f"{prefix}_server_cpu_ms_per_decision": 1000.0 * self.server_cpu_s / max(self.decisions, 1),
+            f"{prefix}_client_cores": self.client_cpu_s / self.wall_s,
+            f"{prefix}_server_cores": self.server_cpu_s / self.wall_s,
+        }
+        if self.latencies_ms:
+            out[f"{prefix}_p50_ms"] = statistics.median(self.latencies_ms)
+            out[f"{prefix}_p99_ms"] = percentile(self.latencies_ms, 0.99)
+        return out
+
+
+async def run_pass(clients: _Clients, server_pid: int | None, path: str, bodies: list[bytes], concurrency: int) -> Pass:
+    """Send every body to `path`, `concurrency` connections at a time, each request timed."""
+    queue = list(reversed(bodies))
+    latencies: list[float] = []
+    decisions = cached = 0
+
+    async def worker(post: Poster) -> None:
+        nonlocal decisions, cached
+        await ready.wait()
         while queue:
             body = queue.pop()
-            r = await client.post("/v1/plan/batch", content=body, headers={"Content-Type": "application/json"})
-            r.raise_for_status()
-            answered += sum(1 for x in r.json()["responses"] if "subgoal" in x)
-
-    async with httpx.AsyncClient(base_url=url, timeout=60.0) as client:
-        t0 = time.perf_counter()
-        await asyncio.gather(*(worker(client) for _ in range(clients)))
-        return time.perf_counter() - t0, answered
-
-
-async def latency_pass(url: str, bodies: list[bytes], clients: int) -> list[float]:
-    """Latency in ms of each /v1/plan call, `clients` concurrent callers."""
-    queue = list(bodies)
-    latencies: list[float] = []
-
-    async def worker() -> None:
-        # One client (one keep-alive connection) per caller, as separate trainers would have:
-        # a shared pool's bookkeeping would be measured instead of the planner.
-        async with httpx.AsyncClient(base_url=url, timeout=60.0) as client:
-            await client.get("/healthz")  # connect before the clock starts
-            await ready.wait()
-            while queue:
-                body = queue.pop()
-                t0 = time.perf_counter()
-                r = await client.post("/v1/plan", content=body, headers={"Content-Type": "application/json"})
-                latencies.append((time.perf_counter() - t0) * 1000.0)
-                r.raise_for_status()
+            t0 = time.perf_counter()
+            data = await post(path, body)
+            latencies.append((time.perf_counter() - t0) * 1000.0)
+            # counted on the bytes: parsing every answer would bill the client for JSON
+            decisions += data.count(b'"subgoal":{')
+            cached += data.count(b'"cached":true')
 
     ready = asyncio.Event()
-    tasks = [asyncio.create_task(worker()) for _ in range(clients)]
-    await asyncio.sleep(0.5)
-    ready.set()
-    await asyncio.gather(*tasks)
-    return latencies
+    async with contextlib.AsyncExitStack() as stack:
+        posters = [await clients.open(stack) for _ in range(concurrency)]  # connect before the clock starts
+        tasks = [asyncio.create_task(worker(p)) for p in posters]
+        await asyncio.sleep(0.2)
+        cpu0, server0, t0 = time.process_time(), process_tree_cpu_s(server_pid), time.perf_counter()
+        ready.set()
+        await asyncio.gather(*tasks)
+        wall = time.perf_counter() - t0
+        cpu, server = time.process_time() - cpu0, process_tree_cpu_s(server_pid) - server0
+    return Pass(wall, cpu, server, len(bodies), decisions, cached, latencies)
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -142,49 +233,63 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
 
 
-async def measure(url: str, worlds: list[dict[str, Any]], args: argparse.Namespace) -> dict[str, Any]:
-    items = request_bodies(worlds, args.decisions)
-    batches = [
-        json.dumps({"requests": items[i : i + args.batch_size]}, separators=(",", ":")).encode()
-        for i in range(0, len(items), args.batch_size)
-    ]
-    miss_s, miss_n = await batch_pass(url, batches, args.batch_clients)
-    hit_s, hit_n = await batch_pass(url, batches, args.batch_clients)
+def _encode(value: Any) -> bytes:
+    return json.dumps(value, separators=(",", ":")).encode()
 
-    singles = [json.dumps(b, separators=(",", ":")).encode() for b in request_bodies(worlds, args.requests, offset=args.decisions)]
-    miss_lat = await latency_pass(url, singles, args.clients)
-    hit_lat = await latency_pass(url, singles, args.clients)
-    async with httpx.AsyncClient(base_url=url) as client:
-        stats = (await client.get("/v1/cache/stats")).json()
-    return {
+
+async def measure(url: str, server_pid: int | None, worlds: list[dict[str, Any]], args: argparse.Namespace) -> dict[str, Any]:
+    clients = _Clients(url, args.client)
+    items = tagged_bodies(worlds, args.decisions)
+    batches = [_encode({"requests": items[i : i + args.batch_size]}) for i in range(0, len(items), args.batch_size)]
+    singles = [_encode(b) for b in tagged_bodies(worlds, args.requests, offset=args.decisions)]
+    figures: dict[str, Any] = {
         "backend": args.backend,
+        "workers": args.workers,
+        "client": args.client,
+        "cpus": os.cpu_count(),
         "batch_size": args.batch_size,
         "batch_decisions": args.decisions,
-        "batch_miss_decisions_per_s": miss_n / miss_s,
-        "batch_hit_decisions_per_s": hit_n / hit_s,
+        "batch_clients": args.batch_clients,
         "plan_clients": args.clients,
         "plan_requests": args.requests,
-        "plan_miss_p50_ms": statistics.median(miss_lat),
-        "plan_miss_p99_ms": percentile(miss_lat, 0.99),
-        "plan_hit_p50_ms": statistics.median(hit_lat),
-        "plan_hit_p99_ms": percentile(hit_lat, 0.99),
-        "cache_hits": stats["hits"],
-        "cache_misses": stats["misses"],
     }
+    for prefix, path, bodies, concurrency in (
+        ("batch_miss", "/v1/plan/batch", batches, args.batch_clients),
+        ("batch_hit", "/v1/plan/batch", batches, args.batch_clients),
+        ("plan_miss", "/v1/plan", singles, args.clients),
+        ("plan_hit", "/v1/plan", singles, args.clients),
+    ):
+        figures.update((await run_pass(clients, server_pid, path, bodies, concurrency)).figures(prefix))
+    async with httpx.AsyncClient(base_url=url) as client:
+        stats = (await client.get("/v1/cache/stats")).json()
+    figures["cache_hits"], figures["cache_misses"] = stats["hits"], stats["misses"]
+    return figures
 
 
 def report(figures: dict[str, Any]) -> str:
     f = figures
+    workers = "one uvicorn worker" if f["workers"] == 1 else f"{f['workers']} uvicorn workers"
+
+    def cost(prefix: str) -> str:
+        return (
+            f"client {f[prefix + '_client_cpu_ms_per_request']:.3f} ms CPU/request ({f[prefix + '_client_cores']:.2f} cores), "
+            f"planner {f[prefix + '_server_cpu_ms_per_decision']:.3f} ms CPU/decision ({f[prefix + '_server_cores']:.2f} cores)"
+        )
+
     return "\n".join(
         [
-            f"planner bench (backend {f['backend']}, loopback, one uvicorn worker)",
-            f"  /v1/plan/batch, {f['batch_decisions']} decisions in batches of {f['batch_size']}:",
-            f"    cache misses: {f['batch_miss_decisions_per_s']:8.0f} decisions/s",
-            f"    cache hits:   {f['batch_hit_decisions_per_s']:8.0f} decisions/s   (target >= 2000)",
+            f"planner bench (backend {f['backend']}, loopback, {workers}, {f['client']} client, {f['cpus']} CPUs)",
+            f"  /v1/plan/batch, {f['batch_decisions']} decisions in batches of {f['batch_size']}, {f['batch_clients']} callers:",
+            f"    cache misses: {f['batch_miss_decisions_per_s']:8.0f} decisions/s   {cost('batch_miss')}",
+            f"    cache hits:   {f['batch_hit_decisions_per_s']:8.0f} decisions/s   {cost('batch_hit')}   (target >= 2000)",
             f"  /v1/plan, {f['plan_clients']} concurrent clients, {f['plan_requests']} requests per pass:",
-            f"    cache misses: p50 {f['plan_miss_p50_ms']:6.1f} ms   p99 {f['plan_miss_p99_ms']:6.1f} ms",
-            f"    cache hits:   p50 {f['plan_hit_p50_ms']:6.1f} ms   p99 {f['plan_hit_p99_ms']:6.1f} ms   (target p99 < 50 ms)",
-            f"  cache: {f['cache_hits']} hits, {f['cache_misses']} misses",
+            f"    cache misses: p50 {f['plan_miss_p50_ms']:6.1f} ms   p99 {f['plan_miss_p99_ms']:6.1f} ms   "
+            f"{f['plan_miss_decisions_per_s']:6.0f}/s   {cost('plan_miss')}",
+            f"    cache hits:   p50 {f['plan_hit_p50_ms']:6.1f} ms   p99 {f['plan_hit_p99_ms']:6.1f} ms   "
+            f"{f['plan_hit_decisions_per_s']:6.0f}/s   {cost('plan_hit')}   (target p99 < 50 ms)",
+            f"  answers marked cached: batch {f['batch_miss_cached']} then {f['batch_hit_cached']}, "
+            f"plan {f['plan_miss_cached']} then {f['plan_hit_cached']}; cache stats of the serving worker: "
+            f"{f['cache_hits']} hits, {f['cache_misses']} misses",
         ]
     )
 
@@ -192,12 +297,17 @@ def report(figures: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     worlds = json.loads(args.worlds.read_text())["worlds"]
-    with tempfile.TemporaryDirectory(prefix="lgrl-planner-bench-") as tmp:
-        with planner_process(Path(tmp), port=free_port(), backend=args.backend, log_level=args.log_level) as url:
-            figures = asyncio.run(measure(url, worlds, args))
+    if args.url is not None:
+        figures = asyncio.run(measure(args.url.rstrip("/"), None, worlds, args))
+    else:
+        with tempfile.TemporaryDirectory(prefix="lgrl-planner-bench-") as tmp:
+            extra = ["--workers", str(args.workers)] if args.workers != 1 else []
+            with planner_process(Path(tmp), port=free_port(), backend=args.backend, log_level=args.log_level, extra=extra) as (url, pid):
+                figures = asyncio.run(measure(url, pid, worlds, args))
     print(report(figures))
     if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=2))
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
     return 0
 
 

@@ -67,7 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
-    p.add_argument("--frames", type=int, default=d.frames)
+    p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
     p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
     p.add_argument("--run-dir", default=d.run_dir)
@@ -77,7 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
     p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every this many updates")
     p.add_argument("--target-success", type=float, default=None, help="stop once the rolling success rate reaches this")
-    p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=d.concurrent, help="collect in a subprocess during updates")
+    p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"collect in a subprocess during updates (default {d.concurrent})")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
     p.add_argument("--no-tensorboard", action="store_true")
     g = p.add_argument_group("PPO (paper defaults)")
@@ -102,7 +103,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_window=args.curriculum_window,
         method=args.method,
         subgoals=args.subgoals,
-        frames=args.frames,
+        frames=args.frames if args.frames is not None else TrainConfig.frames,
         num_envs=args.num_envs,
         rollout_len=args.rollout_len,
         seed=args.seed,
@@ -111,7 +112,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         planner_deadline_s=args.planner_deadline,
         save_every=args.save_every,
         target_success=args.target_success,
-        concurrent=args.concurrent,
+        concurrent=args.concurrent if args.concurrent is not None else TrainConfig.concurrent,
         threads=args.threads,
         model=model,
         ppo=ppo,
@@ -314,9 +315,11 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
-        # What may change on resume: the budget, the stop rule, where the planner is, the layout.
-        cfg = replace(cfg, frames=args.frames, target_success=args.target_success, planner_url=args.planner_url or cfg.planner_url,
-                      concurrent=args.concurrent, run_dir=str(run_dir))
+        # What may change on resume, when given: the budget, the stop rule, where the planner is,
+        # the process layout. Everything else is the run's own.
+        given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
+                 "concurrent": args.concurrent}
+        cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None})
         run_id = info["run_id"]
     else:
         if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
