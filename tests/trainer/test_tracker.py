@@ -256,3 +256,21 @@ def test_vector_env_autoreset_contract(env_id):
             assert st.episode_steps == env.unwrapped.step_count
         prev_done = bool(term[0] or trunc[0])
     assert episodes == 2
+
+
+def test_plan_failure_defers_the_next_ask_with_backoff() -> None:
+    """A world the planner cannot plan for is not sent again on every step: 4, then 8 steps."""
+    env = gym.make("MiniGrid-UnlockPickup-v0")
+    obs, _ = env.reset(seed=0)
+    tracker = SubgoalTracker(reward_mode="lgrl", observability="full")
+    tracker.reset(env, obs)
+    assert tracker.needs_plan
+    assert tracker.plan_failed() == 4
+    asked_at = []
+    for _ in range(20):
+        obs, reward, terminated, truncated, _ = env.step(0)  # turn left: completes nothing
+        st = tracker.step(env, obs, reward, terminated, truncated)
+        if st.needs_plan:
+            asked_at.append(st.episode_steps)
+            tracker.plan_failed()
+    assert asked_at == [4, 12]

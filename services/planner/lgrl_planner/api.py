@@ -2,7 +2,10 @@
 
 The plan routes read the raw body and validate it with pydantic's JSON parser themselves: that is
 the fast path, and it lets the batch route validate each item on its own, so one malformed item
-gets its own PlanError instead of failing the whole batch with a 422.
+gets its own PlanError instead of failing the whole batch with a 422. Their work is done by
+`plan_body` and `plan_batch_body` (bytes in, status and JSON bytes out), which the FastAPI routes
+here and the pure-ASGI PlanRoutes middleware (plan_routes.py, the way requests actually reach
+them) share, so both give the same answers byte for byte.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ router = APIRouter()
 MAX_TRACE_PAGE = 500
 
 
-def get_service(request: Request) -> PlannerService:
+async def get_service(request: Request) -> PlannerService:
+    # async: a plain `def` dependency would cost every request a hop through the thread pool
     return request.app.state.service
 
 
@@ -39,6 +43,67 @@ class ErrorBody(PlanError):
 
 def error_response(status: int, error: str, detail: Any = None) -> JSONResponse:
     return JSONResponse({"error": error, "detail": detail, "status": status}, status_code=status)
+
+
+def error_body(status: int, error: str, detail: Any = None) -> bytes:
+    """The bytes error_response would send (JSONResponse's own encoding)."""
+    content = {"error": error, "detail": detail, "status": status}
+    return json.dumps(content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")).encode("utf-8")
+
+
+async def plan_body(service: PlannerService, body: bytes) -> tuple[int, bytes]:
+    """POST /v1/plan: (status, JSON body) for a raw request body."""
+    try:
+        plan_request = PlanRequest.model_validate_json(body)
+    except ValidationError as exc:
+        return 422, error_body(422, "invalid plan request", validation_error_detail(exc))
+    result = await service.plan(plan_request)
+    if isinstance(result, PlanError):
+        return result.status, error_body(result.status, result.error, result.detail)
+    return 200, result.model_dump_json().encode()
+
+
+def _batch_items(service: PlannerService, body: bytes) -> list[PlanRequest | PlanError] | tuple[int, bytes]:
+    """The items of a batch body, each a PlanRequest or its own PlanError; or a 422 for the whole."""
+    limit = service.settings.max_batch
+    try:  # the common case, a valid batch, validates in one pass of pydantic-core
+        whole = BatchPlanRequest.model_validate_json(body)
+    except ValidationError:
+        pass  # the item-by-item path below says what is wrong, and where
+    else:
+        if len(whole.requests) <= limit:
+            return list(whole.requests)
+    try:
+        data = json.loads(body)
+    except (ValueError, UnicodeDecodeError) as exc:
+        return 422, error_body(422, "the body is not JSON", str(exc))
+    items = data.get("requests") if isinstance(data, dict) else None
+    if not isinstance(items, list) or (extra := set(data) - {"requests"}):
+        detail = f"unknown fields {sorted(extra)}" if isinstance(items, list) else "the body must be {\"requests\": [PlanRequest, ...]}"
+        return 422, error_body(422, "invalid batch request", detail)
+    if not 1 <= len(items) <= limit:
+        return 422, error_body(422, "invalid batch request", f"requests holds {len(items)} items; send 1 to {limit}")
+    parsed: list[PlanRequest | PlanError] = []
+    for i, item in enumerate(items):
+        try:
+            parsed.append(PlanRequest.model_validate(item))
+        except ValidationError as exc:
+            detail = [{**e, "loc": ["requests", i, *e["loc"]]} for e in validation_error_detail(exc)]
+            parsed.append(PlanError(error=f"invalid plan request at requests[{i}]", detail=detail, status=422))
+    return parsed
+
+
+async def plan_batch_body(service: PlannerService, body: bytes) -> tuple[int, bytes]:
+    """POST /v1/plan/batch: (status, JSON body) for a raw request body."""
+    parsed = _batch_items(service, body)
+    if isinstance(parsed, tuple):
+        return parsed
+    results = await service.plan_many(parsed)
+    return 200, BatchPlanResponse(responses=results).model_dump_json().encode()
+
+
+# The routes PlanRoutes serves without FastAPI's routing, by path (all POST).
+PLAN_HANDLERS = {"/v1/plan": plan_body, "/v1/plan/batch": plan_batch_body}
 
 
 def _json(model: Any, status: int = 200) -> Response:
@@ -67,15 +132,8 @@ _ERRORS = {
     summary="the next subgoal of one episode",
 )
 async def plan(request: Request, service: ServiceDep) -> Response:
-    body = await request.body()
-    try:
-        plan_request = PlanRequest.model_validate_json(body)
-    except ValidationError as exc:
-        return error_response(422, "invalid plan request", validation_error_detail(exc))
-    result = await service.plan(plan_request)
-    if isinstance(result, PlanError):
-        return error_response(result.status, result.error, result.detail)
-    return _json(result)
+    status, content = await plan_body(service, await request.body())
+    return Response(content, status_code=status, media_type="application/json")
 
 
 @router.post(
@@ -86,27 +144,8 @@ async def plan(request: Request, service: ServiceDep) -> Response:
     summary="next subgoals of many episodes; one result per request, in order",
 )
 async def plan_batch(request: Request, service: ServiceDep) -> Response:
-    body = await request.body()
-    try:
-        data = json.loads(body)
-    except (ValueError, UnicodeDecodeError) as exc:
-        return error_response(422, "the body is not JSON", str(exc))
-    items = data.get("requests") if isinstance(data, dict) else None
-    if not isinstance(items, list) or (extra := set(data) - {"requests"}):
-        detail = f"unknown fields {sorted(extra)}" if isinstance(items, list) else "the body must be {\"requests\": [PlanRequest, ...]}"
-        return error_response(422, "invalid batch request", detail)
-    limit = service.settings.max_batch
-    if not 1 <= len(items) <= limit:
-        return error_response(422, "invalid batch request", f"requests holds {len(items)} items; send 1 to {limit}")
-    parsed: list[PlanRequest | PlanError] = []
-    for i, item in enumerate(items):
-        try:
-            parsed.append(PlanRequest.model_validate(item))
-        except ValidationError as exc:
-            detail = [{**e, "loc": ["requests", i, *e["loc"]]} for e in validation_error_detail(exc)]
-            parsed.append(PlanError(error=f"invalid plan request at requests[{i}]", detail=detail, status=422))
-    results = await service.plan_many(parsed)
-    return _json(BatchPlanResponse(responses=results))
+    status, content = await plan_batch_body(service, await request.body())
+    return Response(content, status_code=status, media_type="application/json")
 
 
 @router.get("/v1/runs", response_model=list[RunSummary], responses=_ERRORS, summary="runs seen, with decision counts")

@@ -13,17 +13,21 @@ import logging
 import time
 from collections.abc import AsyncIterator
 
+from typing import Any
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from lgrl_planner import __doc__ as package_doc
 from lgrl_planner import ui
-from lgrl_planner.api import error_response, router
+from lgrl_planner.api import PLAN_HANDLERS, error_response, router
 from lgrl_planner.cache import AnswerCache
 from lgrl_planner.metrics import Metrics
+from lgrl_planner.plan_routes import PlanRoutes
 from lgrl_planner.security import OPEN_PATHS, GuardMiddleware, install_redaction
 from lgrl_planner.service import PlannerService
 from lgrl_planner.settings import Settings, get_settings
@@ -52,6 +56,9 @@ class MetricsMiddleware:
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
         self.metrics = metrics
+        # labels() takes a lock and walks a dict on every call: keep the children it returns
+        self._counters: dict[tuple[str, str, int], Any] = {}
+        self._histograms: dict[str, Any] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -71,8 +78,14 @@ class MetricsMiddleware:
         finally:
             route = scope.get("route")
             path = getattr(route, "path", None) or "unmatched"
-            self.metrics.requests.labels(path, scope["method"], str(status)).inc()
-            self.metrics.latency.labels(path).observe(time.perf_counter() - t0)
+            counter = self._counters.get((path, scope["method"], status))
+            if counter is None:
+                counter = self._counters[(path, scope["method"], status)] = self.metrics.requests.labels(path, scope["method"], str(status))
+            counter.inc()
+            histogram = self._histograms.get(path)
+            if histogram is None:
+                histogram = self._histograms[path] = self.metrics.latency.labels(path)
+            histogram.observe(time.perf_counter() - t0)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -89,6 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             size_limit_bytes=settings.cache_size_limit_bytes,
             lease_s=settings.singleflight_lease_s,
             poll_s=settings.singleflight_poll_s,
+            memory_entries=settings.cache_memory_entries,
         )
         traces = TraceStore(settings.trace_db, max_rows=settings.trace_max_rows, max_age_s=settings.trace_max_age_s)
         service = PlannerService(settings, cache, traces, metrics)
@@ -129,9 +143,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return error_response(500, "internal error", "the planner failed on this request; see its log")
 
-    # Outermost first: metrics see every answer, the guard refuses before anything is parsed.
+    # Outermost first: metrics see every answer, the guard refuses before anything is parsed,
+    # then the plan routes are answered without FastAPI's routing (plan_routes.py).
     # The trace viewer's page and its own files hold no data (its scripts call the API with a
     # token), so they load without one; every other path needs it.
+    plan_routes = {r.path: r for r in router.routes if isinstance(r, APIRoute) and r.path in PLAN_HANDLERS and "POST" in r.methods}
+    app.add_middleware(PlanRoutes, routes=plan_routes)
     viewer = {"/ui", "/ui/", *(f"/ui/static/{name}" for name in ui.STATIC_FILES)}
     app.add_middleware(
         GuardMiddleware,

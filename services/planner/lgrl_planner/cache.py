@@ -8,10 +8,22 @@ since the rule backend plans on the world and not only on its description. `step
 `max_steps` enter no prompt and no plan, so leaving them out lets an agent that comes back to
 the same situation later in an episode (or in another episode) hit.
 
+Two tiers: diskcache is the shared, persistent store that every `--workers` process and every
+restart sees; in front of it each process keeps a bounded in-memory LRU of the answers it has
+read or written, so a hit costs a dict lookup instead of an SQLite query. That is safe across
+processes because an entry is immutable: its key is the hash of everything the answer depends
+on, so no process can ever hold a stale answer under it (an entry another process evicted from
+disk is still a valid answer). The LRU honours the TTL of each entry.
+
 Single-flight: identical requests in flight at once make one backend call. Within a process
 the first caller owns an asyncio future that the others await. Across `--workers` processes
 the owner also takes a lease in the shared diskcache (an atomic `add`), and callers in other
-processes poll for the answer until the lease is released or their deadline passes.
+processes poll for the answer until the lease is released or their deadline passes. The lease
+costs two SQLite commits, more than a rule-backend decision itself, so callers whose chain is
+local (no network, answers in well under a millisecond) skip it: a duplicate local decision in
+another process is cheaper than the lease. Their answers also reach disk through a background
+writer (`put_later`) that commits whatever is queued in one transaction; `put` writes through
+at once, as the lease protocol needs (the answer is on disk before the lease goes).
 """
 
 from __future__ import annotations
@@ -21,9 +33,13 @@ import hashlib
 import json
 import logging
 import os
+import queue
+import threading
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Awaitable, Callable, Mapping, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,16 +68,23 @@ def world_json(world: WorldState) -> str:
 _NOT_PLANNED_ON = {"step", "max_steps"}
 
 
+def planned_world_json(world: WorldState) -> str:
+    """Canonical JSON of a WorldState less its step counters: the part of it a plan depends on."""
+    return world.model_dump_json(exclude=_NOT_PLANNED_ON)
+
+
 def cache_key(
     identity: Mapping[str, Any],
     world: WorldState,
     description: str,
     history: Sequence[Subgoal],
+    *,
+    planned_world: str | None = None,
 ) -> str:
     """The cache key of one decision; equal inputs give equal keys whatever their key order.
 
     sha256 over the canonical JSON of identity and prompt inputs, then a newline, then the
-    world's canonical JSON less its step counters.
+    world's canonical JSON less its step counters (`planned_world`, when the caller has it).
     """
     payload = {
         "identity": dict(identity),
@@ -72,7 +95,7 @@ def cache_key(
     }
     digest = hashlib.sha256(canonical_json(payload).encode())
     digest.update(b"\n")
-    digest.update(world.model_dump_json(exclude=_NOT_PLANNED_ON).encode())
+    digest.update((planned_world if planned_world is not None else planned_world_json(world)).encode())
     return digest.hexdigest()
 
 
@@ -103,14 +126,102 @@ class CacheStats(BaseModel):
     ttl_s: float | None
     size_limit_bytes: int
     singleflight_waits: int
+    memory_entries: int = 0  # answers held by this process's in-memory tier
 
 
 class SingleFlightTimeout(TimeoutError):
     """Another process held the decision past this request's deadline."""
 
 
+class _MemoryTier:
+    """A bounded LRU of answers with their expiry (unix time, or None for none)."""
+
+    def __init__(self, max_entries: int) -> None:
+        self.max_entries = max_entries
+        self._entries: OrderedDict[str, tuple[CachedAnswer, float | None]] = OrderedDict()
+
+    def get(self, key: str) -> CachedAnswer | None:
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        answer, expires = entry
+        if expires is not None and expires <= time.time():
+            del self._entries[key]
+            return None
+        self._entries.move_to_end(key)
+        return answer
+
+    def put(self, key: str, answer: CachedAnswer, expires: float | None) -> None:
+        if self.max_entries <= 0:
+            return
+        self._entries[key] = (answer, expires)
+        self._entries.move_to_end(key)
+        if len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+class _DiskWriter:
+    """One thread that writes queued answers to diskcache, everything queued in one transaction."""
+
+    def __init__(self, cache: diskcache.Cache, ttl_s: float | None) -> None:
+        self._cache = cache
+        self._ttl_s = ttl_s
+        self._queue: queue.SimpleQueue[tuple[str, dict[str, Any]] | Future | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name="cache-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, key: str, data: dict[str, Any]) -> None:
+        self._queue.put((key, data))
+
+    def flush(self, timeout_s: float = 30.0) -> None:
+        """Wait until everything queued so far is on disk."""
+        if self._thread.is_alive():
+            done: Future = Future()
+            self._queue.put(done)
+            done.result(timeout=timeout_s)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=30)
+
+    def _loop(self) -> None:
+        stop = False
+        while not stop:
+            items = [self._queue.get()]
+            while True:
+                try:
+                    items.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            answers = [i for i in items if isinstance(i, tuple)]
+            try:
+                if answers:
+                    with self._cache.transact():
+                        for key, data in answers:
+                            self._cache.set(key, data, expire=self._ttl_s)
+            except Exception as exc:  # diskcache raises sqlite3 and OS errors alike; the memory tier still answers
+                log.error("cache write of %d answers failed: %s", len(answers), exc)
+            for item in items:
+                if isinstance(item, Future):
+                    item.set_result(None)
+                elif item is None:
+                    stop = True
+
+
 class AnswerCache:
-    def __init__(self, directory: Path, *, ttl_s: float | None, size_limit_bytes: int, lease_s: float, poll_s: float) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        *,
+        ttl_s: float | None,
+        size_limit_bytes: int,
+        lease_s: float,
+        poll_s: float,
+        memory_entries: int = 20_000,
+    ) -> None:
         self.directory = directory
         self.ttl_s = ttl_s
         self.size_limit_bytes = size_limit_bytes
@@ -118,22 +229,42 @@ class AnswerCache:
         self.poll_s = poll_s
         directory.mkdir(parents=True, exist_ok=True)
         self._cache = diskcache.Cache(str(directory), size_limit=size_limit_bytes, eviction_policy="least-recently-stored")
+        self._memory = _MemoryTier(memory_entries)
+        self._writer = _DiskWriter(self._cache, ttl_s)
         self._inflight: dict[str, asyncio.Future[CachedAnswer | None]] = {}
         self._owner = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.hits = 0
         self.misses = 0
         self.singleflight_waits = 0
 
+    def _expiry(self) -> float | None:
+        return None if self.ttl_s is None else time.time() + self.ttl_s
+
     def get(self, key: str) -> CachedAnswer | None:
-        data = self._cache.get(_ANSWER + key)
-        if data is None:
-            self.misses += 1
-            return None
+        answer = self._memory.get(key)
+        if answer is None:
+            data, expires = self._cache.get(_ANSWER + key, expire_time=True)
+            if data is None:
+                self.misses += 1
+                return None
+            answer = CachedAnswer.from_dict(data)
+            self._memory.put(key, answer, expires)
         self.hits += 1
-        return CachedAnswer.from_dict(data)
+        return answer
 
     def put(self, key: str, answer: CachedAnswer) -> None:
+        """Cache an answer, on disk before this returns (other processes can read it at once)."""
+        self._memory.put(key, answer, self._expiry())
         self._cache.set(_ANSWER + key, answer.to_dict(), expire=self.ttl_s)
+
+    def put_later(self, key: str, answer: CachedAnswer) -> None:
+        """Cache an answer: in this process at once, on disk within milliseconds (background writer)."""
+        self._memory.put(key, answer, self._expiry())
+        self._writer.put(_ANSWER + key, answer.to_dict())
+
+    def flush(self) -> None:
+        """Wait until every put_later so far is on disk."""
+        self._writer.flush()
 
     async def single_flight(
         self,
@@ -141,8 +272,10 @@ class AnswerCache:
         compute: Callable[[], Awaitable[CachedAnswer | None]],
         *,
         deadline: float,
+        across_processes: bool = True,
     ) -> tuple[CachedAnswer | None, bool]:
-        """(answer, shared): compute once per key across callers and processes.
+        """(answer, shared): compute once per key across callers and (with `across_processes`)
+        processes.
 
         `compute` returns the answer to share, or None when it has none worth caching (its
         caller then answers from its own result). `shared` is True when this caller reused
@@ -159,7 +292,10 @@ class AnswerCache:
         future: asyncio.Future[CachedAnswer | None] = asyncio.get_running_loop().create_future()
         self._inflight[key] = future
         try:
-            answer, shared = await self._across_processes(key, compute, deadline)
+            if across_processes:
+                answer, shared = await self._across_processes(key, compute, deadline)
+            else:
+                answer, shared = await compute(), False
             future.set_result(answer)
             return answer, shared
         except BaseException:
@@ -198,6 +334,7 @@ class AnswerCache:
                 return CachedAnswer.from_dict(data), True
 
     def stats(self) -> CacheStats:
+        self.flush()
         return CacheStats(
             hits=self.hits,
             misses=self.misses,
@@ -207,6 +344,7 @@ class AnswerCache:
             ttl_s=self.ttl_s,
             size_limit_bytes=self.size_limit_bytes,
             singleflight_waits=self.singleflight_waits,
+            memory_entries=len(self._memory),
         )
 
     def check(self) -> str | None:
@@ -222,4 +360,5 @@ class AnswerCache:
         return None
 
     def close(self) -> None:
+        self._writer.close()
         self._cache.close()

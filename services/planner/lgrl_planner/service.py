@@ -2,7 +2,11 @@
 -> trace.
 
 A hit calls no backend. A miss goes through single-flight, so identical requests in flight at
-once (in this process or another --workers process) share one chain call. The chain's answer is
+once (in this process or, for chains that call a network, another --workers process) share one
+chain call. The description and the cache key are computed once per distinct situation: a
+bounded memo keyed by the world less its step counters and the history keeps them, since both
+are pure functions of those (and of the chain), so an agent back in a known situation pays
+neither describe() nor the key's hashing again. The chain's answer is
 checked against the world with the subgoal grammar; only valid answers are cached. Every
 decision, hit, miss or failure, is queued to the trace store as its answer goes out; reads of
 the store wait for what was queued before them, so a trace id in a response can be read back.
@@ -14,6 +18,7 @@ import asyncio
 import logging
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -27,13 +32,34 @@ from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse, Subgoal
 
 from lgrl_planner.backends.base import BackendError
 from lgrl_planner.backends.chain import BackendChain, ChainExhausted, build_chain
-from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, cache_key, world_json
+from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, cache_key, planned_world_json, world_json
 from lgrl_planner.metrics import Metrics
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import BACKEND_NAMES, Settings
 from lgrl_planner.traces import TraceRecord, TraceStore
 
 log = logging.getLogger(__name__)
+
+PREPARED_MEMO_ENTRIES = 20_000  # (description, key) pairs kept; a few KB each at most
+
+
+class _Prepared:
+    """A bounded LRU of (description, cache key) by (backend, world less step counters, history)."""
+
+    def __init__(self, max_entries: int) -> None:
+        self.max_entries = max_entries
+        self._entries: OrderedDict[tuple[str, str, tuple[Subgoal, ...]], tuple[str, str]] = OrderedDict()
+
+    def get(self, memo_key: tuple[str, str, tuple[Subgoal, ...]]) -> tuple[str, str] | None:
+        found = self._entries.get(memo_key)
+        if found is not None:
+            self._entries.move_to_end(memo_key)
+        return found
+
+    def put(self, memo_key: tuple[str, str, tuple[Subgoal, ...]], value: tuple[str, str]) -> None:
+        self._entries[memo_key] = value
+        if len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
 
 
 @dataclass
@@ -56,6 +82,7 @@ class PlannerService:
         self.metrics = metrics
         self._chains: dict[str, BackendChain] = {settings.backend: build_chain(settings)}
         self._identities: dict[str, dict[str, Any]] = {}
+        self._prepared = _Prepared(PREPARED_MEMO_ENTRIES)
 
     # --- chains -----------------------------------------------------------------------------
     def chain_for(self, backend: str | None) -> BackendChain:
@@ -124,11 +151,17 @@ class PlannerService:
             chain = self.chain_for(request.backend)
         except (ValueError, BackendError) as exc:
             return PlanError(error="unknown or unusable backend", detail=str(exc), status=422)
-        world = world_json(request.world)
-        description = describe(request.world)
-        identity = self.identity(request.backend or self.settings.backend, chain)
-        key = cache_key(identity, request.world, description, request.history)
-        return _Item(request, t0, world, description, chain, key)
+        name = request.backend or self.settings.backend
+        planned = planned_world_json(request.world)
+        memo_key = (name, planned, tuple(request.history))
+        prepared = self._prepared.get(memo_key)
+        if prepared is None:
+            description = describe(request.world)
+            key = cache_key(self.identity(name, chain), request.world, description, request.history, planned_world=planned)
+            prepared = (description, key)
+            self._prepared.put(memo_key, prepared)
+        description, key = prepared
+        return _Item(request, t0, world_json(request.world), description, chain, key)
 
     def _reuse(self, item: _Item, hit: CachedAnswer) -> tuple[PlanResponse, TraceRecord]:
         """Answer from a cached (or another caller's) decision: no backend is called."""
@@ -149,6 +182,9 @@ class PlannerService:
 
     async def _decide(self, item: _Item) -> tuple[PlanResponse | PlanError, TraceRecord]:
         own: list[tuple[PlanResponse | PlanError, TraceRecord]] = []
+        # A local chain (the rule backends) decides faster than a cross-process lease costs, so it
+        # skips the lease and hands its answers to the cache's background disk writer.
+        local = item.chain.is_local
 
         async def compute() -> CachedAnswer | None:
             result, record, answer = await self._call_chain(item)
@@ -156,12 +192,12 @@ class PlannerService:
             # A fallback's answer is shared with callers waiting now, but not cached: the key is
             # the primary backend's, and a passing outage must not pin the fallback's answer.
             if answer is not None and answer.backend == item.chain.primary.name:
-                self.cache.put(item.key, answer)
+                (self.cache.put_later if local else self.cache.put)(item.key, answer)
             return answer
 
         deadline = time.monotonic() + self.settings.total_deadline_s
         try:
-            shared, reused = await self.cache.single_flight(item.key, compute, deadline=deadline)
+            shared, reused = await self.cache.single_flight(item.key, compute, deadline=deadline, across_processes=not local)
         except SingleFlightTimeout as exc:
             return self._failure(item, 503, "planner busy", str(exc))
         if own:

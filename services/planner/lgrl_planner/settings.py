@@ -66,6 +66,9 @@ class Settings(BaseSettings):
     # --- cache ------------------------------------------------------------------------------
     cache_ttl_s: float | None = Field(default=7 * 24 * 3600.0, gt=0, description="lifetime of a cached answer; None: no expiry")
     cache_size_limit_bytes: int = Field(default=1 << 30, ge=1 << 20, description="diskcache size cap; oldest entries are evicted")
+    cache_memory_entries: int = Field(
+        default=20_000, ge=0, description="answers each process also keeps in memory, in front of diskcache (0: none)"
+    )
     singleflight_lease_s: float = Field(default=30.0, gt=0, description="how long a cross-process in-flight lease lives if its holder dies")
     singleflight_poll_s: float = Field(default=0.01, gt=0, description="how often a waiter polls for another process's answer")
 

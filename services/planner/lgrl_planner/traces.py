@@ -2,7 +2,9 @@
 
 Writes go through one writer thread that commits whatever is queued in one transaction
 (group commit), so concurrent requests share a commit and the event loop never waits on
-SQLite; `add` returns a future that resolves once the rows are committed. Answers do not wait
+SQLite; the writer also turns the records into rows (their JSON encoding is the biggest part
+of a write), so a request only queues its records. `add` returns a future that resolves once
+the rows are committed; records must not be changed after they are added. Answers do not wait
 for it: every read first waits until what was queued before it is committed (`flush`), so a
 trace id handed to a client can be read back at once from this process. Reads use one
 connection per thread. Summary columns
@@ -179,7 +181,7 @@ def decode_cursor(cursor: str) -> int:
 
 @dataclass
 class _Job:
-    rows: list[tuple[Any, ...]]
+    records: Sequence[TraceRecord]
     done: Future
 
 
@@ -226,7 +228,7 @@ class TraceStore:
         if self._closed:
             done.set_exception(RuntimeError("trace store is closed"))
             return done
-        self._queue.put(_Job([r.row() for r in records], done))
+        self._queue.put(_Job(records, done))
         return done
 
     def flush(self, timeout_s: float = 30.0) -> None:
@@ -252,21 +254,31 @@ class TraceStore:
                     stop = True
                     break
                 jobs.append(more)
+            rows: list[tuple[Any, ...]] = []
+            written: list[tuple[_Job, int]] = []
+            for j in jobs:
+                try:
+                    job_rows = [r.row() for r in j.records]
+                except (TypeError, ValueError) as exc:  # a record that is not JSON: fail its own job only
+                    log.error("trace records not written: %s", exc)
+                    j.done.set_exception(exc)
+                    continue
+                rows.extend(job_rows)
+                written.append((j, len(job_rows)))
             try:
                 conn.execute("BEGIN IMMEDIATE")
-                for j in jobs:
-                    if j.rows:
-                        conn.executemany(sql, j.rows)
+                if rows:
+                    conn.executemany(sql, rows)
                 conn.execute("COMMIT")
             except sqlite3.Error as exc:
-                log.error("trace write of %d batches failed: %s", len(jobs), exc)
+                log.error("trace write of %d batches failed: %s", len(written), exc)
                 if conn.in_transaction:
                     conn.execute("ROLLBACK")
-                for j in jobs:
+                for j, _ in written:
                     j.done.set_exception(exc)
             else:
-                for j in jobs:
-                    j.done.set_result(len(j.rows))
+                for j, n in written:
+                    j.done.set_result(n)
             if stop:
                 break
         conn.close()

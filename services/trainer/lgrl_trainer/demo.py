@@ -1,34 +1,130 @@
-"""`python -m lgrl_trainer.demo`: the rule planner and the scripted executor on a few envs, under
-both observabilities, as one table (what `make demo` shows first).
+"""`make demo`: the main job on the embedded defaults, through the real entry points.
 
-    python -m lgrl_trainer.demo [--episodes N] [--env ENV,...]
+1. start `lgrl-planner serve` on 127.0.0.1 (rule backend, diskcache, SQLite, no key);
+2. score the planner alone: `lgrl-trainer eval --agent scripted --planner-url ...`;
+3. train a small `lgrl` agent briefly: `lgrl-trainer train --method lgrl --planner-url ...`;
+4. evaluate it: `lgrl-trainer eval --checkpoint RUN_DIR --planner-url ...`;
+5. print the table (success rate / average steps, as the paper's Table 2) and stop the planner.
+
+    python -m lgrl_trainer.demo [--workdir .demo] [--frames 300000] [--episodes 200]
+
+Everything the demo writes stays under --workdir; the planner's traces can be browsed at
+http://127.0.0.1:PORT/ui while it runs (`--keep-planner` leaves it up at the end).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
+import socket
+import subprocess
 import sys
+import time
+import urllib.request
+from pathlib import Path
 
-from lgrl_trainer.evaluate import evaluate_env, format_table
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.local_planner import LocalPlanner
+SCRIPTED_ENVS = ("MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0")
+TRAIN_ENV = "MiniGrid-DoorKey-5x5-v0"
 
-DEMO_ENVS = ("MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0")
+
+def _script(name: str) -> str:
+    beside = Path(sys.executable).with_name(name)
+    return str(beside) if beside.exists() else (shutil.which(name) or name)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"the planner exited with code {proc.returncode}; see its log above")
+        try:
+            with urllib.request.urlopen(f"{url}/readyz", timeout=2) as resp:
+                if resp.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit(f"the planner at {url} was not ready after {timeout_s:.0f}s")
+
+
+def _run(step: str, cmd: list[str]) -> None:
+    print(f"\n== {step}\n$ {' '.join(cmd)}", flush=True)
+    code = subprocess.call(cmd)
+    if code != 0:
+        raise SystemExit(f"demo step failed ({step}): exit code {code}")
+
+
+def _table(rows: list[dict]) -> str:
+    head = f"{'env':<28} {'agent':<24} {'episodes':>8}  {'success / avg steps':>20}  {'95% CI':>15}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        ci = r.get("ci95") or (0.0, 1.0)
+        lines.append(
+            f"{r['env']:<28} {r['label']:<24} {r['episodes']:>8}  "
+            f"{r['success_rate']:>9.3f} / {r['avg_steps']:<8.2f}  [{ci[0]:.3f}, {ci[1]:.3f}]"
+        )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m lgrl_trainer.demo", description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=200, help="episodes per env and observability (default 200)")
-    parser.add_argument("--env", default=",".join(DEMO_ENVS), help="envs, separated by commas")
+    parser.add_argument("--workdir", type=Path, default=Path(".demo"), help="where runs, planner data and JSON go")
+    parser.add_argument("--frames", type=int, default=300_000, help=f"training budget on {TRAIN_ENV}")
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per evaluation")
+    parser.add_argument("--keep-planner", action="store_true", help="leave the planner running at the end")
     args = parser.parse_args(argv)
-    planner = LocalPlanner()
-    rows = []
-    for env_id in [e for e in args.env.split(",") if e]:
-        for observability in ("full", "partial"):
-            agent = ScriptedExecutor(observability=observability)
-            rows.append(evaluate_env(env_id, args.episodes, 0, observability, agent, planner))
-    print("Rule-based planner + scripted shortest-path executor (seeds 0..N-1):")
-    print(format_table(rows))
+
+    work = args.workdir
+    run_dir = work / "runs" / "demo-lgrl"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a demo starts fresh; real runs use --resume
+    work.mkdir(parents=True, exist_ok=True)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    planner = subprocess.Popen(
+        [_script("lgrl-planner"), "serve", "--host", "127.0.0.1", "--port", str(port),
+         "--data-dir", str(work / "planner"), "--log-level", "warning"]
+    )
+    trainer = _script("lgrl-trainer")
+    try:
+        _wait_ready(url, planner)
+        print(f"planner up at {url} (rule backend; traces at {url}/ui)")
+        scripted = work / "scripted.json"
+        _run("the planner alone: rule subgoals + shortest-path executor",
+             [trainer, "--log-level", "WARNING", "eval", "--agent", "scripted", "--env", ",".join(SCRIPTED_ENVS),
+              "--episodes", str(args.episodes), "--planner-url", url, "--json", str(scripted)])
+        _run(f"train a small lgrl agent on {TRAIN_ENV} (stops at 0.9 rolling success)",
+             [trainer, "--log-level", "WARNING", "train", "--env", TRAIN_ENV, "--method", "lgrl",
+              "--frames", str(args.frames), "--target-success", "0.9", "--seed", "1",
+              "--planner-url", url, "--run-dir", str(run_dir)])
+        trained = work / "policy.json"
+        _run("evaluate the trained agent with the planner's subgoals",
+             [trainer, "--log-level", "WARNING", "eval", "--checkpoint", str(run_dir), "--env", TRAIN_ENV,
+              "--episodes", str(args.episodes), "--planner-url", url, "--json", str(trained)])
+        rows = json.loads(scripted.read_text())
+        rows = rows.get("results", [rows])
+        for r in rows:
+            r["label"] = "rule + scripted"
+        policy = json.loads(trained.read_text())
+        policy["label"] = "lgrl policy (trained)"
+        print("\n== LGRL demo: success rate / average steps\n" + _table([*rows, policy]))
+        print(f"\nrun dir: {run_dir}  (log.csv, TensorBoard in tb/)   traces: {url}/v1/traces?limit=5")
+        if args.keep_planner:
+            print(f"planner left running at {url} (pid {planner.pid})")
+    finally:
+        if not args.keep_planner:
+            planner.terminate()
+            try:
+                planner.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                planner.kill()
     return 0
 
 

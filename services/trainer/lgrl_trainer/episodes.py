@@ -119,7 +119,8 @@ class _Asker:
             self.calls += 1
             if isinstance(answer, PlanError):
                 self.errors.append(f"{answer.error}: {answer.detail}")
-                return None, []
+                self.tracker.plan_failed()  # keep what we have; ask again a few steps later
+                return self.tracker.subgoal, []
             if not self.tracker.set_plan(answer.subgoal, answer.plan):
                 return answer.subgoal, list(answer.plan)
             if answer.subgoal == previous or not self.tracker.needs_plan:

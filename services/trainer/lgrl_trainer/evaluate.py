@@ -188,7 +188,23 @@ def to_json(summaries: list[EvalSummary]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    env_ids = [e.strip() for e in args.env.split(",") if e.strip()]
+    from lgrl_trainer.config import resolve_env_id
+
+    try:
+        env_ids = [resolve_env_id(e.strip()) for e in args.env.split(",") if e.strip()]
+    except (KeyError, ValueError) as exc:
+        print(f"lgrl-trainer eval: {exc}", file=sys.stderr)
+        return 2
+    import gymnasium as gym
+    import minigrid  # noqa: F401  (registers the envs)
+
+    from lgrl_trainer.config import ENV_ALIASES
+
+    unknown = [e for e in env_ids if e not in gym.registry]
+    if unknown:
+        print(f"lgrl-trainer eval: unknown env {', '.join(unknown)}; use a gymnasium id "
+              f"(MiniGrid-..., BabyAI-...) or a short name: {', '.join(sorted(ENV_ALIASES))}", file=sys.stderr)
+        return 2
     if not env_ids:
         print("lgrl-trainer eval: --env names no env", file=sys.stderr)
         return 2

@@ -117,6 +117,8 @@ class SubgoalTracker:
         self.planner_calls = 0
         """set_plan calls this episode."""
         self.episode_steps = 0
+        self._retry_at: int | None = None
+        self._failures = 0
 
     # -- episode boundaries -------------------------------------------------------------------
 
@@ -142,6 +144,8 @@ class SubgoalTracker:
         self.subgoals_done = 0
         self.planner_calls = 0
         self.episode_steps = int(env_u.step_count)
+        self._retry_at = None
+        self._failures = 0
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -212,6 +216,17 @@ class SubgoalTracker:
         self.needs_plan = False
         return False
 
+    def plan_failed(self) -> int:
+        """The planner had no answer for this boundary (e.g. the agent destroyed the target box):
+        stop asking and keep the current subgoal, if any, for 4, 8, 16, ... steps of this episode,
+        then ask again. Returns the number of steps deferred. Without this a world the planner
+        cannot plan for would be sent to it on every single step."""
+        self._failures += 1
+        wait = min(4 * 2 ** (self._failures - 1), 256)
+        self.needs_plan = False
+        self._retry_at = self.episode_steps + wait
+        return wait
+
     # -- every env step -------------------------------------------------------------------------
 
     def step(self, env, obs, env_reward: float, terminated: bool, truncated: bool) -> TrackerStep:
@@ -237,6 +252,9 @@ class SubgoalTracker:
         if check is not None and not self._held and self._holds(check, env_u, image):
             completed = check.subgoal
             reward += self._complete(completed, pay=self._lgrl)
+        if self._retry_at is not None and t_used >= self._retry_at and completed is None:
+            self._retry_at = None
+            self.needs_plan = self.planning
         if terminated or truncated:
             self._done = True
             self.needs_plan = False
@@ -259,6 +277,7 @@ class SubgoalTracker:
         n = self.subgoals_done + len(self._plan)
         share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg) if pay else 0.0
         self.history.append(subgoal)
+        self._retry_at = None
         self.subgoals_done = i
         self._plan = self._plan[1:]
         self._check = None

@@ -225,7 +225,11 @@ class EnvSlots:
             for i, resp in zip(need, responses):
                 if isinstance(resp, PlanError):
                     stats.errors += 1
-                    log.warning("planner error for env slot %d (%s): %s %s", i, self.env_ids[i], resp.error, resp.detail)
+                    wait = trackers[i].plan_failed()
+                    log.warning(
+                        "planner error for env slot %d (%s): %s %s; asking again in %d steps",
+                        i, self.env_ids[i], resp.error, resp.detail, wait,
+                    )
                     continue
                 try:
                     again |= trackers[i].set_plan(resp.subgoal, resp.plan)

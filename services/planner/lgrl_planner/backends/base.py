@@ -41,6 +41,8 @@ class BackendAnswer:
 
 class Backend(Protocol):
     name: str
+    # Optional class attribute `local = True`: the backend calls no network and answers in well
+    # under a millisecond (BackendChain.is_local); anything without it counts as remote.
 
     def cache_identity(self) -> dict[str, Any]:
         """Everything besides the prompt inputs that changes the answer: backend name, model,

@@ -118,6 +118,12 @@ class BackendChain:
     def primary(self) -> Backend:
         return self.backends[0]
 
+    @property
+    def is_local(self) -> bool:
+        """Every backend of the chain is local (marked `local = True`: no network, sub-millisecond
+        answers), so a duplicate decision costs less than coordinating one across processes."""
+        return all(getattr(b, "local", False) for b in self.backends)
+
     def cache_identity(self) -> dict[str, Any]:
         """The primary backend's identity and the prompt version: what a cached answer is keyed on."""
         return {**self.primary.cache_identity(), "prompt_version": PROMPT_VERSION}

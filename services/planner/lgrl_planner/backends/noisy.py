@@ -93,6 +93,7 @@ class NoisyRuleBackend:
     """The rule plan with seeded LLM-like errors (a simulation, labelled as such)."""
 
     name = NOISY_BACKEND
+    local = True  # the rule planner plus seeded draws: no network, see BackendChain.is_local
 
     def __init__(self, config: NoisyConfig) -> None:
         self.config = config

@@ -30,6 +30,7 @@ def plan_or_fail(world: WorldState, history: Sequence[Subgoal], backend: str) ->
 
 class RuleBackend:
     name = RULE_BACKEND
+    local = True  # no network, microseconds: see BackendChain.is_local
 
     def cache_identity(self) -> dict[str, Any]:
         # No prompt: the rule set's version identifies its answers, not the prompt version.
