@@ -30,7 +30,7 @@ FRAMES = 40_000  # 16 envs x 32 steps = 512 frames per update: 79 updates, about
 NUM_ENVS, ROLLOUT_LEN = 16, 32
 SEED = 3
 UPDATES_BEFORE_OUTAGE = 3
-OUTAGE_S = 6.0  # how long the planner stays down, counted from its stop
+OUTAGE_S = 5.0  # how long the planner stays down at least, counted from its stop
 RETRY_LINE = "unreachable"  # HttpPlanner's warning: "planner at URL unreachable (...), retrying in ..."
 BACK_LINE = "is back after"  # HttpPlanner's info line once a request goes through again
 
@@ -93,12 +93,12 @@ def wait_until(what: str, done: Callable[[], bool], timeout_s: float, trainer: s
         time.sleep(0.2)
 
 
-def all_traces(url: str, run_id: str) -> list[dict]:
-    """Every trace of `run_id`, following next_cursor to the end."""
+def all_traces(url: str, limit: int = 500, **filters: str) -> list[dict]:
+    """Every trace that matches `filters` (run_id=, episode_id=), following next_cursor to the end."""
     traces: list[dict] = []
     cursor: str | None = None
     while True:
-        params: dict[str, str | int] = {"run_id": run_id, "limit": 500}
+        params: dict[str, str | int] = {**filters, "limit": limit}
         if cursor:
             params["cursor"] = cursor
         page = httpx.get(f"{url}/v1/traces", params=params, timeout=30).raise_for_status().json()
@@ -181,7 +181,7 @@ def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subp
     run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
     runs = httpx.get(f"{planner.url}/v1/runs", timeout=30).raise_for_status().json()
     assert run_id in [r["run_id"] for r in runs]
-    traces = all_traces(planner.url, run_id)
+    traces = all_traces(planner.url, run_id=run_id)
     assert traces and all(t["run_id"] == run_id for t in traces)
     after = [t for t in traces if t["ts"] >= restarted_wall]
     assert after, f"no decision of {run_id} traced after the restart ({len(traces)} before it)"
