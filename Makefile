@@ -50,3 +50,20 @@ docs-img: install
 
 clean:
 	rm -rf $(VENV) .pytest_cache
+
+# The paper's experiments (issue 6). Resumable: rerun to continue. Budgets: results/<exp>/README.md.
+EXP := $(BIN)/python -m lgrl_trainer.experiments
+.PHONY: exp-keycorridor exp-convergence exp-robustness exp-table experiments unlockpickup-frames
+exp-keycorridor: install   # <= 4 x 10M frames + 24,000 eval episodes
+	$(EXP) keycorridor
+exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames
+	$(EXP) convergence
+exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
+	$(EXP) robustness
+exp-table: install
+	$(EXP) table
+experiments: exp-keycorridor exp-robustness exp-convergence
+
+# Issue 4's check: frames to 0.9 success on UnlockPickup, lgrl vs base, 2M frames each (resumable).
+unlockpickup-frames: install
+	scripts/unlockpickup_frames_to_09.sh

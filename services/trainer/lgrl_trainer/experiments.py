@@ -1,0 +1,762 @@
+"""The paper's experiments as resumable commands (issue 6): one command per experiment.
+
+    python -m lgrl_trainer.experiments keycorridor [--frames 10000000] [--episodes 1000]
+    python -m lgrl_trainer.experiments convergence [--frames 2000000] [--seeds 1,2,3]
+    python -m lgrl_trainer.experiments robustness  [--error-rates 0,0.1,0.2,0.4] [--episodes 1000]
+    python -m lgrl_trainer.experiments table       (re-render results/keycorridor/table.md)
+
+Every command is resumable: rerun it and each unfinished training run continues from its last
+checkpoint (`lgrl-trainer train --resume`), finished runs are skipped (a `done.json` beside the
+checkpoint, written when `train` exits 0 with at least the requested budget), and evaluations
+whose JSON exists are skipped. Each command starts its own `lgrl-planner serve` on loopback (a
+free port, data under the runs dir) and stops it at the end. Weights and logs of the runs live
+under `runs/<experiment>/` (not committed); what is published goes to `results/<experiment>/`.
+
+`--small` shrinks everything (a few thousand frames, 10 episodes, small rollouts) and, unless
+told otherwise, writes under `runs/small/`: the plumbing test, never a result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+from lgrl_trainer.config import METHODS, resolve_env_id
+
+log = logging.getLogger(__name__)
+
+KEYCORRIDOR_CURRICULUM = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3")
+# Evaluation envs of paper Table 2, by the short name used in file names and tables.
+TABLE2_ENVS: dict[str, str] = {
+    "KeyCorridorS3R3": "MiniGrid-KeyCorridorS3R3-v0",
+    "GoToObj": "BabyAI-GoToObj-v0",
+    "UnlockPickup": "MiniGrid-UnlockPickup-v0",
+}
+# Paper Table 2 (Yang, Liu, Li 2025): (success rate, average steps) over 1000 episodes.
+PAPER_TABLE2: dict[str, dict[str, tuple[float, float]]] = {
+    "KeyCorridorS3R3": {"base": (0.925, 97.26), "reasoning-only": (0.955, 85.53), "lgrl": (0.974, 79.78), "no-guidance": (0.936, 94.51)},
+    "GoToObj": {"base": (1.000, 6.87), "reasoning-only": (1.000, 6.09), "lgrl": (1.000, 5.76), "no-guidance": (1.000, 6.26)},
+    "UnlockPickup": {"base": (0.822, 43.32), "reasoning-only": (0.856, 36.71), "lgrl": (0.871, 33.67), "no-guidance": (0.837, 40.10)},
+}
+CONVERGENCE_TASKS: dict[str, list[str]] = {
+    "unlockpickup": ["--env", resolve_env_id("UnlockPickup")],
+    "mixed": ["--env", f"{resolve_env_id('UnlockPickup')},{resolve_env_id('GoToObject')}", "--env-weights", "1,3"],
+}
+BACKENDS = ("rule", "noisy-rule")
+
+# The real budgets (defaults) and the --small ones.
+KEYCORRIDOR_FRAMES = 10_000_000
+"""per method, the whole curriculum; a run stops earlier once S3R3 reaches the threshold."""
+KEYCORRIDOR_THRESHOLD = 0.95
+"""rolling success (200 episodes) that promotes a stage and ends the run on S3R3; above the
+trainer's 0.9 so that the final agent is trained towards the paper's 0.97, not stopped at 0.9."""
+CONVERGENCE_FRAMES = 2_000_000
+"""per run (task x method x seed)."""
+NOISY_ERROR_RATE = 0.2
+ROBUSTNESS_RATES = (0.0, 0.1, 0.2, 0.4)
+EPISODES = 1000
+SMALL_FRAMES = 2048
+SMALL_EPISODES = 10
+SMALL_TRAIN_ARGS = ["--num-envs", "8", "--rollout-len", "32", "--no-concurrent", "--save-every", "1", "--no-tensorboard"]
+KEYCORRIDOR_SEED = 1
+DONE_FILE = "done.json"
+
+
+class ExperimentError(RuntimeError):
+    """Something the experiment cannot go on without; the message says what to do."""
+
+
+# --- the planner --------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _console_script(name: str) -> str:
+    beside = Path(sys.executable).with_name(name)
+    found = str(beside) if beside.exists() else shutil.which(name)
+    if found is None:
+        raise ExperimentError(f"{name} is not installed beside {sys.executable} nor on PATH: run `make install`")
+    return found
+
+
+@contextmanager
+def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: float = 90.0) -> Iterator[str]:
+    """`lgrl-planner serve` (rule backend; noisy-rule at `noisy_error_rate` for requests that name
+    it) on a free loopback port; yields its URL and stops it on exit."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    cmd = [_console_script("lgrl-planner"), "serve", "--host", "127.0.0.1", "--port", str(port),
+           "--data-dir", str(data_dir), "--log-level", "WARNING"]
+    env = {**os.environ, "LGRL_PLANNER_NOISY_ERROR_RATE": repr(float(noisy_error_rate))}
+    log_path = data_dir / "planner.log"
+    with open(log_path, "ab") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        _wait_ready(url, proc, log_path, ready_timeout_s)
+        log.info("planner at %s (noisy-rule error rate %g, data %s)", url, noisy_error_rate, data_dir)
+        yield url
+    finally:
+        _stop(proc, grace_s=15)
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise ExperimentError(f"the planner exited with {proc.returncode}; see {log_path}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise ExperimentError(f"the planner at {url} was not ready after {timeout_s:.0f} s; see {log_path}")
+
+
+def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True):
+    """The experiment's planner; none when nothing is left to run, nor for a dry run (which
+    prints its commands with a placeholder URL)."""
+    if s.dry_run or not needed:
+        return nullcontext("http://127.0.0.1:PORT")
+    return planner_server(data_dir, noisy_error_rate)
+
+
+def _stop(proc: subprocess.Popen, grace_s: float) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+# --- tasks: training runs and evaluations -------------------------------------------------------
+
+
+def _trainer_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING", *args]
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _last_log_row(run_dir: Path) -> dict[str, str] | None:
+    import csv
+
+    path = run_dir / "log.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return rows[-1] if rows else None
+
+
+@dataclass
+class TrainRun:
+    """One `lgrl-trainer train` run of an experiment; `args` are its options less run dir and budget."""
+
+    label: str
+    run_dir: Path
+    args: list[str]
+    frames: int
+
+    @property
+    def done(self) -> bool:
+        marker = _read_json(self.run_dir / DONE_FILE)
+        if marker is None:
+            return False
+        # A run that stopped before its budget (curriculum finished, target reached) is done for
+        # any budget; otherwise a larger budget continues it.
+        return marker["frames_trained"] < marker["frames_budget"] or marker["frames_budget"] >= self.frames
+
+    def prepare(self) -> None:
+        if not (self.run_dir / "checkpoint.pt").exists() and (self.run_dir / "run.json").exists():
+            # Killed before its first checkpoint: nothing to resume, so start it again.
+            log.warning("%s: run.json without a checkpoint; starting the run afresh", self.run_dir)
+            for name in ("run.json", "log.csv"):
+                (self.run_dir / name).unlink(missing_ok=True)
+
+    def argv(self, planner_url: str) -> list[str]:
+        resume = ["--resume"] if (self.run_dir / "checkpoint.pt").exists() else []
+        return _trainer_cmd("train", *self.args, "--frames", str(self.frames), "--run-dir", str(self.run_dir),
+                            "--planner-url", planner_url, *resume)
+
+    @property
+    def log_file(self) -> Path:
+        return self.run_dir / "train.log"
+
+    def finished(self, returncode: int, wall_s: float) -> None:
+        info = _read_json(self.run_dir / "driver.json") or {"wall_s": 0.0, "invocations": 0}
+        info = {"wall_s": info["wall_s"] + wall_s, "invocations": info["invocations"] + 1, "last_exit": returncode}
+        _write_json(self.run_dir / "driver.json", info)
+        if returncode == 0:
+            row = _last_log_row(self.run_dir) or {}
+            _write_json(self.run_dir / DONE_FILE, {
+                "frames_budget": self.frames,
+                "frames_trained": int(row.get("frames", 0)),
+                "stage": int(row.get("charts/stage", 0)),
+                "env": row.get("charts/env", ""),
+                "success_rate": float(row.get("charts/success_rate", 0.0)),
+                "wall_s": round(info["wall_s"], 1),
+            })
+
+    def status(self) -> dict:
+        row = _last_log_row(self.run_dir) or {}
+        driver = _read_json(self.run_dir / "driver.json") or {}
+        return {"run": self.label, "run_dir": str(self.run_dir), "frames_budget": self.frames,
+                "frames_trained": int(row.get("frames", 0)), "done": self.done,
+                "stage": int(row.get("charts/stage", 0)), "last_env": row.get("charts/env", ""),
+                "rolling_success_rate": float(row.get("charts/success_rate", 0.0)),
+                "wall_s": round(driver.get("wall_s", 0.0), 1)}
+
+
+@dataclass
+class EvalBatch:
+    """`lgrl-trainer eval` of one checkpoint with one backend on several envs, one JSON per env."""
+
+    label: str
+    checkpoint: Path
+    envs: dict[str, str]
+    """output JSON path -> env id."""
+    backend: str
+    episodes: int
+    extra: dict = field(default_factory=dict)
+    """added to every JSON (method, error rate, ...)."""
+    seed: int = 0
+
+    @property
+    def pending(self) -> dict[str, str]:
+        """Envs without a JSON, or whose JSON evaluated another checkpoint (the run trained on)."""
+        trained = (_read_json(self.checkpoint / DONE_FILE) or {}).get("frames_trained")
+        return {out: env for out, env in self.envs.items()
+                if (old := _read_json(Path(out))) is None or old.get("frames_trained") != trained}
+
+    @property
+    def done(self) -> bool:
+        return not self.pending
+
+    @property
+    def _tmp(self) -> Path:
+        return Path(next(iter(self.envs))).parent / f".{self.label.replace('/', '_')}.eval.json"
+
+    @property
+    def log_file(self) -> Path:
+        return Path(next(iter(self.envs))).parent / "eval.log"
+
+    def prepare(self) -> None:
+        Path(next(iter(self.envs))).parent.mkdir(parents=True, exist_ok=True)
+
+    def argv(self, planner_url: str) -> list[str]:
+        envs = ",".join(self.pending.values())
+        return _trainer_cmd("eval", "--checkpoint", str(self.checkpoint), "--env", envs, "--episodes", str(self.episodes),
+                            "--seed", str(self.seed), "--planner-url", planner_url, "--backend", self.backend,
+                            "--json", str(self._tmp))
+
+    def finished(self, returncode: int, wall_s: float) -> None:
+        if returncode != 0:
+            return
+        data = json.loads(self._tmp.read_text())
+        by_env = {r["env"]: r for r in data.get("results", [data])}
+        trained = _read_json(self.checkpoint / DONE_FILE) or {}
+        for out, env in self.pending.items():
+            _write_json(Path(out), {**by_env[env], **self.extra, "checkpoint": str(self.checkpoint),
+                                    "frames_trained": trained.get("frames_trained")})
+        self._tmp.unlink()
+
+
+class TaskPool:
+    """Runs tasks as subprocesses, `jobs` at a time; SIGTERM or Ctrl-C stops them (the trainer
+    checkpoints on SIGTERM), so a rerun resumes."""
+
+    def __init__(self, jobs: int, dry_run: bool = False) -> None:
+        if jobs < 1:
+            raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
+        self.jobs = jobs
+        self.dry_run = dry_run
+
+    def run(self, tasks: Sequence[TrainRun | EvalBatch], planner_url: str) -> list[str]:
+        """Run the tasks not yet done; the labels of those that failed."""
+        queue = [t for t in tasks if not t.done]
+        for t in tasks:
+            if t.done:
+                log.info("%s: done, skipped", t.label)
+        if self.dry_run:
+            for t in queue:
+                print(" ".join(t.argv(planner_url)))
+            return []
+        failed: list[str] = []
+        running: list[tuple[TrainRun | EvalBatch, subprocess.Popen, float]] = []
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            while queue or running:
+                while queue and len(running) < self.jobs:
+                    running.append(self._start(queue.pop(0), planner_url))
+                time.sleep(0.5)
+                for item in [r for r in running if r[1].poll() is not None]:
+                    running.remove(item)
+                    task, proc, t0 = item
+                    task.finished(proc.returncode, time.monotonic() - t0)
+                    if proc.returncode != 0:
+                        log.error("%s exited with %d; see %s", task.label, proc.returncode, task.log_file)
+                        failed.append(task.label)
+                    else:
+                        log.info("%s finished in %.0f s", task.label, time.monotonic() - t0)
+        except KeyboardInterrupt:
+            log.warning("interrupted: stopping %d running task(s); rerun the same command to resume", len(running))
+            for task, proc, t0 in running:
+                _stop(proc, grace_s=120)
+                task.finished(proc.returncode, time.monotonic() - t0)
+            raise
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        return failed
+
+    @staticmethod
+    def _start(task: TrainRun | EvalBatch, planner_url: str) -> tuple[TrainRun | EvalBatch, subprocess.Popen, float]:
+        task.prepare()
+        argv = task.argv(planner_url)
+        task.log_file.parent.mkdir(parents=True, exist_ok=True)
+        log.info("%s: %s", task.label, " ".join(argv[2:]))
+        with open(task.log_file, "ab") as out:
+            out.write(f"\n$ {' '.join(argv)}\n".encode())
+            out.flush()
+            # Own session: a terminal's Ctrl-C reaches only this driver, which then sends each task
+            # one SIGTERM (a second signal would make the trainer stop without its checkpoint).
+            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        return task, proc, time.monotonic()
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+# --- settings -----------------------------------------------------------------------------------
+
+
+@dataclass
+class Settings:
+    """One experiment invocation's settings, derived once from the command line."""
+
+    results: Path
+    runs: Path
+    frames: int
+    episodes: int
+    methods: list[str]
+    seeds: list[int]
+    jobs: int
+    small: bool
+    dry_run: bool
+    curriculum_threshold: float
+    noisy_error_rate: float
+    error_rates: list[float]
+    tasks: list[str]
+
+    @property
+    def train_extra(self) -> list[str]:
+        return ["--threads", "1", *(SMALL_TRAIN_ARGS if self.small else [])]
+
+
+def settings_from_args(args: argparse.Namespace, default_frames: int) -> Settings:
+    small = args.small
+    root = Path("runs/small") if small else Path(".")
+    methods = args.methods or list(METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ExperimentError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+    if args.seeds and args.experiment != "convergence":
+        raise ExperimentError(f"--seeds is for convergence; {args.experiment} uses the seed-{KEYCORRIDOR_SEED} keycorridor runs "
+                              "(one agent per method, as the paper's Table 2)")
+    tasks = args.tasks or list(CONVERGENCE_TASKS)
+    if [t for t in tasks if t not in CONVERGENCE_TASKS]:
+        raise ExperimentError(f"unknown task(s) in {tasks}; choose from {', '.join(CONVERGENCE_TASKS)}")
+    return Settings(
+        results=args.results_dir or root / "results",
+        runs=args.runs_dir or root / "runs",
+        frames=args.frames or (SMALL_FRAMES if small else default_frames),
+        episodes=args.episodes or (SMALL_EPISODES if small else EPISODES),
+        methods=methods,
+        seeds=args.seeds or ([1, 2] if small else [1, 2, 3]),
+        jobs=args.jobs,
+        small=small,
+        dry_run=args.dry_run,
+        curriculum_threshold=args.curriculum_threshold,
+        noisy_error_rate=args.noisy_error_rate,
+        error_rates=args.error_rates or list(ROBUSTNESS_RATES),
+        tasks=tasks,
+    )
+
+
+# --- keycorridor (paper 4.4) --------------------------------------------------------------------
+
+
+def keycorridor_runs(s: Settings, seed: int = KEYCORRIDOR_SEED) -> list[TrainRun]:
+    stages = ",".join(KEYCORRIDOR_CURRICULUM)
+    return [
+        TrainRun(f"keycorridor/{m}", s.runs / "keycorridor" / m,
+                 ["--curriculum", stages, "--curriculum-threshold", str(s.curriculum_threshold), "--method", m,
+                  "--seed", str(seed), *s.train_extra], s.frames)
+        for m in s.methods
+    ]
+
+
+def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
+    out = s.results / "keycorridor" / "eval"
+    batches = []
+    for run in runs:
+        method = run.run_dir.name
+        for backend in BACKENDS:
+            extra = {"method": method, "experiment": "keycorridor"}
+            if backend == "noisy-rule":
+                extra["noisy_error_rate"] = s.noisy_error_rate
+            envs = {str(out / f"{method}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
+            batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra))
+    return batches
+
+
+def run_keycorridor(s: Settings) -> int:
+    runs = keycorridor_runs(s)
+    results = s.results / "keycorridor"
+    needed = any(not t.done for t in [*runs, *keycorridor_evals(s, runs)])
+    with planner_for(s, s.runs / "keycorridor" / "planner-data", s.noisy_error_rate, needed) as url:
+        pool = TaskPool(s.jobs, s.dry_run)
+        failed = pool.run(runs, url)
+        trained = runs if s.dry_run else [r for r in runs if r.done]
+        failed += pool.run(keycorridor_evals(s, trained), url)
+    if s.dry_run:
+        return 0
+    csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
+    if csvs:
+        _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum")
+    write_keycorridor_table(results, s.noisy_error_rate, budget=_budget(s, runs))
+    return _finish("keycorridor", failed, runs, results)
+
+
+def _budget(s: Settings, runs: list[TrainRun]) -> dict:
+    return {"frames_per_run": s.frames, "episodes": s.episodes, "small": s.small,
+            "runs": [r.status() for r in runs]}
+
+
+def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
+    """Copy each run's log.csv to `dest/name(run)`; the copies' paths."""
+    copies = []
+    for run in runs:
+        src = run.run_dir / "log.csv"
+        if src.exists() and _last_log_row(run.run_dir) is not None:
+            target = dest / name(run)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, target)
+            copies.append(str(target))
+    return copies
+
+
+def _plot_curves(dest: Path, curves: dict[str, list[Path]], title: str) -> None:
+    from lgrl_trainer.plot import plot
+
+    for metric, stem in (("charts/return", "return"), ("charts/success_rate", "success")):
+        plot(sorted(curves.items(), key=lambda kv: _method_order(kv[0])), dest / f"{stem}.png", metric,
+             smooth_window=5, title=title)
+
+
+def _method_order(name: str) -> int:
+    return METHODS.index(name) if name in METHODS else len(METHODS)
+
+
+def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path) -> int:
+    _write_json(results / "status.json", {"experiment": name, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                          "runs": [r.status() for r in runs], "failed": failed})
+    if failed:
+        log.error("%s: %d task(s) failed (%s); rerun the same command to resume them", name, len(failed), ", ".join(failed))
+        return 1
+    pending = [r.label for r in runs if not r.done]
+    if pending:
+        log.warning("%s: runs not finished: %s", name, ", ".join(pending))
+        return 1
+    log.info("%s: all runs and evaluations done; outputs in %s", name, results)
+    return 0
+
+
+def _fmt(cell: tuple[float, float] | None) -> str:
+    return "-" if cell is None else f"{cell[0]:.3f} / {cell[1]:.2f}"
+
+
+def keycorridor_rows(results: Path) -> list[dict]:
+    rows = []
+    for method in METHODS:
+        for short in TABLE2_ENVS:
+            for backend in BACKENDS:
+                data = _read_json(results / "eval" / f"{method}_{short}_{backend}.json")
+                if data is None:
+                    continue
+                rows.append({"method": method, "env": short, "env_id": data["env"], "backend": backend,
+                             "noisy_error_rate": data.get("noisy_error_rate") if backend == "noisy-rule" else None,
+                             "success_rate": data["success_rate"], "avg_steps": data["avg_steps"],
+                             "ci95": data.get("ci95"), "episodes": data["episodes"],
+                             "frames_trained": data.get("frames_trained")})
+    return rows
+
+
+def write_keycorridor_table(results: Path, noisy_error_rate: float, budget: dict | None = None) -> dict:
+    """table.json and table.md from the eval JSONs present (missing cells show as '-'); the episode
+    count and the noisy error rate shown are the evaluations' own where there are any."""
+    rows = keycorridor_rows(results)
+    episodes = sorted({r["episodes"] for r in rows}) or [EPISODES]
+    rates = sorted({r["noisy_error_rate"] for r in rows if r["noisy_error_rate"] is not None})
+    if len(rates) > 1:
+        raise ExperimentError(f"{results / 'eval'} mixes noisy-rule error rates {rates}: remove the stale JSONs")
+    noisy_error_rate = rates[0] if rates else noisy_error_rate
+    ours = {(r["method"], r["env"], r["backend"]): (r["success_rate"], r["avg_steps"]) for r in rows}
+    targets = []
+    for short, paper in PAPER_TABLE2.items():
+        p_succ, p_steps = paper["lgrl"]
+        o = ours.get(("lgrl", short, "rule"))
+        targets.append({"env": short, "paper_success": p_succ, "paper_avg_steps": p_steps,
+                        "ours_success": o[0] if o else None, "ours_avg_steps": o[1] if o else None,
+                        "success_gap": round(o[0] - p_succ, 4) if o else None,
+                        "steps_gap": round(o[1] - p_steps, 2) if o else None,
+                        "beats_paper": (o[0] >= p_succ and o[1] <= p_steps) if o else None})
+    table = {"paper": {env: {m: {"success_rate": v[0], "avg_steps": v[1]} for m, v in d.items()} for env, d in PAPER_TABLE2.items()},
+             "ours": rows, "lgrl_vs_paper": targets, "noisy_error_rate": noisy_error_rate, "episodes": episodes}
+    if budget is not None:
+        table["budget"] = budget
+    elif (old := _read_json(results / "table.json")) is not None and "budget" in old:
+        table["budget"] = old["budget"]
+    _write_json(results / "table.json", table)
+    (results / "table.md").write_text(_keycorridor_markdown(ours, targets, episodes, noisy_error_rate, table.get("budget")))
+    return table
+
+
+def _keycorridor_markdown(ours: dict, targets: list[dict], episodes: list[int], rate: float, budget: dict | None) -> str:
+    head = ["method"]
+    for short in TABLE2_ENVS:
+        head += [f"{short} paper", f"{short} ours (rule)", f"{short} ours (noisy-rule {rate:g})"]
+    lines = [
+        "# KeyCorridor experiment (paper 4.4) next to the paper's Table 2",
+        "",
+        f"Success rate / average steps; ours over {' or '.join(map(str, episodes))} episodes (seeds from 0), actions sampled from",
+        "the policy, subgoals from the planner service (`rule`, and `noisy-rule`, a simulated imperfect LLM, at",
+        f"error rate {rate:g}). Paper: Yang, Liu, Li 2025, Table 2 (1000 episodes). `-`: not evaluated yet.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for method in METHODS:
+        cells = [method]
+        for short in TABLE2_ENVS:
+            cells += [_fmt(PAPER_TABLE2[short][method]), _fmt(ours.get((method, short, "rule"))),
+                      _fmt(ours.get((method, short, "noisy-rule")))]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "lgrl against the paper's lgrl (rule subgoals; gap = ours - paper):", "",
+              "| env | paper | ours | success gap | steps gap | beats paper |", "|---|---|---|---|---|---|"]
+    for t in targets:
+        o = (t["ours_success"], t["ours_avg_steps"]) if t["ours_success"] is not None else None
+        gap = "-" if o is None else f"{t['success_gap']:+.3f}"
+        steps = "-" if o is None else f"{t['steps_gap']:+.2f}"
+        beats = "-" if o is None else ("yes" if t["beats_paper"] else "no")
+        lines.append(f"| {t['env']} | {_fmt((t['paper_success'], t['paper_avg_steps']))} | {_fmt(o)} | {gap} | {steps} | {beats} |")
+    if budget:
+        lines += ["", f"Training budget: {budget['frames_per_run']:,} frames per method (curriculum "
+                  f"{' -> '.join(KEYCORRIDOR_CURRICULUM)}; a run ends early when S3R3 reaches the threshold).", ""]
+        lines += ["| run | frames trained | last stage | rolling success | wall s | done |", "|---|---|---|---|---|---|"]
+        for r in budget["runs"]:
+            lines.append(f"| {r['run']} | {r['frames_trained']:,} | {r['last_env']} | {r['rolling_success_rate']:.3f} | "
+                         f"{r['wall_s']:.0f} | {'yes' if r['done'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+# --- convergence (paper 4.5) --------------------------------------------------------------------
+
+
+def convergence_runs(s: Settings) -> list[TrainRun]:
+    return [
+        TrainRun(f"convergence/{task}/{m}/seed{seed}", s.runs / "convergence" / task / m / f"seed{seed}",
+                 [*CONVERGENCE_TASKS[task], "--method", m, "--seed", str(seed), *s.train_extra], s.frames)
+        for task in s.tasks for m in s.methods for seed in s.seeds
+    ]
+
+
+def run_convergence(s: Settings) -> int:
+    runs = convergence_runs(s)
+    needed = any(not r.done for r in runs)
+    with planner_for(s, s.runs / "convergence" / "planner-data", s.noisy_error_rate, needed) as url:
+        failed = TaskPool(s.jobs, s.dry_run).run(runs, url)
+    if s.dry_run:
+        return 0
+    results = s.results / "convergence"
+    for task in s.tasks:
+        mine = [r for r in runs if r.label.startswith(f"convergence/{task}/")]
+        copies = _publish_logs(mine, results / task, lambda r: f"{r.run_dir.parent.name}_{r.run_dir.name}.csv")
+        by_method: dict[str, list[Path]] = {}
+        for c in copies:
+            by_method.setdefault(Path(c).stem.rsplit("_seed", 1)[0], []).append(Path(c))
+        if by_method:
+            title = "UnlockPickup" if task == "unlockpickup" else "UnlockPickup : GoToObject = 1 : 3"
+            _plot_curves(results / task, by_method, title)
+        _write_json(results / task / "summary.json", _convergence_summary(mine, s))
+    return _finish("convergence", failed, runs, results)
+
+
+def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
+    by_method: dict[str, list[dict]] = {}
+    for r in runs:
+        by_method.setdefault(r.run_dir.parent.name, []).append(r.status())
+    methods = {}
+    for m, st in by_method.items():
+        finals = [x["rolling_success_rate"] for x in st if x["frames_trained"]]
+        methods[m] = {"seeds": len(st), "mean_final_rolling_success": sum(finals) / len(finals) if finals else None, "runs": st}
+    return {"frames_per_run": s.frames, "seeds": s.seeds, "methods": methods}
+
+
+# --- robustness ---------------------------------------------------------------------------------
+
+
+def run_robustness(s: Settings, method: str = "lgrl") -> int:
+    checkpoint = s.runs / "keycorridor" / method
+    if not (checkpoint / DONE_FILE).exists() and not s.dry_run:
+        raise ExperimentError(f"{checkpoint} has no finished run: run the keycorridor experiment first "
+                              f"(python -m lgrl_trainer.experiments keycorridor{' --small' if s.small else ''})")
+    results = s.results / "robustness"
+    failed: list[str] = []
+    for rate in s.error_rates:
+        out = results / "eval" / f"{method}_KeyCorridorS3R3_noisy-rule-{rate:g}.json"
+        batch = EvalBatch(f"robustness/{rate:g}", checkpoint, {str(out): TABLE2_ENVS["KeyCorridorS3R3"]}, "noisy-rule",
+                          s.episodes, {"method": method, "experiment": "robustness", "noisy_error_rate": rate})
+        if batch.done:
+            log.info("%s: done, skipped", batch.label)
+            continue
+        # The error rate is a planner setting: one planner per rate (answers are cached per rate).
+        with planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate) as url:
+            failed += TaskPool(1, s.dry_run).run([batch], url)
+    if s.dry_run:
+        return 0
+    write_robustness_table(results, method, s.error_rates)
+    return 1 if failed else 0
+
+
+def write_robustness_table(results: Path, method: str, rates: list[float]) -> dict:
+    rows = []
+    for rate in rates:
+        data = _read_json(results / "eval" / f"{method}_KeyCorridorS3R3_noisy-rule-{rate:g}.json")
+        if data is not None:
+            rows.append({"error_rate": rate, "success_rate": data["success_rate"], "avg_steps": data["avg_steps"],
+                         "ci95": data.get("ci95"), "episodes": data["episodes"], "frames_trained": data.get("frames_trained")})
+    table = {"method": method, "env": TABLE2_ENVS["KeyCorridorS3R3"], "backend": "noisy-rule", "rows": rows}
+    _write_json(results / "table.json", table)
+    lines = [f"# Robustness: `{method}` on KeyCorridorS3R3 with subgoals from `noisy-rule`", "",
+             "noisy-rule is the rule planner with seeded LLM-like errors (wrong colour, wrong object, skipped step,",
+             "unparseable answer) at the given rate: a simulation of an imperfect LLM, not a model.", "",
+             "| error rate | success | 95% CI | avg steps | episodes |", "|---|---|---|---|---|"]
+    for r in rows:
+        ci = f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]" if r["ci95"] else "-"
+        lines.append(f"| {r['error_rate']:g} | {r['success_rate']:.3f} | {ci} | {r['avg_steps']:.2f} | {r['episodes']} |")
+    (results / "table.md").write_text("\n".join(lines) + "\n")
+    return table
+
+
+# --- command line -------------------------------------------------------------------------------
+
+
+def _ints(value: str) -> list[int]:
+    return [int(v) for v in value.split(",") if v.strip()]
+
+
+def _floats(value: str) -> list[float]:
+    return [float(v) for v in value.split(",") if v.strip()]
+
+
+def _names(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
+    if frames is not None:
+        p.add_argument("--frames", "--budget", dest="frames", type=int, default=None,
+                       help=f"frame budget per training run (default {frames:,}; --small: {SMALL_FRAMES})")
+    else:
+        p.set_defaults(frames=None)
+    p.add_argument("--episodes", type=int, default=None, help=f"evaluation episodes (default {EPISODES}; --small: {SMALL_EPISODES})")
+    p.add_argument("--methods", type=_names, default=None, help=f"comma-separated (default all: {','.join(METHODS)})")
+    p.add_argument("--seeds", type=_ints, default=None, help="training seeds (convergence; default 1,2,3; --small: 1,2)")
+    p.add_argument("--tasks", type=_names, default=None, help=f"convergence tasks (default {','.join(CONVERGENCE_TASKS)})")
+    p.add_argument("--jobs", type=int, default=2, help="training runs at a time (default 2, one per core here)")
+    p.add_argument("--curriculum-threshold", type=float, default=KEYCORRIDOR_THRESHOLD,
+                   help=f"keycorridor: rolling success that promotes a stage and ends the run (default {KEYCORRIDOR_THRESHOLD})")
+    p.add_argument("--noisy-error-rate", type=float, default=NOISY_ERROR_RATE,
+                   help=f"keycorridor: error rate of the noisy-rule evaluation row (default {NOISY_ERROR_RATE})")
+    p.add_argument("--error-rates", type=_floats, default=None,
+                   help=f"robustness: noisy-rule error rates (default {','.join(f'{r:g}' for r in ROBUSTNESS_RATES)})")
+    p.add_argument("--results-dir", type=Path, default=None, help="default results/ (--small: runs/small/results)")
+    p.add_argument("--runs-dir", type=Path, default=None, help="default runs/ (--small: runs/small/runs)")
+    p.add_argument("--small", action="store_true", help="tiny budgets to test the plumbing (never a result)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands that would run, run nothing")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    for name, frames, text in (
+        ("keycorridor", KEYCORRIDOR_FRAMES, "paper 4.4: curriculum to KeyCorridorS3R3, four methods, Table 2 evaluations"),
+        ("convergence", CONVERGENCE_FRAMES, "paper 4.5: UnlockPickup alone and mixed 1:3 with GoToObject, learning curves"),
+        ("robustness", None, "the keycorridor lgrl agent with noisy-rule subgoals at several error rates"),
+        ("table", None, "re-render results/keycorridor/table.md and table.json from the eval JSONs"),
+    ):
+        _common(sub.add_parser(name, help=text, description=text), frames)
+
+
+def run(args: argparse.Namespace) -> int:
+    default_frames = {"keycorridor": KEYCORRIDOR_FRAMES, "convergence": CONVERGENCE_FRAMES}.get(args.experiment, 0)
+    try:
+        s = settings_from_args(args, default_frames)
+        if args.experiment == "keycorridor":
+            return run_keycorridor(s)
+        if args.experiment == "convergence":
+            return run_convergence(s)
+        if args.experiment == "robustness":
+            return run_robustness(s)
+        write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)
+        print((s.results / "keycorridor" / "table.md").read_text())
+        return 0
+    except ExperimentError as exc:
+        print(f"experiments {args.experiment}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m lgrl_trainer.experiments", description=__doc__.splitlines()[0])
+    parser.add_argument("--log-level", default="INFO")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

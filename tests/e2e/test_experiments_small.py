@@ -1,0 +1,125 @@
+"""The experiment drivers (lgrl_trainer.experiments) on tiny budgets: the real commands, a real
+planner process, real training and evaluation subprocesses; checks the plumbing, the resume /
+skip rules and the shape of what lands under results/, never the numbers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lgrl_trainer import experiments
+from lgrl_trainer.experiments import PAPER_TABLE2, TABLE2_ENVS, ExperimentError, write_keycorridor_table
+
+DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
+
+
+def _drive(tmp_path: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    cmd = [*DRIVER, *args, "--small", "--results-dir", str(tmp_path / "results"), "--runs-dir", str(tmp_path / "runs")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stderr[-4000:]
+    return out
+
+
+def _json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
+    res, runs = tmp_path / "results", tmp_path / "runs"
+    # 1 update of 256 frames, then a larger budget: the run resumes and its evaluations are redone.
+    _drive(tmp_path, "keycorridor", "--methods", "lgrl", "--frames", "256", "--episodes", "2")
+    first = _json(res / "keycorridor" / "eval" / "lgrl_KeyCorridorS3R3_rule.json")
+    assert first["frames_trained"] == 256
+    _drive(tmp_path, "keycorridor", "--methods", "lgrl", "--frames", "512", "--episodes", "2")
+
+    run_dir = runs / "keycorridor" / "lgrl"
+    assert _json(run_dir / "run.json")["settings"]["curriculum"][-1] == "MiniGrid-KeyCorridorS3R3-v0"
+    assert _json(run_dir / "done.json")["frames_trained"] == 512
+    log_csv = (res / "keycorridor" / "lgrl.csv").read_text().splitlines()
+    assert log_csv[0].startswith("update,frames,") and [ln.split(",")[0] for ln in log_csv[1:]] == ["1", "2"]
+
+    evals = sorted(p.name for p in (res / "keycorridor" / "eval").glob("*.json"))
+    assert evals == sorted(f"lgrl_{env}_{b}.json" for env in TABLE2_ENVS for b in ("rule", "noisy-rule"))
+    for short, env_id in TABLE2_ENVS.items():
+        for backend in ("rule", "noisy-rule"):
+            e = _json(res / "keycorridor" / "eval" / f"lgrl_{short}_{backend}.json")
+            assert (e["env"], e["episodes"], e["backend"], e["method"], e["frames_trained"]) == (env_id, 2, backend, "lgrl", 512)
+            assert 0.0 <= e["success_rate"] <= 1.0 and e["avg_steps"] > 0 and len(e["ci95"]) == 2
+            assert e.get("noisy_error_rate") == (0.2 if backend == "noisy-rule" else None)
+
+    table = _json(res / "keycorridor" / "table.json")
+    assert len(table["ours"]) == 6 and table["paper"]["KeyCorridorS3R3"]["lgrl"] == {"success_rate": 0.974, "avg_steps": 79.78}
+    assert table["budget"]["frames_per_run"] == 512 and table["budget"]["runs"][0]["done"]
+    md = (res / "keycorridor" / "table.md").read_text()
+    assert "| lgrl | 0.974 / 79.78 |" in md and "| base | 0.925 / 97.26 | - | - |" in md
+    for name in ("return.png", "success.png", "return.csv", "status.json"):
+        assert (res / "keycorridor" / name).stat().st_size > 0
+
+    # A rerun with everything done starts nothing (no planner, no trainer) and rewrites no result.
+    stamps = {p: p.stat().st_mtime_ns for p in (res / "keycorridor" / "eval").glob("*.json")}
+    t0 = time.monotonic()
+    again = _drive(tmp_path, "keycorridor", "--methods", "lgrl", "--frames", "512", "--episodes", "2")
+    assert "planner at" not in again.stderr and "done, skipped" in again.stderr
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert time.monotonic() - t0 < 60
+
+    # Robustness evaluates that lgrl agent with noisy-rule; at error rate 0 it is the rule planner.
+    _drive(tmp_path, "robustness", "--error-rates", "0,0.4", "--episodes", "2")
+    rob = _json(res / "robustness" / "table.json")
+    assert [r["error_rate"] for r in rob["rows"]] == [0.0, 0.4] and all(r["frames_trained"] == 512 for r in rob["rows"])
+    zero = _json(res / "robustness" / "eval" / "lgrl_KeyCorridorS3R3_noisy-rule-0.json")
+    rule = _json(res / "keycorridor" / "eval" / "lgrl_KeyCorridorS3R3_rule.json")
+    assert (zero["success_rate"], zero["avg_steps"]) == (rule["success_rate"], rule["avg_steps"])
+    assert "| 0.4 |" in (res / "robustness" / "table.md").read_text()
+
+
+def test_robustness_needs_the_keycorridor_agent(tmp_path: Path) -> None:
+    cmd = [*DRIVER, "robustness", "--small", "--results-dir", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "x")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "run the keycorridor experiment first" in out.stderr
+
+
+def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    assert experiments.main(["convergence", "--dry-run", "--methods", "base,lgrl"]) == 0
+    cmds = capsys.readouterr().out.strip().splitlines()
+    assert len(cmds) == 2 * 2 * 3  # tasks x methods x default seeds
+    mixed = [c for c in cmds if "/mixed/lgrl/seed2" in c]
+    assert len(mixed) == 1
+    assert "--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 --env-weights 1,3" in mixed[0]
+    assert "--frames 2000000" in mixed[0] and "--seed 2" in mixed[0]
+
+
+def _eval_json(path: Path, env: str, success: float, steps: float, rate: float | None = None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"env": env, "episodes": 1000, "success_rate": success, "avg_steps": steps, "ci95": [0.0, 1.0], "frames_trained": 10}
+    if rate is not None:
+        data["noisy_error_rate"] = rate
+    path.write_text(json.dumps(data))
+
+
+def test_keycorridor_table_against_the_paper(tmp_path: Path) -> None:
+    ev = tmp_path / "eval"
+    _eval_json(ev / "lgrl_KeyCorridorS3R3_rule.json", TABLE2_ENVS["KeyCorridorS3R3"], 0.98, 75.0)
+    _eval_json(ev / "lgrl_UnlockPickup_rule.json", TABLE2_ENVS["UnlockPickup"], 0.8, 40.0)
+    _eval_json(ev / "lgrl_UnlockPickup_noisy-rule.json", TABLE2_ENVS["UnlockPickup"], 0.7, 50.0, rate=0.2)
+    table = write_keycorridor_table(tmp_path, noisy_error_rate=0.3)
+    by_env = {t["env"]: t for t in table["lgrl_vs_paper"]}
+    assert by_env["KeyCorridorS3R3"]["beats_paper"] is True
+    assert by_env["KeyCorridorS3R3"]["success_gap"] == pytest.approx(0.006) and by_env["KeyCorridorS3R3"]["steps_gap"] == pytest.approx(-4.78)
+    assert by_env["UnlockPickup"]["beats_paper"] is False
+    assert by_env["UnlockPickup"]["success_gap"] == pytest.approx(-0.071) and by_env["UnlockPickup"]["steps_gap"] == pytest.approx(6.33)
+    assert by_env["GoToObj"]["ours_success"] is None
+    assert table["noisy_error_rate"] == 0.2  # the evaluations' own rate wins over the default
+    md = (tmp_path / "table.md").read_text()
+    assert "| lgrl | 0.974 / 79.78 | 0.980 / 75.00 | - | 1.000 / 5.76 | - | - | 0.871 / 33.67 | 0.800 / 40.00 | 0.700 / 50.00 |" in md
+    assert "| KeyCorridorS3R3 | 0.974 / 79.78 | 0.980 / 75.00 | +0.006 | -4.78 | yes |" in md
+    assert PAPER_TABLE2["GoToObj"]["lgrl"] == (1.0, 5.76)
+
+    _eval_json(ev / "lgrl_KeyCorridorS3R3_noisy-rule.json", TABLE2_ENVS["KeyCorridorS3R3"], 0.9, 90.0, rate=0.4)
+    with pytest.raises(ExperimentError, match="mixes noisy-rule error rates"):
+        write_keycorridor_table(tmp_path, noisy_error_rate=0.2)
