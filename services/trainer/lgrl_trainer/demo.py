@@ -17,41 +17,14 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
+
+from lgrl_trainer.planner_process import PlannerProcess, console_script
 
 SCRIPTED_ENVS = ("MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0")
 TRAIN_ENV = "MiniGrid-DoorKey-5x5-v0"
-
-
-def _script(name: str) -> str:
-    beside = Path(sys.executable).with_name(name)
-    return str(beside) if beside.exists() else (shutil.which(name) or name)
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"the planner exited with code {proc.returncode}; see its log above")
-        try:
-            with urllib.request.urlopen(f"{url}/readyz", timeout=2) as resp:
-                if resp.status == 200:
-                    return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit(f"the planner at {url} was not ready after {timeout_s:.0f}s")
 
 
 def _run(step: str, cmd: list[str]) -> None:
@@ -86,16 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a demo starts fresh; real runs use --resume
     work.mkdir(parents=True, exist_ok=True)
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    planner = subprocess.Popen(
-        [_script("lgrl-planner"), "serve", "--host", "127.0.0.1", "--port", str(port),
-         "--data-dir", str(work / "planner"), "--log-level", "warning"]
-    )
-    trainer = _script("lgrl-trainer")
+    trainer = console_script("lgrl-trainer")
+    planner = PlannerProcess(work / "planner", log_level="WARNING", env={}).start()
+    url = planner.url
     try:
-        _wait_ready(url, planner)
-        print(f"planner up at {url} (rule backend; traces at {url}/ui)")
+        print(f"planner up at {url} (rule backend; traces at {url}/ui; log {planner.log_path})")
         scripted = work / "scripted.json"
         _run("the planner alone: rule subgoals + shortest-path executor",
              [trainer, "--log-level", "WARNING", "eval", "--agent", "scripted", "--env", ",".join(SCRIPTED_ENVS),
@@ -117,14 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         print("\n== LGRL demo: success rate / average steps\n" + _table([*rows, policy]))
         print(f"\nrun dir: {run_dir}  (log.csv, TensorBoard in tb/)   traces: {url}/v1/traces?limit=5")
         if args.keep_planner:
-            print(f"planner left running at {url} (pid {planner.pid})")
+            print(f"planner left running at {url} (pid {planner.proc.pid})")
     finally:
         if not args.keep_planner:
-            planner.terminate()
-            try:
-                planner.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                planner.kill()
+            planner.stop()
     return 0
 
 

@@ -21,10 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,9 +31,9 @@ from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 
 from lgrl_trainer.config import METHODS, resolve_env_id
+from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script
 
 log = logging.getLogger(__name__)
 
@@ -83,53 +81,29 @@ class ExperimentError(RuntimeError):
 # --- the planner --------------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def _console_script(name: str) -> str:
-    beside = Path(sys.executable).with_name(name)
-    found = str(beside) if beside.exists() else shutil.which(name)
-    if found is None:
-        raise ExperimentError(f"{name} is not installed beside {sys.executable} nor on PATH: run `make install`")
-    return found
+    try:
+        return console_script(name)
+    except FileNotFoundError as exc:
+        raise ExperimentError(str(exc)) from exc
 
 
 @contextmanager
 def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: float = 90.0) -> Iterator[str]:
     """`lgrl-planner serve` (rule backend; noisy-rule at `noisy_error_rate` for requests that name
     it) on a free loopback port; yields its URL and stops it on exit."""
-    data_dir.mkdir(parents=True, exist_ok=True)
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    cmd = [_console_script("lgrl-planner"), "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--data-dir", str(data_dir), "--log-level", "WARNING"]
-    env = {**os.environ, "LGRL_PLANNER_NOISY_ERROR_RATE": repr(float(noisy_error_rate))}
-    log_path = data_dir / "planner.log"
-    with open(log_path, "ab") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    planner = PlannerProcess(
+        data_dir, env={"LGRL_PLANNER_NOISY_ERROR_RATE": repr(float(noisy_error_rate))}, ready_timeout_s=ready_timeout_s
+    )
     try:
-        _wait_ready(url, proc, log_path, ready_timeout_s)
-        log.info("planner at %s (noisy-rule error rate %g, data %s)", url, noisy_error_rate, data_dir)
-        yield url
+        planner.start()
+    except PlannerStartError as exc:
+        raise ExperimentError(str(exc)) from exc
+    try:
+        log.info("planner at %s (noisy-rule error rate %g, data %s)", planner.url, noisy_error_rate, data_dir)
+        yield planner.url
     finally:
-        _stop(proc, grace_s=15)
-
-
-def _wait_ready(url: str, proc: subprocess.Popen, log_path: Path, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise ExperimentError(f"the planner exited with {proc.returncode}; see {log_path}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise ExperimentError(f"the planner at {url} was not ready after {timeout_s:.0f} s; see {log_path}")
+        planner.stop()
 
 
 def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True):
