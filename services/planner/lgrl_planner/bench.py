@@ -101,10 +101,11 @@ def wait_until_up(url: str, proc: subprocess.Popen | None = None, timeout_s: flo
     raise RuntimeError(f"the planner at {url} did not come up within {timeout_s:g}s")
 
 
-def process_tree_cpu_s(root: int | None) -> float:
-    """User + system CPU seconds of `root` and its live descendants (uvicorn's workers), from /proc."""
+def process_tree_cpu_s(root: int | None) -> float | None:
+    """User + system CPU seconds of `root` and its live descendants (uvicorn's workers), from
+    /proc; None without a root or a /proc."""
     if root is None or not Path("/proc").is_dir():
-        return 0.0
+        return None
     tick = os.sysconf("SC_CLK_TCK")
     stats: dict[int, tuple[int, float]] = {}
     for entry in Path("/proc").iterdir():
@@ -176,7 +177,7 @@ class Pass:
 
     wall_s: float
     client_cpu_s: float
-    server_cpu_s: float
+    server_cpu_s: float | None  # None when the planner is not a process this command started
     requests: int
     decisions: int
     cached: int
@@ -187,10 +188,11 @@ class Pass:
             f"{prefix}_decisions_per_s": self.decisions / self.wall_s,
             f"{prefix}_cached": self.cached,
             f"{prefix}_client_cpu_ms_per_request": 1000.0 * self.client_cpu_s / self.requests,
-            f"{prefix}_server_cpu_ms_per_decision": 1000.0 * self.server_cpu_s / max(self.decisions, 1),
             f"{prefix}_client_cores": self.client_cpu_s / self.wall_s,
-            f"{prefix}_server_cores": self.server_cpu_s / self.wall_s,
         }
+        if self.server_cpu_s is not None:
+            out[f"{prefix}_server_cpu_ms_per_decision"] = 1000.0 * self.server_cpu_s / max(self.decisions, 1)
+            out[f"{prefix}_server_cores"] = self.server_cpu_s / self.wall_s
         if self.latencies_ms:
             out[f"{prefix}_p50_ms"] = statistics.median(self.latencies_ms)
             out[f"{prefix}_p99_ms"] = percentile(self.latencies_ms, 0.99)
@@ -224,7 +226,8 @@ async def run_pass(clients: _Clients, server_pid: int | None, path: str, bodies:
         ready.set()
         await asyncio.gather(*tasks)
         wall = time.perf_counter() - t0
-        cpu, server = time.process_time() - cpu0, process_tree_cpu_s(server_pid) - server0
+        cpu, server1 = time.process_time() - cpu0, process_tree_cpu_s(server_pid)
+        server = None if server0 is None or server1 is None else server1 - server0
     return Pass(wall, cpu, server, len(bodies), decisions, cached, latencies)
 
 
@@ -271,10 +274,10 @@ def report(figures: dict[str, Any]) -> str:
     workers = "one uvicorn worker" if f["workers"] == 1 else f"{f['workers']} uvicorn workers"
 
     def cost(prefix: str) -> str:
-        return (
-            f"client {f[prefix + '_client_cpu_ms_per_request']:.3f} ms CPU/request ({f[prefix + '_client_cores']:.2f} cores), "
-            f"planner {f[prefix + '_server_cpu_ms_per_decision']:.3f} ms CPU/decision ({f[prefix + '_server_cores']:.2f} cores)"
-        )
+        client = f"client {f[prefix + '_client_cpu_ms_per_request']:.3f} ms CPU/request ({f[prefix + '_client_cores']:.2f} cores)"
+        if prefix + "_server_cpu_ms_per_decision" not in f:
+            return client + ", planner CPU not measured"
+        return client + f", planner {f[prefix + '_server_cpu_ms_per_decision']:.3f} ms CPU/decision ({f[prefix + '_server_cores']:.2f} cores)"
 
     return "\n".join(
         [

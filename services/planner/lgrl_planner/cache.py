@@ -29,6 +29,7 @@ at once, as the lease protocol needs (the answer is on disk before the lease goe
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import json
 import logging
@@ -101,13 +102,33 @@ def cache_key(
 
 @dataclass(frozen=True)
 class CachedAnswer:
-    """What a hit gives back: enough to answer and to point at the decision it came from."""
+    """What a hit gives back: enough to answer and to point at the decision it came from.
+
+    The memory tier hands the same object to every hit on its key, so the forms a hit needs
+    (validated models for the response, JSON text for the trace) are built once, on first use.
+    """
 
     subgoal: dict[str, Any]
     plan: list[dict[str, Any]]
     backend: str
     model: str | None
     trace_id: str
+
+    @functools.cached_property
+    def subgoal_model(self) -> Subgoal:
+        return Subgoal.model_validate(self.subgoal)
+
+    @functools.cached_property
+    def plan_models(self) -> tuple[Subgoal, ...]:
+        return tuple(Subgoal.model_validate(s) for s in self.plan)
+
+    @functools.cached_property
+    def subgoal_json(self) -> str:
+        return json.dumps(self.subgoal, separators=(",", ":"))
+
+    @functools.cached_property
+    def plan_json(self) -> str:
+        return json.dumps(self.plan, separators=(",", ":"))
 
     def to_dict(self) -> dict[str, Any]:
         return {"subgoal": self.subgoal, "plan": self.plan, "backend": self.backend, "model": self.model, "trace_id": self.trace_id}
@@ -251,6 +272,10 @@ class AnswerCache:
             self._memory.put(key, answer, expires)
         self.hits += 1
         return answer
+
+    def recent(self, key: str) -> CachedAnswer | None:
+        """The answer this process holds in memory for key, if any; not counted as a hit or a miss."""
+        return self._memory.get(key)
 
     def put(self, key: str, answer: CachedAnswer) -> None:
         """Cache an answer, on disk before this returns (other processes can read it at once)."""

@@ -54,14 +54,18 @@ class Metrics:
         )
 
     def __post_init__(self) -> None:
-        self._decision_children: dict[tuple[str, bool], Any] = {}
+        self._children: dict[tuple[Any, ...], Any] = {}
+
+    def child(self, metric: Counter, *labels: str) -> Any:
+        """metric.labels(*labels), kept: labels() costs a lock and a dict walk, and the hot path
+        counts several labelled metrics per decision."""
+        found = self._children.get((metric, *labels))
+        if found is None:
+            found = self._children[(metric, *labels)] = metric.labels(*labels)
+        return found
 
     def decision(self, backend: str, *, cached: bool) -> None:
-        # labels() costs a lock and a dict walk; a decision is counted on the hot path
-        child = self._decision_children.get((backend, cached))
-        if child is None:
-            child = self._decision_children[(backend, cached)] = self.decisions.labels(backend, str(cached).lower())
-        child.inc()
+        self.child(self.decisions, backend, "true" if cached else "false").inc()
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -35,6 +35,9 @@ class GridModel:
     height: int
     codes: list[list[str]]  # codes[y][x], lgrl_shared.schemas.CELL_CODES
     objects: dict[Pos, WorldObject] = field(default_factory=dict)  # doors, keys, balls, boxes, goal
+    # entry_cost of every cell, [y][x], built on first use; a plan runs several searches on one
+    # grid, and a cell's cost changes only through remove_object and open_door, which update it.
+    _costs: list[list[int | None]] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_world(cls, world: WorldState) -> GridModel:
@@ -65,10 +68,22 @@ class GridModel:
         """The object at pos was picked up (and dropped somewhere it blocks nothing)."""
         self.objects.pop(pos, None)
         self.codes[pos[1]][pos[0]] = "."
+        self._recost(pos)
 
     def open_door(self, pos: Pos) -> None:
         door = self.objects[pos]
         self.objects[pos] = door.model_copy(update={"state": "open"})
+        self._recost(pos)
+
+    def _recost(self, pos: Pos) -> None:
+        if self._costs is not None:
+            self._costs[pos[1]][pos[0]] = self.entry_cost(pos)
+
+    def entry_costs(self) -> list[list[int | None]]:
+        """entry_cost of every cell, [y][x] (kept up to date; do not change it)."""
+        if self._costs is None:
+            self._costs = [[self.entry_cost((x, y)) for x in range(self.width)] for y in range(self.height)]
+        return self._costs
 
     def entry_cost(self, pos: Pos) -> int | None:
         """Cost of stepping into pos; None if it can never be entered."""
@@ -115,7 +130,7 @@ def cheapest_way(grid: GridModel, start: Pos, target: Pos) -> Way | None:
     approach = set(grid.neighbours(target))
     if start in approach:
         return Way(cells=[], obstacles=[], unseen=0, cost=0)
-    costs = _entry_costs(grid)
+    costs = grid.entry_costs()
     w, h = grid.width, grid.height
     dist: dict[Pos, int] = {start: 0}
     prev: dict[Pos, Pos] = {}
@@ -151,20 +166,17 @@ def cheapest_way(grid: GridModel, start: Pos, target: Pos) -> Way | None:
     return Way(cells=cells, obstacles=obstacles, unseen=unseen, cost=dist[goal])
 
 
-def _entry_costs(grid: GridModel) -> list[list[int | None]]:
-    return [[grid.entry_cost((x, y)) for x in range(grid.width)] for y in range(grid.height)]
-
-
 def reachable(grid: GridModel, start: Pos, *, through_unseen: bool = False) -> set[Pos]:
     """Cells the agent can walk to without dealing with any obstacle (closed doors are opened)."""
     seen = {start}
     stack = [start]
+    costs = grid.entry_costs()
     while stack:
         pos = stack.pop()
         for n in grid.neighbours(pos):
             if n in seen:
                 continue
-            c = grid.entry_cost(n)
+            c = costs[n[1]][n[0]]
             if c is None or c >= OBSTACLE_COST:
                 continue
             if grid.code(n) == "?" and not through_unseen:

@@ -36,7 +36,7 @@ from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, c
 from lgrl_planner.metrics import Metrics
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import BACKEND_NAMES, Settings
-from lgrl_planner.traces import TraceRecord, TraceStore
+from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +142,7 @@ class PlannerService:
             self._write(records)
         for result in results:
             if isinstance(result, PlanError):
-                self.metrics.errors.labels(str(result.status)).inc()
+                self.metrics.child(self.metrics.errors, str(result.status)).inc()
         return results  # type: ignore[return-value]  # every slot is filled above
 
     def _prepare(self, request: PlanRequest) -> _Item | PlanError:
@@ -167,20 +167,26 @@ class PlannerService:
         """Answer from a cached (or another caller's) decision: no backend is called."""
         trace_id = uuid.uuid4().hex
         latency_ms = (time.perf_counter() - item.t0) * 1000.0
-        # Validating the cached dicts (pydantic-core, ~20 us) is cheaper than model_construct's Python.
+        # The models and the JSON text of a cached answer are built once per answer (CachedAnswer);
+        # pydantic takes model instances as they are, without validating them again.
         response = PlanResponse(
-            subgoal=hit.subgoal, plan=hit.plan, backend=hit.backend, cached=True, trace_id=trace_id, latency_ms=latency_ms
+            subgoal=hit.subgoal_model, plan=list(hit.plan_models), backend=hit.backend, cached=True, trace_id=trace_id, latency_ms=latency_ms
         )
         self.metrics.decision(hit.backend, cached=True)
         record = self._record(item, trace_id, latency_ms, backend=hit.backend, cached=True, valid=True)
         record.model = hit.model
         record.subgoal = hit.subgoal["text"]
-        record.parsed_subgoal = hit.subgoal
-        record.plan = hit.plan
+        record.parsed_subgoal = RawJSON(hit.subgoal_json)
+        record.plan = RawJSON(hit.plan_json)
         record.source_trace_id = hit.trace_id
         return response, record
 
     async def _decide(self, item: _Item) -> tuple[PlanResponse | PlanError, TraceRecord]:
+        # An identical request decided since this one missed (an earlier item of the same batch,
+        # when the chain answered without suspending) is shared as single-flight would share it.
+        recent = self.cache.recent(item.key)
+        if recent is not None:
+            return self._reuse(item, recent)
         own: list[tuple[PlanResponse | PlanError, TraceRecord]] = []
         # A local chain (the rule backends) decides faster than a cross-process lease costs, so it
         # skips the lease and hands its answers to the cache's background disk writer.
@@ -219,11 +225,11 @@ class PlannerService:
                 record.attempts = list(exc.attempts)
             return error, record, None
         answer = result.answer
-        self.metrics.backend_calls.labels(answer.backend).inc()
+        self.metrics.child(self.metrics.backend_calls, answer.backend).inc()
         self.metrics.retries.inc(result.retries)
         self.metrics.fallbacks.inc(len(result.fallbacks))
-        self.metrics.tokens.labels("prompt").inc(result.prompt_tokens)
-        self.metrics.tokens.labels("completion").inc(result.completion_tokens)
+        self.metrics.child(self.metrics.tokens, "prompt").inc(result.prompt_tokens)
+        self.metrics.child(self.metrics.tokens, "completion").inc(result.completion_tokens)
 
         trace_id = uuid.uuid4().hex
         validation, subgoal, plan = self._validate(request, answer.subgoal, answer.plan)

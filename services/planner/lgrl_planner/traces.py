@@ -69,6 +69,13 @@ _BODY_FIELDS = (
 )  # fmt: skip
 
 
+class RawJSON(str):
+    """JSON text that a TraceRecord field holds already encoded; row() writes it as it is."""
+
+
+_SPLICED = ("parsed_subgoal", "plan")  # body fields that may be RawJSON
+
+
 @dataclass
 class TraceRecord:
     """One decision, as the pipeline saw it."""
@@ -90,8 +97,8 @@ class TraceRecord:
     prompt: str | None = None
     raw_completion: str | None = None
     reasoning: str | None = None
-    parsed_subgoal: dict[str, Any] | None = None
-    plan: list[dict[str, Any]] = field(default_factory=list)
+    parsed_subgoal: dict[str, Any] | RawJSON | None = None
+    plan: list[dict[str, Any]] | RawJSON = field(default_factory=list)
     validation: str = "ok"
     prompt_tokens: int = 0
     completion_tokens: int = 0
@@ -106,9 +113,11 @@ class TraceRecord:
     def row(self) -> tuple[Any, ...]:
         # By hand, not dataclasses.asdict: that deep-copies the world, the hot path's biggest cost.
         # The world arrives as JSON text already (or a dict, encoded here); it is spliced in as is.
+        # RawJSON fields (a hit's subgoal and plan, encoded once per cached answer) likewise.
         world = self.world if isinstance(self.world, str) else json.dumps(self.world, separators=(",", ":"))
-        rest = json.dumps({k: getattr(self, k) for k in _BODY_FIELDS if k != "world"}, separators=(",", ":"))
-        body = '{"world":' + world + "," + rest[1:]
+        raw = {k: v for k in _SPLICED if isinstance(v := getattr(self, k), RawJSON)}
+        rest = json.dumps({k: getattr(self, k) for k in _BODY_FIELDS if k != "world" and k not in raw}, separators=(",", ":"))
+        body = '{"world":' + world + "," + "".join(f'"{k}":{v},' for k, v in raw.items()) + rest[1:]
         values = {"cached": int(self.cached), "valid": int(self.valid), "body": body}
         return tuple(values[c] if c in values else getattr(self, c) for c in _COLUMNS)
 

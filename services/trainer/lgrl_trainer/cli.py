@@ -14,6 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("lgrl_trainer.evaluate", "evaluate an agent or the planner alone (--agent scripted)"),
     "bench": ("lgrl_trainer.bench", "throughput figures: env, rollout, training, planner"),
     "visualize": ("lgrl_trainer.visualize", "one episode as a GIF, the mission and the current subgoal on each frame"),
+    "plot": ("lgrl_trainer.plot", "learning curves (mean and spread over seeds against frames) as PNG + CSV"),
 }
 
 

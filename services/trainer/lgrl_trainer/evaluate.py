@@ -195,9 +195,6 @@ def run(args: argparse.Namespace) -> int:
     except (KeyError, ValueError) as exc:
         print(f"lgrl-trainer eval: {exc}", file=sys.stderr)
         return 2
-    import gymnasium as gym
-    import minigrid  # noqa: F401  (registers the envs)
-
     from lgrl_trainer.config import ENV_ALIASES
 
     unknown = [e for e in env_ids if e not in gym.registry]

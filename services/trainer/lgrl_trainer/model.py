@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from lgrl_trainer.config import ModelConfig
@@ -70,7 +71,15 @@ class ACModel(nn.Module):
 
     def _image_features(self, image: torch.Tensor) -> torch.Tensor:
         x = image.permute(0, 3, 1, 2).float()
-        return self.image_conv(x).flatten(1)
+        conv = self.image_conv
+        h = conv[:5](x)  # (B, 32, 2, 2) on a 7x7 view
+        last = conv[5]
+        if h.shape[2:] != last.kernel_size:
+            return conv[5:](h).flatten(1)
+        # The last conv's kernel covers its whole input: it is a linear layer on the flattened
+        # input (the same weights, the same (c, y, x) order), which runs a good deal faster on a
+        # CPU than a 1x1-output convolution, forward and backward.
+        return torch.relu(F.linear(h.flatten(1), last.weight.flatten(1), last.bias))
 
     def text_features(self, text: torch.Tensor, text_id: torch.Tensor | None = None) -> torch.Tensor:
         """GRU state after the last real token of each row of `text` (B, L) -> (B, text_hidden).

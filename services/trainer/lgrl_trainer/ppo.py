@@ -34,13 +34,16 @@ class PPO:
         # fused: one kernel for all parameters instead of a Python loop over them
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
         self.generator = torch.Generator().manual_seed(0)
+        self._params = [p for p in model.parameters() if p.requires_grad]
 
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         cfg = self.cfg
         logits, values = self.model.forward_sequence(batch.obs, batch.memory, batch.masks)
-        dist = torch.distributions.Categorical(logits=logits)
-        log_probs = dist.log_prob(batch.actions)
-        entropy = dist.entropy().mean()
+        # Categorical's log_prob and entropy, written out: the distribution object validates
+        # its arguments and normalises the logits again on every minibatch.
+        all_log_probs = torch.log_softmax(logits, dim=1)
+        log_probs = all_log_probs.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
+        entropy = -(all_log_probs.exp() * all_log_probs).sum(1).mean()
 
         adv = batch.advantages
         if cfg.norm_adv:
@@ -73,7 +76,7 @@ class PPO:
             loss, info = self.loss(batch)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norms.append(nn.utils.clip_grad_norm_(self.model.parameters(), cfg.max_grad_norm))
+            grad_norms.append(nn.utils.clip_grad_norm_(self._params, cfg.max_grad_norm, foreach=True))
             self.optimizer.step()
             for k, v in info.items():
                 sums[k] = sums.get(k, 0) + v

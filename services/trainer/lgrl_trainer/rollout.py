@@ -242,7 +242,11 @@ class CollectorProcess:
         while not self._conn.poll(1.0):
             if not self.process.is_alive():
                 raise CollectorFailed("CollectorDied", f"the collector process exited with code {self.process.exitcode}")
-        msg = self._conn.recv()
+        try:
+            msg = self._conn.recv()
+        except (EOFError, ConnectionResetError) as exc:  # it died mid-answer
+            self.process.join(timeout=5)
+            raise CollectorFailed("CollectorDied", f"the collector process exited with code {self.process.exitcode} ({exc!r})") from exc
         self._busy = False
         if msg[0] == "error":
             raise CollectorFailed(msg[1], msg[2])

@@ -20,6 +20,7 @@ import numpy as np
 
 from lgrl_shared.schemas import PlanError, PlanRequest
 from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
+from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.rewards import reward_mode_for
 from lgrl_trainer.tracker import SubgoalTracker
@@ -28,6 +29,13 @@ log = logging.getLogger(__name__)
 
 # Rounds of planning per vector step: a round re-asks for envs whose new subgoal already held.
 MAX_PLAN_ROUNDS = 4
+
+
+def make_env(env_id: str):
+    """The unwrapped Minigrid env the trainer steps, with the fast, bit-identical observation."""
+    env = gym.make(env_id).unwrapped
+    install_fast_obs(env)
+    return env
 
 
 def encode_text(text: str, max_len: int) -> np.ndarray:
@@ -106,7 +114,7 @@ class EnvSlots:
         if uses_subgoals(self.method) and self.planner is None:
             raise ValueError(f"method {self.method!r} needs a planner")
         n = len(self.env_ids)
-        self.envs = [gym.make(env_id).unwrapped for env_id in self.env_ids]
+        self.envs = [make_env(env_id) for env_id in self.env_ids]
         self.trackers: list[SubgoalTracker] | None = None
         if uses_subgoals(self.method):
             self.trackers = [
