@@ -104,3 +104,16 @@ def test_agent_and_checkpoint_exclude_each_other(tmp_path: Path) -> None:
 def test_unknown_env_says_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     assert main(["visualize", "--agent", "scripted", "--env", "MiniGrid-Nope-v0", "--out", str(tmp_path / "x.gif")]) == 2
     assert "MiniGrid-Nope-v0" in caplog.text
+
+
+def test_cli_films_a_trained_checkpoint(tmp_path: Path) -> None:
+    """--checkpoint: a (briefly) trained lgrl policy acts; every frame is written."""
+    run_dir = tmp_path / "run"
+    rc = main(["train", "--env", "MiniGrid-DoorKey-5x5-v0", "--method", "lgrl", "--frames", "512", "--num-envs", "8",
+               "--rollout-len", "32", "--no-concurrent", "--no-tensorboard", "--run-dir", str(run_dir)])  # fmt: skip
+    assert rc == 0
+    out = tmp_path / "policy.gif"
+    rc = main(["visualize", "--checkpoint", str(run_dir), "--env", "MiniGrid-DoorKey-5x5-v0", "--seed", "0",
+               "--max-steps", "20", "--tile-size", "8", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    assert len(frames_of(out)) == 21  # 20 actions (cut short at --max-steps) and the last state

@@ -325,7 +325,11 @@ def run(args: argparse.Namespace) -> int:
         if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
             log.error("%s already holds a run: pass --resume to continue it, or choose another --run-dir", run_dir)
             return 2
-        cfg = config_from_args(args)
+        try:
+            cfg = config_from_args(args)
+        except ValueError as exc:  # settings that do not fit together: say which, no traceback
+            log.error("lgrl-trainer train: %s", exc)
+            return 2
         run_id = new_run_id()
         write_run_file(run_dir, run_id, cfg.to_dict())
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",

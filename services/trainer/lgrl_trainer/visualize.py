@@ -143,7 +143,7 @@ def _scripted_agent(observability: str) -> Agent:
     return ScriptedExecutor(observability=observability)
 
 
-def _policy_agent(run_dir: str, env_id: str) -> Agent:
+def _policy_agent(run_dir: str, seed: int) -> Agent:
     try:
         from lgrl_trainer.policy_agent import PolicyAgent
     except ModuleNotFoundError as exc:
@@ -153,7 +153,8 @@ def _policy_agent(run_dir: str, env_id: str) -> Agent:
                              "use --agent scripted") from exc
     if not Path(run_dir).is_dir():
         raise VisualizeError(f"--checkpoint {run_dir}: no such run dir (give the --run-dir of `lgrl-trainer train`)")
-    return PolicyAgent.from_run_dir(run_dir, env_id=env_id)
+    # sampled actions, as in training and as `eval` does by default (greedy policies can loop)
+    return PolicyAgent(run_dir, greedy=False, seed=seed)
 
 
 def _planner(args: argparse.Namespace, run_id: str) -> Planner:
@@ -195,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     env_id = resolve_env_id(args.env)
     run_id = f"visualize-{env_id}-seed{args.seed}"[:128]
     try:
-        agent = _scripted_agent(args.subgoals) if args.agent == "scripted" else _policy_agent(args.checkpoint, env_id)
+        agent = _scripted_agent(args.subgoals) if args.agent == "scripted" else _policy_agent(args.checkpoint, args.seed)
         env = make_env(env_id, args.tile_size, args.max_steps)
         planner = _planner(args, run_id)
     except VisualizeError as exc:
