@@ -203,14 +203,13 @@ def test_planner_command_serves_and_passes_its_healthcheck(compose: dict, tmp_pa
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=30).returncode != 0
 
 
-@pytest.mark.skipif(importlib.util.find_spec("lgrl_trainer.train") is None, reason="lgrl_trainer.train not built yet")
 def test_trainer_command_is_a_valid_train_command(compose: dict) -> None:
     from lgrl_trainer.cli import build_parser
 
     script = interpolate(trainer_shell_command(compose["services"]["trainer"]))
     words = shlex.split(script.replace("${HOSTNAME}", "3f2a9c1b7d4e"))
     assert words[:3] == ["exec", "lgrl-trainer", "train"]
-    args = build_parser().parse_args(words[2:])
+    args = build_parser(words[2:]).parse_args(words[2:])
     assert args.command == "train"
     assert args.planner_url == "http://planner:8000"
     assert args.run_dir == "/runs/3f2a9c1b7d4e"

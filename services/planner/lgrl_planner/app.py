@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -108,6 +109,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         service = PlannerService(settings, cache, traces, metrics)
         app.state.service = service
         retention = asyncio.create_task(_retention_loop(traces, settings.trace_retention_interval_s))
+        # What exists now (modules, the app, its schemas) lives as long as the process: keep it out
+        # of the garbage collector's full collections, which visit every tracked object and would
+        # otherwise stall requests for tens of milliseconds now and then.
+        gc.collect()
+        gc.freeze()
         log.info("planner ready: backend %s, fallbacks %s, data under %s", settings.backend, settings.fallbacks, settings.data_dir)
         try:
             yield

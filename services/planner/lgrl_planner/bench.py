@@ -233,7 +233,7 @@ async def run_pass(clients: _Clients, server_pid: int | None, path: str, bodies:
 
 def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
 
 
 def _encode(value: Any) -> bytes:
@@ -286,13 +286,19 @@ def report(figures: dict[str, Any]) -> str:
             f"    cache misses: {f['batch_miss_decisions_per_s']:8.0f} decisions/s   {cost('batch_miss')}",
             f"    cache hits:   {f['batch_hit_decisions_per_s']:8.0f} decisions/s   {cost('batch_hit')}   (target >= 2000)",
             f"  /v1/plan, {f['plan_clients']} concurrent clients, {f['plan_requests']} requests per pass:",
-            f"    cache misses: p50 {f['plan_miss_p50_ms']:6.1f} ms   p99 {f['plan_miss_p99_ms']:6.1f} ms   "
-            f"{f['plan_miss_decisions_per_s']:6.0f}/s   {cost('plan_miss')}",
-            f"    cache hits:   p50 {f['plan_hit_p50_ms']:6.1f} ms   p99 {f['plan_hit_p99_ms']:6.1f} ms   "
-            f"{f['plan_hit_decisions_per_s']:6.0f}/s   {cost('plan_hit')}   (target p99 < 50 ms)",
-            f"  answers marked cached: batch {f['batch_miss_cached']} then {f['batch_hit_cached']}, "
-            f"plan {f['plan_miss_cached']} then {f['plan_hit_cached']}; cache stats of the serving worker: "
-            f"{f['cache_hits']} hits, {f['cache_misses']} misses",
+            (
+                f"    cache misses: p50 {f['plan_miss_p50_ms']:6.1f} ms   p99 {f['plan_miss_p99_ms']:6.1f} ms   "
+                f"{f['plan_miss_decisions_per_s']:6.0f}/s   {cost('plan_miss')}"
+            ),
+            (
+                f"    cache hits:   p50 {f['plan_hit_p50_ms']:6.1f} ms   p99 {f['plan_hit_p99_ms']:6.1f} ms   "
+                f"{f['plan_hit_decisions_per_s']:6.0f}/s   {cost('plan_hit')}   (target p99 < 50 ms)"
+            ),
+            (
+                f"  answers marked cached: batch {f['batch_miss_cached']} then {f['batch_hit_cached']}, "
+                f"plan {f['plan_miss_cached']} then {f['plan_hit_cached']}; cache stats of the serving worker: "
+                f"{f['cache_hits']} hits, {f['cache_misses']} misses"
+            ),
         ]
     )
 

@@ -104,8 +104,8 @@ def cache_key(
 class CachedAnswer:
     """What a hit gives back: enough to answer and to point at the decision it came from.
 
-    The memory tier hands the same object to every hit on its key, so the forms a hit needs
-    (validated models for the response, JSON text for the trace) are built once, on first use.
+    A hit needs it as models (the response) and as JSON text (the trace): both are built on
+    first use; the memory tier keeps the text, so a hit from memory does not encode it again.
     """
 
     subgoal: dict[str, Any]
@@ -154,28 +154,37 @@ class SingleFlightTimeout(TimeoutError):
     """Another process held the decision past this request's deadline."""
 
 
+# What the memory tier keeps of an answer: (subgoal JSON, plan JSON, backend, model, trace id,
+# expiry as unix time or None). A plain tuple of strings and numbers, because the garbage collector
+# stops tracking such a tuple: a full collection visits every tracked object, and 20,000 answers
+# kept as dicts and models made each one last a few hundred milliseconds, a latency spike.
+_Entry = tuple[str, str, str, "str | None", str, "float | None"]
+
+
 class _MemoryTier:
-    """A bounded LRU of answers with their expiry (unix time, or None for none)."""
+    """A bounded LRU of answers with their expiry."""
 
     def __init__(self, max_entries: int) -> None:
         self.max_entries = max_entries
-        self._entries: OrderedDict[str, tuple[CachedAnswer, float | None]] = OrderedDict()
+        self._entries: OrderedDict[str, _Entry] = OrderedDict()
 
     def get(self, key: str) -> CachedAnswer | None:
         entry = self._entries.get(key)
         if entry is None:
             return None
-        answer, expires = entry
+        subgoal_json, plan_json, backend, model, trace_id, expires = entry
         if expires is not None and expires <= time.time():
             del self._entries[key]
             return None
         self._entries.move_to_end(key)
+        answer = CachedAnswer(json.loads(subgoal_json), json.loads(plan_json), backend, model, trace_id)
+        answer.__dict__.update(subgoal_json=subgoal_json, plan_json=plan_json)  # the cached_property values
         return answer
 
     def put(self, key: str, answer: CachedAnswer, expires: float | None) -> None:
         if self.max_entries <= 0:
             return
-        self._entries[key] = (answer, expires)
+        self._entries[key] = (answer.subgoal_json, answer.plan_json, answer.backend, answer.model, answer.trace_id, expires)
         self._entries.move_to_end(key)
         if len(self._entries) > self.max_entries:
             self._entries.popitem(last=False)

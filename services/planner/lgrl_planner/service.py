@@ -6,8 +6,8 @@ once (in this process or, for chains that call a network, another --workers proc
 chain call. The description and the cache key are computed once per distinct situation: a
 bounded memo keyed by the world less its step counters and the history keeps them, since both
 are pure functions of those (and of the chain), so an agent back in a known situation pays
-neither describe() nor the key's hashing again. The chain's answer is
-checked against the world with the subgoal grammar; only valid answers are cached. Every
+neither describe() nor the key's hashing again. The chain's answer is checked against the
+world with the subgoal grammar; only valid answers are cached. Every
 decision, hit, miss or failure, is queued to the trace store as its answer goes out; reads of
 the store wait for what was queued before them, so a trace id in a response can be read back.
 """
@@ -48,15 +48,20 @@ class _Prepared:
 
     def __init__(self, max_entries: int) -> None:
         self.max_entries = max_entries
-        self._entries: OrderedDict[tuple[str, str, tuple[Subgoal, ...]], tuple[str, str]] = OrderedDict()
+        self._entries: OrderedDict[tuple[Any, ...], tuple[str, str]] = OrderedDict()
 
-    def get(self, memo_key: tuple[str, str, tuple[Subgoal, ...]]) -> tuple[str, str] | None:
+    @staticmethod
+    def memo_key(backend: str, planned_world: str, history: Sequence[Subgoal]) -> tuple[Any, ...]:
+        # Tuples of strings only: the garbage collector stops tracking those (see cache._Entry).
+        return (backend, planned_world, tuple((h.verb, h.object.type, h.object.color, h.text) for h in history))
+
+    def get(self, memo_key: tuple[Any, ...]) -> tuple[str, str] | None:
         found = self._entries.get(memo_key)
         if found is not None:
             self._entries.move_to_end(memo_key)
         return found
 
-    def put(self, memo_key: tuple[str, str, tuple[Subgoal, ...]], value: tuple[str, str]) -> None:
+    def put(self, memo_key: tuple[Any, ...], value: tuple[str, str]) -> None:
         self._entries[memo_key] = value
         if len(self._entries) > self.max_entries:
             self._entries.popitem(last=False)
@@ -153,7 +158,7 @@ class PlannerService:
             return PlanError(error="unknown or unusable backend", detail=str(exc), status=422)
         name = request.backend or self.settings.backend
         planned = planned_world_json(request.world)
-        memo_key = (name, planned, tuple(request.history))
+        memo_key = _Prepared.memo_key(name, planned, request.history)
         prepared = self._prepared.get(memo_key)
         if prepared is None:
             description = describe(request.world)
@@ -167,8 +172,8 @@ class PlannerService:
         """Answer from a cached (or another caller's) decision: no backend is called."""
         trace_id = uuid.uuid4().hex
         latency_ms = (time.perf_counter() - item.t0) * 1000.0
-        # The models and the JSON text of a cached answer are built once per answer (CachedAnswer);
-        # pydantic takes model instances as they are, without validating them again.
+        # The trace takes the cached answer's JSON text as it is (the memory tier keeps that text);
+        # the response takes its models, which pydantic accepts without validating them again.
         response = PlanResponse(
             subgoal=hit.subgoal_model, plan=list(hit.plan_models), backend=hit.backend, cached=True, trace_id=trace_id, latency_ms=latency_ms
         )
@@ -203,7 +208,7 @@ class PlannerService:
 
         deadline = time.monotonic() + self.settings.total_deadline_s
         try:
-            shared, reused = await self.cache.single_flight(item.key, compute, deadline=deadline, across_processes=not local)
+            shared, _ = await self.cache.single_flight(item.key, compute, deadline=deadline, across_processes=not local)
         except SingleFlightTimeout as exc:
             return self._failure(item, 503, "planner busy", str(exc))
         if own:
