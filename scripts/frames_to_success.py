@@ -11,10 +11,14 @@ import json
 from pathlib import Path
 
 
-def frames_to(rows: list[dict[str, str]], threshold: float) -> int | None:
-    """Frames at the first update whose rolling success rate reaches `threshold`, else None."""
+MIN_EPISODES = 200  # the trainer's rolling window (curriculum_window): a full window, not 1 lucky episode
+
+
+def frames_to(rows: list[dict[str, str]], threshold: float, min_episodes: int = MIN_EPISODES) -> int | None:
+    """Frames at the first update whose rolling success rate over a full window of episodes
+    reaches `threshold`, else None."""
     for row in rows:
-        if float(row["charts/success_rate"]) >= threshold:
+        if int(row["charts/episodes"]) >= min_episodes and float(row["charts/success_rate"]) >= threshold:
             return int(row["frames"])
     return None
 

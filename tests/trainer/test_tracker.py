@@ -274,3 +274,39 @@ def test_plan_failure_defers_the_next_ask_with_backoff() -> None:
             asked_at.append(st.episode_steps)
             tracker.plan_failed()
     assert asked_at == [4, 12]
+
+
+def _facing(env, target: tuple[int, int]) -> None:
+    """Put the agent on a free cell next to `target`, facing it."""
+    u = env.unwrapped
+    for d, (dx, dy) in enumerate([(1, 0), (0, 1), (-1, 0), (0, -1)]):
+        x, y = target[0] - dx, target[1] - dy
+        if u.grid.get(x, y) is None:
+            u.agent_pos, u.agent_dir = (x, y), d
+            return
+    raise AssertionError(f"no free cell next to {target}")
+
+
+def test_a_repeated_subgoal_pays_only_once() -> None:
+    """Undoing progress (drop the key, pick it up again) must not pay the pick-up twice."""
+    env = gym.make("MiniGrid-DoorKey-5x5-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    key_pos = next((x, y) for x in range(u.width) for y in range(u.height)
+                   if u.grid.get(x, y) is not None and u.grid.get(x, y).type == "key")  # fmt: skip
+    _facing(env, key_pos)
+    obs = u.gen_obs()
+    tracker = SubgoalTracker(reward_mode="lgrl", observability="full")
+    tracker.reset(env, obs)
+    pick, drop = make_subgoal("pick_up", "key", "yellow"), make_subgoal("drop", "key", "yellow")
+    rest = [make_subgoal("open", "door", "yellow"), make_subgoal("go_to", "goal")]
+    rewards = []
+    for subgoal, action in [(pick, A.pickup), (drop, A.drop), (pick, A.pickup)]:
+        assert not tracker.set_plan(subgoal, [subgoal, *rest])
+        obs, reward, terminated, truncated, _ = env.step(action)
+        st = tracker.step(env, obs, reward, terminated, truncated)
+        assert st.completed == subgoal
+        rewards.append(st.reward)
+    assert rewards[0] > 0 and rewards[1] > 0
+    assert rewards[2] == 0.0
+    assert tracker.subgoals_done == 3

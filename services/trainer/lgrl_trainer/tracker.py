@@ -119,6 +119,7 @@ class SubgoalTracker:
         self.episode_steps = 0
         self._retry_at: int | None = None
         self._failures = 0
+        self._paid: set[tuple[str, str, str | None]] = set()
 
     # -- episode boundaries -------------------------------------------------------------------
 
@@ -146,6 +147,7 @@ class SubgoalTracker:
         self.episode_steps = int(env_u.step_count)
         self._retry_at = None
         self._failures = 0
+        self._paid = set()
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -270,18 +272,30 @@ class SubgoalTracker:
     # -- internals ------------------------------------------------------------------------------
 
     def _complete(self, subgoal: Subgoal, pay: bool) -> float:
-        """Record the completion of the current subgoal; its LGRL share if `pay`, else 0."""
+        """Record the completion of the current subgoal; its LGRL share if `pay`, else 0.
+
+        Each distinct subgoal pays at most once per episode. Without that rule the agent learns to
+        undo its progress (drop the key, pick it up again: the planner re-issues the subgoal) and
+        collects subgoal rewards without end; a 2M-frame UnlockPickup run did exactly that, at 26
+        completions per episode. i and n count distinct subgoals only (paid or instantly complete),
+        so repeats do not stretch T_i.
+        """
         env_u = base_env(self._env)
-        i = self.subgoals_done + 1
-        # n = completed before this one + the remaining plan, which still starts with this one.
-        n = self.subgoals_done + len(self._plan)
-        share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg) if pay else 0.0
+        key = (subgoal.verb, subgoal.object.type, subgoal.object.color)
+        share = 0.0
+        if key not in self._paid:
+            i = len(self._paid) + 1
+            # n = subgoals counted before this one + the remaining plan, which still starts with it.
+            n = len(self._paid) + len(self._plan)
+            if pay:
+                share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg)
+            self._paid.add(key)
         self.history.append(subgoal)
         self._retry_at = None
-        self.subgoals_done = i
+        self.subgoals_done += 1
         self._plan = self._plan[1:]
         self._check = None
-        self.needs_plan = self.planning and i < self.max_subgoals
+        self.needs_plan = self.planning and self.subgoals_done < self.max_subgoals
         return share
 
     @staticmethod
