@@ -20,7 +20,7 @@ images are bit-identical to Minigrid's over random episodes of many envs.
 from __future__ import annotations
 
 import types
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 from minigrid.core.constants import OBJECT_TO_IDX
@@ -34,7 +34,7 @@ _EMPTY = OBJECT_TO_IDX["empty"]
 _OUTSIDE = Wall()
 
 
-@lru_cache(maxsize=None)
+@cache
 def view_table(view: int) -> tuple[tuple[tuple[int, int], ...], ...]:
     """For each agent_dir 0..3, the slice coordinates (i, j) of the cell shown at view index
     k = y * view + x, as gen_obs_grid's rotations place it (found by running them)."""
@@ -50,7 +50,7 @@ def view_table(view: int) -> tuple[tuple[tuple[int, int], ...], ...]:
     return tuple(tables)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _image_order(view: int) -> tuple[int, ...]:
     # The image is indexed [x, y] (Grid.encode's layout): byte block b holds view cell order[b].
     return tuple(y * view + x for x in range(view) for y in range(view))

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 import numpy as np
-
 from lgrl_shared.schemas import PlanError, PlanRequest
+
 from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
