@@ -4,11 +4,8 @@ port and a temporary data dir, stopped (and its output shown on failure) at the 
 from __future__ import annotations
 
 import os
-import shutil
 import signal
-import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -17,22 +14,7 @@ from pathlib import Path
 
 import httpx
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def console_script(name: str) -> str:
-    """The venv's console script beside this interpreter, else the one on PATH."""
-    beside = Path(sys.executable).with_name(name)
-    if beside.exists():
-        return str(beside)
-    found = shutil.which(name)
-    if found is None:
-        raise FileNotFoundError(f"{name} is not installed: run `make install`")
-    return found
+from lgrl_trainer.planner_process import console_script, free_port  # noqa: F401  (re-exported to the tests)
 
 
 @dataclass
