@@ -35,8 +35,6 @@ import logging
 import multiprocessing as mp
 import os
 import platform
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -48,6 +46,7 @@ import numpy as np
 import torch
 
 from lgrl_trainer.config import TrainConfig
+from lgrl_trainer.planner_process import PlannerProcess
 
 log = logging.getLogger(__name__)
 
@@ -237,55 +236,6 @@ def raw_env_fps_workers(env_id: str, num_envs: int, steps: int, seed: int) -> fl
 # -- the planner service --------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class PlannerServer:
-    """`lgrl-planner serve` (rule backend) on a free loopback port with a temporary data dir."""
-
-    def __init__(self, data_dir: Path, start_timeout_s: float = 60.0) -> None:
-        self.data_dir = data_dir
-        self.start_timeout_s = start_timeout_s
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> PlannerServer:
-        import httpx
-
-        cmd = [sys.executable, "-m", "lgrl_planner.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-               "--backend", "rule", "--data-dir", str(self.data_dir), "--log-level", "WARNING"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + self.start_timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"lgrl-planner serve exited with code {self.proc.returncode}: "
-                                   f"{self.proc.stderr.read().decode()[-2000:]}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        self.__exit__()
-        raise RuntimeError(f"lgrl-planner serve did not answer /healthz on {self.url} within {self.start_timeout_s:.0f} s")
-
-    def rss_mib(self) -> float:
-        return _vm_hwm_kib(self.proc.pid) / 1024 if self.proc is not None else 0.0
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-
 # -- rollouts and training ------------------------------------------------------------------------
 
 
@@ -468,7 +418,7 @@ def run_bench(s: BenchSettings, work_dir: Path) -> dict:
     out["raw_env_fps_workers"] = raw_env_fps_workers(s.env, s.num_envs, s.raw_steps, s.seed)
 
     runs: dict[str, list[TrainFigures]] = {"base": [], "lgrl": []}
-    with PlannerServer(work_dir / "planner-data") as planner:
+    with PlannerProcess(work_dir / "planner-data") as planner:
         with ChildPeaks(exclude={planner.proc.pid}) as children:
             for k in range(s.repeats):
                 for method in ("base", "lgrl") if k % 2 == 0 else ("lgrl", "base"):
@@ -482,7 +432,7 @@ def run_bench(s: BenchSettings, work_dir: Path) -> dict:
         log.info("rollout only: %d rollouts per method", s.rollouts)
         out["rollout_fps_base"] = rollout_fps(s, "base", None)
         out["rollout_fps_lgrl"] = rollout_fps(s, "lgrl", planner.url)
-        out["planner_rss_mib"] = round(planner.rss_mib(), 1)
+        out["planner_rss_mib"] = round(planner.peak_rss_mib(), 1)
     log.info("component times (base, in this process)")
     out["components"] = component_times(s)
 

@@ -93,15 +93,22 @@ class PlannerProcess:
 
     def rss_mib(self) -> float:
         """Resident memory of the planner process now (Linux /proc), 0 if it is not running."""
+        return self._status_kib("VmRSS:") / 1024
+
+    def peak_rss_mib(self) -> float:
+        """Peak resident memory of the planner process so far (VmHWM), 0 if it is not running."""
+        return self._status_kib("VmHWM:") / 1024
+
+    def _status_kib(self, field: str) -> int:
         if self.proc is None or self.proc.poll() is not None:
-            return 0.0
+            return 0
         try:
             for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
+                if line.startswith(field):
+                    return int(line.split()[1])
         except OSError:
             pass
-        return 0.0
+        return 0
 
     def stop(self, grace_s: float = 15.0) -> None:
         proc = self.proc
