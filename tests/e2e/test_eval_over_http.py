@@ -21,23 +21,14 @@ from typing import Any
 import httpx
 import pytest
 
+from lgrl_trainer.config import GROUNDING_ENVS
 from planner_server import PlannerProcess, console_script, running_planner  # tests/e2e helper
 
 # The grounding issue's envs (the Makefile's SCRIPTED_ENVS, its full 1000-seed scripted check) up to
 # KeyCorridorS3R3: the larger KeyCorridors (S4R3-S6R3) cost as much again as all of these together
 # and exercise no other part of the wire; tests/trainer/test_scripted_eval.py runs them in-process.
-ENVS = [
-    "MiniGrid-GoToDoor-8x8-v0",
-    "MiniGrid-GoToObject-8x8-N2-v0",
-    "BabyAI-GoToObj-v0",
-    "MiniGrid-KeyCorridorS3R1-v0",
-    "MiniGrid-KeyCorridorS3R2-v0",
-    "MiniGrid-KeyCorridorS3R3-v0",
-    "MiniGrid-UnlockPickup-v0",
-    "MiniGrid-BlockedUnlockPickup-v0",
-    "MiniGrid-DoorKey-8x8-v0",
-    "MiniGrid-Unlock-v0",
-]
+LARGE_KEYCORRIDORS = ("MiniGrid-KeyCorridorS4R3-v0", "MiniGrid-KeyCorridorS5R3-v0", "MiniGrid-KeyCorridorS6R3-v0")
+ENVS = [e for e in GROUNDING_ENVS if e not in LARGE_KEYCORRIDORS]
 EPISODES = 20
 SEED = 3000  # away from the 0-999 of the full check and the 1000+ of tests/trainer
 TABLE = ("success_rate", "avg_steps", "planner_calls_per_episode")

@@ -7,23 +7,9 @@ import pytest
 from lgrl_shared.grammar import COLORED_TYPES, VERB_OBJECT_TYPES, canonical_text
 from lgrl_shared.schemas import COLORS, OBJECT_TYPES, VERBS, ObjectRef
 from lgrl_shared.vocab import PAD_ID, UNK_ID, VOCAB, VOCAB_VERSION, WORDS, Vocabulary, tokenize
+from lgrl_trainer.config import GROUNDING_ENVS
 
-MISSION_ENVS = [
-    "MiniGrid-GoToDoor-8x8-v0",
-    "MiniGrid-GoToObject-8x8-N2-v0",
-    "BabyAI-GoToObj-v0",
-    "MiniGrid-KeyCorridorS3R1-v0",
-    "MiniGrid-KeyCorridorS3R2-v0",
-    "MiniGrid-KeyCorridorS3R3-v0",
-    "MiniGrid-KeyCorridorS4R3-v0",
-    "MiniGrid-KeyCorridorS5R3-v0",
-    "MiniGrid-KeyCorridorS6R3-v0",
-    "MiniGrid-UnlockPickup-v0",
-    "MiniGrid-BlockedUnlockPickup-v0",
-    "MiniGrid-DoorKey-5x5-v0",
-    "MiniGrid-DoorKey-8x8-v0",
-    "MiniGrid-Unlock-v0",
-]
+MISSION_ENVS = sorted({*GROUNDING_ENVS, "MiniGrid-DoorKey-5x5-v0"})
 
 
 # The two biggest KeyCorridors draw their missions with the same code as S3R3 and S4R3 (1000 seeds

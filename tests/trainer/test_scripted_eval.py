@@ -11,25 +11,12 @@ import json
 import pytest
 
 from lgrl_trainer.cli import main
+from lgrl_trainer.config import GROUNDING_ENVS
 from lgrl_trainer.evaluate import evaluate_env, wilson_interval
 from lgrl_trainer.executor import ScriptedExecutor
 from lgrl_trainer.local_planner import LocalPlanner
 
-ENVS = [
-    "MiniGrid-GoToDoor-8x8-v0",
-    "MiniGrid-GoToObject-8x8-N2-v0",
-    "BabyAI-GoToObj-v0",
-    "MiniGrid-KeyCorridorS3R1-v0",
-    "MiniGrid-KeyCorridorS3R2-v0",
-    "MiniGrid-KeyCorridorS3R3-v0",
-    "MiniGrid-KeyCorridorS4R3-v0",
-    "MiniGrid-KeyCorridorS5R3-v0",
-    "MiniGrid-KeyCorridorS6R3-v0",
-    "MiniGrid-UnlockPickup-v0",
-    "MiniGrid-BlockedUnlockPickup-v0",
-    "MiniGrid-DoorKey-8x8-v0",
-    "MiniGrid-Unlock-v0",
-]
+ENVS = list(GROUNDING_ENVS)
 EPISODES = 40  # per env and observability: 26 runs stay within the suite's time budget
 SEED = 1000  # seeds beyond the 0-999 of the full check, so the two do not overlap
 

@@ -30,6 +30,24 @@ ENV_ALIASES: dict[str, str] = {
 }
 
 
+# The envs of the grounding issue's scripted check (`make scripted-eval`, tests/trainer/test_scripted_eval.py).
+GROUNDING_ENVS: tuple[str, ...] = (
+    "MiniGrid-GoToDoor-8x8-v0",
+    "MiniGrid-GoToObject-8x8-N2-v0",
+    "BabyAI-GoToObj-v0",
+    "MiniGrid-KeyCorridorS3R1-v0",
+    "MiniGrid-KeyCorridorS3R2-v0",
+    "MiniGrid-KeyCorridorS3R3-v0",
+    "MiniGrid-KeyCorridorS4R3-v0",
+    "MiniGrid-KeyCorridorS5R3-v0",
+    "MiniGrid-KeyCorridorS6R3-v0",
+    "MiniGrid-UnlockPickup-v0",
+    "MiniGrid-BlockedUnlockPickup-v0",
+    "MiniGrid-DoorKey-8x8-v0",
+    "MiniGrid-Unlock-v0",
+)
+
+
 def resolve_env_id(name: str) -> str:
     """Full gymnasium id of a short name from ENV_ALIASES; full ids pass through."""
     return ENV_ALIASES.get(name.strip(), name.strip())
