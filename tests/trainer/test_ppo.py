@@ -64,6 +64,29 @@ def test_update_raises_the_probability_of_advantaged_actions() -> None:
     assert stats.entropy > 0 and stats.grad_norm > 0
 
 
+@pytest.mark.parametrize("env_id", ENVS)
+def test_parallel_branches_give_the_same_update(env_id: str) -> None:
+    import copy
+
+    cfg, model, buf = _collect(env_id)
+    twin = copy.deepcopy(model)
+    serial, parallel = PPO(model, cfg.ppo), PPO(twin, cfg.ppo, parallel_branches=True)
+    assert parallel._pool is not None
+    a, b = serial.update(buf), parallel.update(buf)
+    parallel.close()
+    assert vars(a) == pytest.approx(vars(b), rel=1e-5, abs=1e-7)
+    for (name, p), q in zip(model.named_parameters(), twin.parameters()):
+        assert torch.allclose(p, q, atol=1e-6), name
+
+
+def test_parallel_branches_is_a_no_op_without_text() -> None:
+    from lgrl_trainer.model import ACModel
+
+    cfg, model, _ = _collect(ENVS[0], n=1, steps=32)
+    blind = ACModel(model.cfg, use_text=False)
+    assert PPO(blind, cfg.ppo, parallel_branches=True)._pool is None
+
+
 def _first_obs(buf: RolloutBuffer):
     from lgrl_trainer.model import Obs
 

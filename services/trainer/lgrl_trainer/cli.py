@@ -39,9 +39,21 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s{process}: %(message)s"
+
+
+def configure_logging(level: str | int, process: str = "") -> None:
+    """The trainer's log format; httpx's one line per request (INFO) only at DEBUG, since the
+    planner statistics in every update's log row already count the calls."""
+    logging.basicConfig(level=level.upper() if isinstance(level, str) else level,
+                        format=LOG_FORMAT.format(process=f"[{process}]" if process else ""))
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        logging.getLogger("httpx").setLevel(logging.WARNING)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser(argv).parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     return int(importlib.import_module(args._module).run(args) or 0)
 
 

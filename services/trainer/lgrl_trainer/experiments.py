@@ -728,7 +728,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-level", default="INFO")
     add_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from lgrl_trainer.cli import configure_logging
+
+    configure_logging(args.log_level)
     return run(args)
 
 

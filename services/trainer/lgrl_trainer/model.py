@@ -98,15 +98,13 @@ class ACModel(nn.Module):
         last = out[torch.arange(uniq.shape[0]), lengths - 1]
         return last[inverse]
 
-    def _heads(
-        self, memory_out: torch.Tensor, obs: Obs, text_feat: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        if text_feat is not None:
-            pass
-        elif self.use_text:
-            text_feat = self.text_features(obs.text, obs.text_id)
-        else:
-            text_feat = memory_out.new_zeros(memory_out.shape[0], self.cfg.text_hidden)
+    def _text_or_zeros(self, obs: Obs, rows: int) -> torch.Tensor:
+        if self.use_text:
+            return self.text_features(obs.text, obs.text_id)
+        return torch.zeros(rows, self.cfg.text_hidden)
+
+    def heads(self, memory_out: torch.Tensor, text_feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actor logits (B, A) and critic values (B,) from the two branches' features."""
         emb = torch.cat([memory_out, text_feat], dim=1)
         return self.actor(emb), self.critic(emb).squeeze(1)
 
@@ -123,7 +121,9 @@ class ACModel(nn.Module):
         h, c = memory.chunk(2, dim=1)
         x = self._image_features(obs.image).unsqueeze(1)
         out, (h, c) = self.memory_rnn(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
-        logits, value = self._heads(out[:, 0], obs, text_features)
+        if text_features is None:
+            text_features = self._text_or_zeros(obs, out.shape[0])
+        logits, value = self.heads(out[:, 0], text_features)
         return logits, value, torch.cat([h[0], c[0]], dim=1)
 
     # -- recurrence chunks (PPO update) ---------------------------------------------------
@@ -137,10 +137,14 @@ class ACModel(nn.Module):
         memory (N, memory_size) is the memory before each chunk's first step; masks (N, T) are 0
         where an episode starts at that step (memory reset before it) and 1 elsewhere.
         """
+        memory_out = self.memory_features(obs, memory, masks)
+        return self.heads(memory_out, self._text_or_zeros(obs, memory_out.shape[0]))
+
+    def memory_features(self, obs: Obs, memory: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """The image branch of `forward_sequence`: ConvNet then LSTM -> (N*T, memory_hidden)."""
         n, t = masks.shape
         feats = self._image_features(obs.image)  # (N*T, F)
-        memory_out = self._lstm_segments(feats, memory, masks, n, t)
-        return self._heads(memory_out, obs)
+        return self._lstm_segments(feats, memory, masks, n, t)
 
     def _lstm_segments(self, feats: torch.Tensor, memory: torch.Tensor, masks: torch.Tensor, n: int, t: int) -> torch.Tensor:
         # A segment is a run of steps inside one chunk and one episode. Segments are laid out as

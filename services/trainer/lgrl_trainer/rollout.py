@@ -195,7 +195,9 @@ class InlineCollector:
 
 
 def _collector_main(conn, model: ACModel, spec: CollectorSpec, buffers: list[RolloutBuffer], threads: int, log_level: int) -> None:
-    logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s[collector]: %(message)s")
+    from lgrl_trainer.cli import configure_logging
+
+    configure_logging(log_level, "collector")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner owns shutdown (checkpoint first)
     torch.set_num_threads(threads)
     torch.manual_seed(spec.seed)  # action sampling: a fresh process would start from torch's fixed default seed

@@ -80,6 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=None,
                    help=f"collect in a subprocess during updates (default {d.concurrent})")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
+    p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"PPO update: text branch on a second thread, same gradients (default {d.parallel_branches})")
     p.add_argument("--no-tensorboard", action="store_true")
     g = p.add_argument_group("PPO (paper defaults)")
     for name in ("lr", "gamma", "gae_lambda", "clip", "entropy_coef", "value_coef", "max_grad_norm"):
@@ -114,6 +116,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         target_success=args.target_success,
         concurrent=args.concurrent if args.concurrent is not None else TrainConfig.concurrent,
         threads=args.threads,
+        parallel_branches=args.parallel_branches if args.parallel_branches is not None else TrainConfig.parallel_branches,
         model=model,
         ppo=ppo,
     )
@@ -158,7 +161,7 @@ class Trainer:
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg)
-        self.ppo = PPO(self.model, cfg.ppo)
+        self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches)
         self.state = TrainState()
         if resume:
             ckpt = load_checkpoint(self.run_dir)
@@ -318,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
         # What may change on resume, when given: the budget, the stop rule, where the planner is,
         # the process layout. Everything else is the run's own.
         given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
-                 "concurrent": args.concurrent}
+                 "concurrent": args.concurrent, "parallel_branches": args.parallel_branches}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None})
         run_id = info["run_id"]
     else:
