@@ -143,6 +143,11 @@ class PlanRequest(_Strict):
     world: WorldState
     history: list[Subgoal] = Field(default_factory=list, max_length=MAX_HISTORY, description="completed subgoals, oldest first")
     backend: str | None = Field(default=None, max_length=64, description="override the service's backend chain")
+    request_id: Identifier | None = Field(
+        default=None,
+        description="idempotency key, unique within the run: a retry of the same decision sends the same id, "
+        "and the service records the decision once (the trace id is derived from run_id and request_id)",
+    )
 
     model_config = ConfigDict(
         extra="forbid",

@@ -1,11 +1,14 @@
 """A planner outage in the middle of a real training run does not stop it (issue 4, checks).
 
 Real processes, no mocks: `lgrl-planner serve` on a free port, `lgrl-trainer train` against it.
-Once the trainer has logged a few updates the planner is stopped with SIGTERM; the trainer's
+Once the trainer has logged a few updates the planner is stopped, with SIGTERM or SIGKILL
+(issue 8: planner faults); the trainer's
 planner client must log that it retries (and not crash); the planner is started again on the
 same port and data dir; the run must then finish with exit 0 on its full frame budget, its CSV
 must go on with updates after the restart, and the restarted planner must have traced new
-decisions of this run.
+decisions of this run. After a SIGKILL, the traces read before the kill are all still there, the
+trace database and the cache pass their integrity checks, and no decision is recorded twice
+(each plan request carries a request_id; the trace store keeps one record per id).
 """
 
 from __future__ import annotations
@@ -125,15 +128,32 @@ class RestartablePlanner:
         self.proc = spawn(self.procs, argv, self.log_path)
         wait_ready(self.url, self.proc, self.log_path, timeout_s=90)
 
-    def stop(self) -> None:
+    def stop(self, sig: signal.Signals = signal.SIGTERM) -> None:
         assert self.proc is not None
-        self.proc.send_signal(signal.SIGTERM)
+        self.proc.send_signal(sig)
         rc = self.proc.wait(timeout=30)
         # uvicorn shuts down cleanly, then re-raises the signal it caught: -SIGTERM is a clean stop
-        assert rc in (0, -signal.SIGTERM), f"the planner exited with {rc} on SIGTERM:\n{tail(self.log_path)}"
+        assert rc in (0, -sig), f"the planner exited with {rc} on {sig.name}:\n{tail(self.log_path)}"
 
 
-def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subprocess.Popen]) -> None:
+def check_stores(data_dir: Path) -> None:
+    """SQLite's integrity check on every database of the planner's data dir, diskcache's own."""
+    import sqlite3
+
+    import diskcache
+
+    databases = list(data_dir.rglob("*.sqlite3")) + list(data_dir.rglob("*.db"))
+    assert databases, f"no database under {data_dir}"
+    for db in databases:
+        with sqlite3.connect(db) as conn:
+            assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok", db
+    for index in data_dir.rglob("cache.db"):
+        with diskcache.Cache(str(index.parent)) as cache:
+            assert cache.check() == [], f"diskcache at {index.parent} reports problems"
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subprocess.Popen], stop_signal: signal.Signals) -> None:
     planner = RestartablePlanner(spawned, tmp_path)
     planner.start()
     run_dir, log_path = tmp_path / "run", tmp_path / "trainer.log"
@@ -145,8 +165,10 @@ def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subp
 
     wait_until(f"{UPDATES_BEFORE_OUTAGE} updates in log.csv", lambda: len(csv_rows(run_dir)) >= UPDATES_BEFORE_OUTAGE,
                240, trainer, log_path)  # fmt: skip
+    run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
+    traced_before = {t["id"] for t in all_traces(planner.url, run_id=run_id)}
     stopped_at = time.monotonic()
-    planner.stop()
+    planner.stop(stop_signal)
     wait_until("retry line from the planner client", lambda: RETRY_LINE in log_path.read_text(errors="replace"),
                60, trainer, log_path)  # fmt: skip
     time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - stopped_at)))
@@ -178,7 +200,6 @@ def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subp
     assert sum(int(r["planner/calls"]) for r in rows[updates_at_restart:]) > 0
 
     # The restarted planner (same data dir) holds this run's traces, new decisions among them.
-    run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
     runs = httpx.get(f"{planner.url}/v1/runs", timeout=30).raise_for_status().json()
     assert run_id in [r["run_id"] for r in runs]
     traces = all_traces(planner.url, run_id=run_id)
@@ -186,3 +207,8 @@ def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subp
     after = [t for t in traces if t["ts"] >= restarted_wall]
     assert after, f"no decision of {run_id} traced after the restart ({len(traces)} before it)"
     assert len(traces) > len(after), "no decision of the run traced before the outage"
+    assert traced_before <= {t["id"] for t in traces}, "decisions traced before the stop were lost"
+    request_ids = [t["request_id"] for t in traces]
+    assert None not in request_ids and len(set(request_ids)) == len(request_ids), "a decision recorded twice"
+    planner.stop()
+    check_stores(planner.data_dir)

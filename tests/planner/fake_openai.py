@@ -37,6 +37,7 @@ class Reply:
     error: str = "scripted error"
     delay_s: float = 0.0
     raw_body: str | None = None  # sent as it is (a broken 200, say)
+    drop_mid_body: bool = False  # 200 headers and half the body, then the connection is closed
     prompt_tokens: int = 50
     completion_tokens: int = 20
 
@@ -63,6 +64,10 @@ def http_error(status: int, retry_after: str | None = None, error: str = "script
 
 def slow(delay_s: float, content: str = "Subgoal: pick up the purple key") -> Reply:
     return Reply(content=content, delay_s=delay_s)
+
+
+def dropped(content: str = "Subgoal: pick up the purple key") -> Reply:
+    return Reply(content=content, drop_mid_body=True)
 
 
 def reasoner(reasoning: str, content: str) -> Reply:
@@ -123,7 +128,7 @@ class FakeOpenAI:
             message: dict[str, Any] = {"role": "assistant", "content": reply.content}
             if reply.reasoning_content is not None:
                 message["reasoning_content"] = reply.reasoning_content
-            return JSONResponse(
+            return (_HalfResponse if reply.drop_mid_body else JSONResponse)(
                 {
                     "id": f"chatcmpl-{len(self.requests)}",
                     "object": "chat.completion",
@@ -141,6 +146,15 @@ class FakeOpenAI:
         app.add_api_route("/v1/chat/completions", completions, methods=["POST"])
         app.add_api_route("/chat/completions", completions, methods=["POST"])
         return app
+
+
+class _HalfResponse(JSONResponse):
+    """Announces the whole body's Content-Length, sends half of it, and returns: uvicorn then
+    closes the connection, as a server that dies mid-answer would."""
+
+    async def __call__(self, scope, receive, send) -> None:
+        await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
+        await send({"type": "http.response.body", "body": self.body[: len(self.body) // 2], "more_body": True})
 
 
 def _error(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:

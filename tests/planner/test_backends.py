@@ -245,7 +245,7 @@ def test_retry_after_past_the_deadline_gives_up_at_once(openai_server: FakeOpenA
     sleeps = Sleeps()
     err = fail(chat_config(openai_server, deadline_s=5.0), sleeps)
     assert sleeps.delays == [] and len(openai_server.requests) == 1
-    assert err.status == 429 and "would pass the 5s deadline" in str(err)
+    assert err.status == 429 and "would pass the decision's deadline" in str(err)
 
 
 def test_connection_refused_is_retried_then_fails() -> None:

@@ -10,15 +10,34 @@ import pytest
 
 from lgrl_planner.security import RedactingFilter
 
+try:
+    from .conftest_fake import _openai_server_session, openai_server
+    from .fake_openai import FakeOpenAI, Reply, http_error
+except ImportError:  # tests/planner is not a package
+    from conftest_fake import _openai_server_session, openai_server
+    from fake_openai import FakeOpenAI, Reply, http_error
+
+__all__ = ["_openai_server_session", "openai_server"]  # fixtures, imported for pytest
+
 TOKEN = "tok-0123456789abcdef"
+
+
+HEALTH = {"/healthz", "/readyz"}
 
 
 def test_tokens_guard_every_route_but_health(start_planner, worlds, body) -> None:
     server = start_planner(env={"LGRL_PLANNER_AUTH_TOKENS": f"other-token,{TOKEN}"})
     with server.client() as c:
-        for method, path in [("GET", "/v1/runs"), ("GET", "/v1/traces"), ("GET", "/v1/cache/stats"), ("GET", "/metrics"), ("GET", "/v1/traces/x")]:
-            r = c.request(method, path)
-            assert r.status_code == 401, path
+        schema = c.get("/openapi.json", headers={"Authorization": f"Bearer {TOKEN}"}).raise_for_status().json()
+        routes = [(m.upper(), p.replace("{trace_id}", "x")) for p, ops in schema["paths"].items() for m in ops]
+        routes += [("GET", "/openapi.json"), ("GET", "/docs")]
+        assert len(routes) >= 10
+        for method, path in routes:
+            r = c.request(method, path, json={} if method == "POST" else None)
+            if path in HEALTH:
+                assert r.status_code == 200, path
+                continue
+            assert r.status_code == 401, (method, path, r.status_code)
             assert "Bearer" in r.json()["detail"]
         assert c.post("/v1/plan", json=body(worlds[0])).status_code == 401
         assert c.post("/v1/plan", json=body(worlds[0]), headers={"Authorization": "Bearer wrong"}).status_code == 401
@@ -69,6 +88,26 @@ def test_malformed_world_is_422_naming_the_field(planner, worlds, body, change, 
     assert any(e["loc"][: len(loc)] == loc for e in payload["detail"]), payload
 
 
+@pytest.mark.parametrize("where", ["request", "batch item", "history item"])
+def test_unknown_fields_are_rejected_by_name(planner, worlds, body, where: str) -> None:
+    with planner.client() as c:
+        if where == "request":
+            r = c.post("/v1/plan", json={**body(worlds[0]), "temperature": 2})
+        elif where == "batch item":
+            r = c.post("/v1/plan/batch", json={"requests": [{**body(worlds[0]), "temperature": 2}]})
+        else:
+            step = {"verb": "go_to", "object": {"type": "door", "color": "red"}, "text": "go to the red door", "why": 1}
+            r = c.post("/v1/plan", json=body(worlds[0], history=[step]))
+    if where == "batch item":  # the batch answers; the item carries its own 422
+        assert r.status_code == 200
+        item = r.json()["responses"][0]
+        assert item["status"] == 422 and "temperature" in str(item["detail"])
+        return
+    assert r.status_code == 422
+    name = "temperature" if where == "request" else "why"
+    assert any(name in e["loc"] and e["type"] == "extra_forbidden" for e in r.json()["detail"]), r.json()
+
+
 def test_not_json_is_422_not_500(planner) -> None:
     with planner.client() as c:
         for path in ("/v1/plan", "/v1/plan/batch"):
@@ -99,6 +138,45 @@ def test_a_canary_key_never_leaks(start_planner, scripted_llm, answer_for, world
             bodies.append(c.get(path).text)
     server.stop()
     for text in bodies:
+        assert canary not in text
+    assert canary not in server.log()
+    for path in server.data_dir.rglob("*"):
+        if path.is_file():
+            assert canary.encode() not in path.read_bytes(), path
+
+
+def test_a_canary_key_echoed_by_the_backend_never_leaks(start_planner, openai_server: FakeOpenAI, worlds, body) -> None:
+    """Real APIs quote the key they were sent in their error messages ("Incorrect API key
+    provided: sk-..."): on every error path the planner's traces, logs, metrics, cache files and
+    answers must hold it redacted."""
+    canary = "sk-canary-echo-5e4d3c2b1a09"
+    openai_server.script(
+        http_error(401, error=f"Incorrect API key provided: {canary}"),
+        http_error(500, error=f"upstream rejected key {canary}"),
+        http_error(500, error=f"upstream rejected key {canary}"),
+        Reply(raw_body=f'{{"error": "echo {canary}", "choices": "{canary}"}}'),
+        Reply(content=f"Reasoning about {canary}.\nSubgoal: fly to the moon"),
+        Reply(content=f"Still {canary}.\nSubgoal: fly to the moon"),
+    )
+    server = start_planner(
+        args=["--backend", "openai-compatible", "--log-level", "DEBUG"],
+        env={"LGRL_PLANNER_API_KEY": canary, "LGRL_PLANNER_COMPAT_BASE_URL": openai_server.base_url,
+             "LGRL_PLANNER_MAX_RETRIES": "1", "LGRL_PLANNER_BACKOFF_BASE_S": "0.01", "LGRL_PLANNER_BACKOFF_MAX_S": "0.02"},
+    )  # fmt: skip
+    texts = []
+    with server.client() as c:
+        for i in range(4):  # 401; 500 twice; a garbage 200; an answer that does not fit, twice
+            r = c.post("/v1/plan", json=body(worlds[i], run_id="canary-echo"))
+            assert r.status_code == 200 and r.json()["backend"] == "rule", r.text
+            texts.append(r.text)
+        for path in ("/v1/traces?limit=500&run_id=canary-echo", "/metrics", "/readyz", "/v1/cache/stats"):
+            texts.append(c.get(path).text)
+    assert len(openai_server.requests) == 6, "the scripted faults were not all exercised"
+    assert openai_server.requests[0]["authorization"] == f"Bearer {canary}"  # the key was really sent
+    server.stop()
+    kept = [t["errors"] + [a.get("error") for a in t["attempts"]] for t in httpx.Response(200, text=texts[4]).json()["traces"]]
+    assert "Incorrect API key provided: ***" in str(kept), kept  # the traces kept the errors, the key masked
+    for text in texts:
         assert canary not in text
     assert canary not in server.log()
     for path in server.data_dir.rglob("*"):

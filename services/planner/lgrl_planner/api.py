@@ -191,10 +191,12 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", summary="cache and trace store usable", responses={503: {"description": "not ready, with the reasons"}})
 async def readyz(service: ServiceDep) -> JSONResponse:
-    reasons = [r for r in await asyncio.to_thread(lambda: [service.cache.check(), service.traces.check()]) if r]
+    cache, traces = await asyncio.to_thread(lambda: (service.cache.check(), service.traces.check()))
+    checks = {"cache": cache or "ok", "traces": traces or "ok"}  # each store by name: "ok" or why not
+    reasons = [r for r in (cache, traces) if r]
     if reasons:
-        return JSONResponse({"status": "not ready", "reasons": reasons}, status_code=503)
-    return JSONResponse({"status": "ready", "backend": service.settings.backend})
+        return JSONResponse({"status": "not ready", "reasons": reasons, "checks": checks}, status_code=503)
+    return JSONResponse({"status": "ready", "backend": service.settings.backend, "checks": checks})
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response, responses=_ERRORS)

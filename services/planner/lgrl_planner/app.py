@@ -32,7 +32,8 @@ from lgrl_planner.plan_routes import PlanRoutes
 from lgrl_planner.security import OPEN_PATHS, GuardMiddleware, install_redaction
 from lgrl_planner.service import PlannerService
 from lgrl_planner.settings import Settings, get_settings
-from lgrl_planner.traces import TraceStore
+from lgrl_planner.store_health import StoreHealth
+from lgrl_planner.traces import TraceStore, TraceStoreUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -44,11 +45,7 @@ def configure_logging(settings: Settings) -> None:
     root = logging.getLogger()
     if not root.handlers:
         logging.basicConfig(level=settings.log_level.upper(), format=LOG_FORMAT)
-    secrets = [t.get_secret_value() for t in settings.auth_tokens]
-    for key in (settings.deepseek_api_key, settings.openai_api_key, settings.compat_api_key):
-        if key is not None:
-            secrets.append(key.get_secret_value())
-    install_redaction(secrets)
+    install_redaction(settings.secret_values())
 
 
 class MetricsMiddleware:
@@ -96,7 +93,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        # No mkdir of the data dir here: each store creates its part, and one that cannot (a
+        # read-only or full disk) leaves the planner answering, unready, until it can.
         cache = AnswerCache(
             settings.cache_dir,
             ttl_s=settings.cache_ttl_s,
@@ -104,8 +102,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             lease_s=settings.singleflight_lease_s,
             poll_s=settings.singleflight_poll_s,
             memory_entries=settings.cache_memory_entries,
+            retry_s=settings.store_retry_s,
+            health=_store_health("cache", metrics),
         )
-        traces = TraceStore(settings.trace_db, max_rows=settings.trace_max_rows, max_age_s=settings.trace_max_age_s)
+        traces = TraceStore(
+            settings.trace_db,
+            max_rows=settings.trace_max_rows,
+            max_age_s=settings.trace_max_age_s,
+            health=_store_health("traces", metrics),
+        )
         service = PlannerService(settings, cache, traces, metrics)
         app.state.service = service
         retention = asyncio.create_task(_retention_loop(traces, settings.trace_retention_interval_s))
@@ -142,7 +147,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return error_response(exc.status_code, str(exc.detail), f"{request.method} {request.url.path}")
+        response = error_response(exc.status_code, str(exc.detail), f"{request.method} {request.url.path}")
+        response.headers.update(exc.headers or {})  # a 405's Allow header (RFC 9110), say
+        return response
+
+    @app.exception_handler(TraceStoreUnavailable)
+    async def _no_traces(request: Request, exc: TraceStoreUnavailable) -> JSONResponse:
+        return error_response(503, "trace store unavailable", str(exc))
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception) -> JSONResponse:
@@ -164,6 +175,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     return app
+
+
+def _store_health(store: str, metrics: Metrics) -> StoreHealth:
+    return StoreHealth(store, count=metrics.child(metrics.store_write_failures, store).inc)
 
 
 async def _retention_loop(traces: TraceStore, interval_s: float) -> None:

@@ -24,6 +24,13 @@ local (no network, answers in well under a millisecond) skip it: a duplicate loc
 another process is cheaper than the lease. Their answers also reach disk through a background
 writer (`put_later`) that commits whatever is queued in one transaction; `put` writes through
 at once, as the lease protocol needs (the answer is on disk before the lease goes).
+
+A data dir that cannot be written (read-only, full) does not stop the planner: a disk tier that
+does not open is retried every `retry_s`, a write that fails loses only that answer's persistence,
+and both are counted and logged once per kind of failure (store_health.py); meanwhile answers
+still come from the backend and from the memory tier, and single-flight stays within the
+process. An entry read from disk is checked (CachedAnswer.from_dict) before it is used: one that
+does not parse is dropped and answered as a miss.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import json
 import logging
 import os
 import queue
+import sqlite3
 import threading
 import time
 import uuid
@@ -46,14 +54,20 @@ from pathlib import Path
 from typing import Any
 
 import diskcache
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from lgrl_shared.schemas import Subgoal, WorldState
+
+from lgrl_planner.store_health import StoreHealth, describe_error
 
 log = logging.getLogger(__name__)
 
 _ANSWER = "a:"
 _LEASE = "l:"
+_FAILED = object()  # what AnswerCache._guarded returns when the disk tier raised
+# What a failing disk tier raises: sqlite3 errors, OS errors (mkdir, files), and diskcache's
+# Timeout when another process holds the database locked too long.
+_STORE_ERRORS = (sqlite3.Error, OSError, diskcache.Timeout)
 
 
 def canonical_json(value: Any) -> str:
@@ -100,6 +114,10 @@ def cache_key(
     return digest.hexdigest()
 
 
+class CorruptAnswer(ValueError):
+    """A stored answer that does not parse: written by another version of the planner, or damaged."""
+
+
 @dataclass(frozen=True)
 class CachedAnswer:
     """What a hit gives back: enough to answer and to point at the decision it came from.
@@ -135,7 +153,18 @@ class CachedAnswer:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> CachedAnswer:
-        return cls(data["subgoal"], data["plan"], data["backend"], data.get("model"), data["trace_id"])
+        """The answer to_dict wrote, checked field by field; CorruptAnswer says what does not parse."""
+        try:
+            answer = cls(data["subgoal"], list(data["plan"]), data["backend"], data.get("model"), data["trace_id"])
+            if not (isinstance(answer.backend, str) and isinstance(answer.trace_id, str) and isinstance(answer.model, str | None)):
+                raise TypeError("backend and trace_id must be strings, model a string or null")
+            # Parsed now rather than when the response is built: a bad entry is then a miss, not a 500.
+            _ = (answer.subgoal_model, answer.plan_models)
+        except ValidationError as exc:  # one line per field, without pydantic's links
+            raise CorruptAnswer("; ".join(f"{'.'.join(map(str, e['loc'])) or 'value'}: {e['msg']}" for e in exc.errors(include_url=False))) from exc
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CorruptAnswer(f"{type(exc).__name__}: {exc}") from exc
+        return answer
 
 
 class CacheStats(BaseModel):
@@ -148,6 +177,7 @@ class CacheStats(BaseModel):
     size_limit_bytes: int
     singleflight_waits: int
     memory_entries: int = 0  # answers held by this process's in-memory tier
+    disk_error: str | None = None  # why the disk tier is not open or did not answer, when it is not
 
 
 class SingleFlightTimeout(TimeoutError):
@@ -194,11 +224,11 @@ class _MemoryTier:
 
 
 class _DiskWriter:
-    """One thread that writes queued answers to diskcache, everything queued in one transaction."""
+    """One thread that writes queued answers to diskcache, everything queued in one transaction
+    (`write` gets each batch and deals with its failures)."""
 
-    def __init__(self, cache: diskcache.Cache, ttl_s: float | None) -> None:
-        self._cache = cache
-        self._ttl_s = ttl_s
+    def __init__(self, write: Callable[[list[tuple[str, dict[str, Any]]]], None]) -> None:
+        self._write = write
         self._queue: queue.SimpleQueue[tuple[str, dict[str, Any]] | Future | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._loop, name="cache-writer", daemon=True)
         self._thread.start()
@@ -227,13 +257,8 @@ class _DiskWriter:
                 except queue.Empty:
                     break
             answers = [i for i in items if isinstance(i, tuple)]
-            try:
-                if answers:
-                    with self._cache.transact():
-                        for key, data in answers:
-                            self._cache.set(key, data, expire=self._ttl_s)
-            except Exception as exc:  # diskcache raises sqlite3 and OS errors alike; the memory tier still answers
-                log.error("cache write of %d answers failed: %s", len(answers), exc)
+            if answers:
+                self._write(answers)
             for item in items:
                 if isinstance(item, Future):
                     item.set_result(None)
@@ -251,16 +276,23 @@ class AnswerCache:
         lease_s: float,
         poll_s: float,
         memory_entries: int = 20_000,
+        retry_s: float = 5.0,
+        health: StoreHealth | None = None,
     ) -> None:
         self.directory = directory
         self.ttl_s = ttl_s
         self.size_limit_bytes = size_limit_bytes
         self.lease_s = lease_s
         self.poll_s = poll_s
-        directory.mkdir(parents=True, exist_ok=True)
-        self._cache = diskcache.Cache(str(directory), size_limit=size_limit_bytes, eviction_policy="least-recently-stored")
+        self.retry_s = retry_s
+        self.health = health or StoreHealth("cache")
+        self._cache: diskcache.Cache | None = None
+        self._open_error: str | None = None
+        self._next_open = 0.0
+        self._open_lock = threading.Lock()
+        self._disk()
         self._memory = _MemoryTier(memory_entries)
-        self._writer = _DiskWriter(self._cache, ttl_s)
+        self._writer = _DiskWriter(self._write_batch)
         self._inflight: dict[str, asyncio.Future[CachedAnswer | None]] = {}
         self._owner = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.hits = 0
@@ -270,14 +302,77 @@ class AnswerCache:
     def _expiry(self) -> float | None:
         return None if self.ttl_s is None else time.time() + self.ttl_s
 
+    # --- the disk tier ----------------------------------------------------------------------
+    def _disk(self) -> diskcache.Cache | None:
+        """The disk tier; None while it cannot be opened (tried again every retry_s)."""
+        if self._cache is None and time.monotonic() >= self._next_open:
+            with self._open_lock:
+                if self._cache is None and time.monotonic() >= self._next_open:
+                    self._open()
+        return self._cache
+
+    def _open(self) -> None:
+        self._next_open = time.monotonic() + self.retry_s
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            cache = diskcache.Cache(str(self.directory), size_limit=self.size_limit_bytes, eviction_policy="least-recently-stored")
+        except _STORE_ERRORS as exc:
+            self._open_error = describe_error(exc)
+            self.health.failed("open", self._open_error)
+            return
+        self._cache, self._open_error = cache, None
+        self.health.succeeded()
+
+    def _guarded(self, what: str, op: Callable[[], Any]) -> Any:
+        """op() on the disk tier, or _FAILED (counted in the health) when the store raised."""
+        try:
+            return op()
+        except _STORE_ERRORS as exc:
+            self.health.failed(what, exc)
+            return _FAILED
+
+    def _write_batch(self, answers: list[tuple[str, dict[str, Any]]]) -> None:
+        """Store answers in one transaction; a failure loses their persistence, never the answers."""
+        cache = self._disk()
+        if cache is None:
+            self.health.failed("open", self._open_error or "not open", records=len(answers))
+            return
+        try:
+            with cache.transact():
+                for key, data in answers:
+                    cache.set(key, data, expire=self.ttl_s)
+        except Exception as exc:  # broad: this runs on the writer thread, which nothing may stop
+            self.health.failed("write", exc, records=len(answers))
+        else:
+            self.health.succeeded()
+
+    def _read(self, disk_key: str) -> tuple[CachedAnswer | None, float | None]:
+        """(answer, expiry) on disk under disk_key; (None, None) when there is none, the disk
+        tier cannot answer, or the entry does not parse (then it is dropped)."""
+        cache = self._disk()
+        if cache is None:
+            return None, None
+        try:
+            data, expires = cache.get(disk_key, expire_time=True)
+            if data is None:
+                return None, None
+            return CachedAnswer.from_dict(data), expires
+        except _STORE_ERRORS as exc:  # the store failed, not the entry
+            self.health.failed("read", exc)
+            return None, None
+        except Exception as exc:  # CorruptAnswer, or a value diskcache could not unpickle
+            log.warning("cache entry %s does not parse (%s): dropped, answered as a miss", disk_key[:14], describe_error(exc))
+            self._guarded("write", lambda: cache.delete(disk_key))
+            return None, None
+
+    # --- answers ----------------------------------------------------------------------------
     def get(self, key: str) -> CachedAnswer | None:
         answer = self._memory.get(key)
         if answer is None:
-            data, expires = self._cache.get(_ANSWER + key, expire_time=True)
-            if data is None:
+            answer, expires = self._read(_ANSWER + key)
+            if answer is None:
                 self.misses += 1
                 return None
-            answer = CachedAnswer.from_dict(data)
             self._memory.put(key, answer, expires)
         self.hits += 1
         return answer
@@ -287,9 +382,10 @@ class AnswerCache:
         return self._memory.get(key)
 
     def put(self, key: str, answer: CachedAnswer) -> None:
-        """Cache an answer, on disk before this returns (other processes can read it at once)."""
+        """Cache an answer, on disk before this returns (other processes can read it at once)
+        unless the disk tier fails, which the health records."""
         self._memory.put(key, answer, self._expiry())
-        self._cache.set(_ANSWER + key, answer.to_dict(), expire=self.ttl_s)
+        self._write_batch([(_ANSWER + key, answer.to_dict())])
 
     def put_later(self, key: str, answer: CachedAnswer) -> None:
         """Cache an answer: in this process at once, on disk within milliseconds (background writer)."""
@@ -341,39 +437,55 @@ class AnswerCache:
     async def _across_processes(
         self, key: str, compute: Callable[[], Awaitable[CachedAnswer | None]], deadline: float
     ) -> tuple[CachedAnswer | None, bool]:
+        cache = self._disk()
         lease = _LEASE + key
         waited = False
         while True:
-            if self._cache.add(lease, self._owner, expire=self.lease_s):
+            # A disk tier that cannot hold a lease leaves single-flight within this process:
+            # a duplicate backend call in another process beats no answer.
+            leased = _FAILED if cache is None else self._guarded("write", lambda: cache.add(lease, self._owner, expire=self.lease_s))
+            if leased is _FAILED:
+                return await compute(), False
+            if leased:
                 try:
                     # Another process may have finished between our miss and our lease.
-                    data = self._cache.get(_ANSWER + key) if waited else None
-                    if data is not None:
-                        return CachedAnswer.from_dict(data), True
+                    answer = self._read(_ANSWER + key)[0] if waited else None
+                    if answer is not None:
+                        return answer, True
                     return await compute(), False
                 finally:
-                    self._cache.delete(lease)
+                    self._guarded("write", lambda: cache.delete(lease))  # else it expires after lease_s
             if not waited:
                 self.singleflight_waits += 1
                 waited = True
-            while self._cache.get(lease) is not None:
-                data = self._cache.get(_ANSWER + key)
-                if data is not None:
-                    return CachedAnswer.from_dict(data), True
+            while (held := self._guarded("read", lambda: cache.get(lease))) is not None:
+                if held is _FAILED:
+                    return await compute(), False
+                answer = self._read(_ANSWER + key)[0]
+                if answer is not None:
+                    return answer, True
                 if time.monotonic() >= deadline:
                     raise SingleFlightTimeout(f"another planner process is still deciding request {key[:12]}")
                 await asyncio.sleep(self.poll_s)
-            data = self._cache.get(_ANSWER + key)
-            if data is not None:
-                return CachedAnswer.from_dict(data), True
+            answer = self._read(_ANSWER + key)[0]
+            if answer is not None:
+                return answer, True
 
     def stats(self) -> CacheStats:
         self.flush()
+        cache = self._disk()
+        count, size_bytes, disk_error = 0, 0, self._open_error
+        if cache is not None:
+            try:
+                count, size_bytes = len(cache), cache.volume()  # answers, plus any lease held right now
+            except _STORE_ERRORS as exc:
+                disk_error = describe_error(exc)
         return CacheStats(
             hits=self.hits,
             misses=self.misses,
-            count=len(self._cache),  # answers, plus any lease held right now
-            size_bytes=self._cache.volume(),
+            count=count,
+            size_bytes=size_bytes,
+            disk_error=disk_error,
             directory=str(self.directory),
             ttl_s=self.ttl_s,
             size_limit_bytes=self.size_limit_bytes,
@@ -382,17 +494,24 @@ class AnswerCache:
         )
 
     def check(self) -> str | None:
-        """None when the cache can be written and read back, else the reason."""
+        """None when the cache can be written and read back and no write failed lately, else the reason."""
+        cache = self._disk()
+        if cache is None:
+            return f"cache {self.directory} cannot be opened: {self._open_error}"
         probe = f"probe:{self._owner}"
         try:
-            self._cache.set(probe, 1, expire=60)
-            if self._cache.get(probe) != 1:
+            cache.set(probe, 1, expire=60)
+            if cache.get(probe) != 1:
                 return f"cache {self.directory} did not read back a probe"
-            self._cache.delete(probe)
+            cache.delete(probe)
         except Exception as exc:  # diskcache raises sqlite3 and OS errors alike
-            return f"cache {self.directory} unusable: {exc}"
-        return None
+            self.health.failed("write", exc)
+            return f"cache {self.directory} unusable: {describe_error(exc)}"
+        # A small probe can fit where a batch of answers did not: recent failures count too.
+        failure = self.health.reason()
+        return None if failure is None else f"cache {self.directory}: {failure}"
 
     def close(self) -> None:
         self._writer.close()
-        self._cache.close()
+        if self._cache is not None:
+            self._cache.close()

@@ -30,6 +30,7 @@ class Metrics:
     invalid_answers: Counter
     tokens: Counter
     errors: Counter
+    store_write_failures: Counter
 
     content_type: str = CONTENT_TYPE_LATEST
 
@@ -51,6 +52,9 @@ class Metrics:
             invalid_answers=Counter(p + "invalid_answers", "answers that failed validation against the world", registry=r),
             tokens=Counter(p + "tokens", "LLM tokens, by kind", ["kind"], registry=r),
             errors=Counter(p + "errors", "error answers, by status", ["status"], registry=r),
+            store_write_failures=Counter(
+                p + "store_write_failures", "records (answers, traces) a store could not write, by store", ["store"], registry=r
+            ),
         )
 
     def __post_init__(self) -> None:

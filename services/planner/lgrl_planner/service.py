@@ -15,6 +15,7 @@ the store wait for what was queued before them, so a trace id in a response can 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import logging
 import time
 import uuid
@@ -36,7 +37,8 @@ from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, c
 from lgrl_planner.metrics import Metrics
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import BACKEND_NAMES, Settings
-from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore
+from lgrl_planner.security import RedactingFilter
+from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore, TraceStoreUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +90,9 @@ class PlannerService:
         self._chains: dict[str, BackendChain] = {settings.backend: build_chain(settings)}
         self._identities: dict[str, dict[str, Any]] = {}
         self._prepared = _Prepared(PREPARED_MEMO_ENTRIES)
+        secrets = settings.secret_values()
+        # Traces keep what an LLM's API answered, which may quote the key it was sent.
+        self._redact = RedactingFilter(secrets).redact if secrets else None
 
     # --- chains -----------------------------------------------------------------------------
     def chain_for(self, backend: str | None) -> BackendChain:
@@ -170,7 +175,7 @@ class PlannerService:
 
     def _reuse(self, item: _Item, hit: CachedAnswer) -> tuple[PlanResponse, TraceRecord]:
         """Answer from a cached (or another caller's) decision: no backend is called."""
-        trace_id = uuid.uuid4().hex
+        trace_id = _trace_id(item.request)
         latency_ms = (time.perf_counter() - item.t0) * 1000.0
         # The trace takes the cached answer's JSON text as it is (the memory tier keeps that text);
         # the response takes its models, which pydantic accepts without validating them again.
@@ -236,7 +241,7 @@ class PlannerService:
         self.metrics.child(self.metrics.tokens, "prompt").inc(result.prompt_tokens)
         self.metrics.child(self.metrics.tokens, "completion").inc(result.completion_tokens)
 
-        trace_id = uuid.uuid4().hex
+        trace_id = _trace_id(item.request)
         validation, subgoal, plan = self._validate(request, answer.subgoal, answer.plan)
         latency_ms = (time.perf_counter() - item.t0) * 1000.0
         record = self._record(item, trace_id, latency_ms, backend=answer.backend, cached=False, valid=validation == "ok")
@@ -283,7 +288,7 @@ class PlannerService:
 
     def _failure(self, item: _Item, status: int, error: str, detail: str) -> tuple[PlanError, TraceRecord]:
         latency_ms = (time.perf_counter() - item.t0) * 1000.0
-        record = self._record(item, uuid.uuid4().hex, latency_ms, backend=item.request.backend or self.settings.backend, cached=False, valid=False)
+        record = self._record(item, _trace_id(item.request), latency_ms, backend=item.request.backend or self.settings.backend, cached=False, valid=False)
         record.validation = error
         record.errors = [detail]
         log.warning("decision for run %s episode %s failed: %s: %s", item.request.run_id, item.request.episode_id, error, detail)
@@ -306,16 +311,22 @@ class PlannerService:
             description=item.description,
             prompt_version=PROMPT_VERSION,
             cache_key=item.key,
+            request_id=request.request_id,
         )
 
     def _write(self, records: list[TraceRecord]) -> None:
         """Queue the traces; answers do not wait for the commit (reads of the store do)."""
+        if self._redact is not None:
+            for record in records:
+                record.redact(self._redact)
         self.traces.add(records).add_done_callback(_log_write_failure)
 
 
 def _log_write_failure(done: Future) -> None:
     exc = done.exception()
-    if exc is not None:  # the answers stand; /readyz reports the store
+    # The answers stand; /readyz reports the store. A store that cannot write counts and logs
+    # its failures itself, once per kind, rather than once per request here.
+    if exc is not None and not isinstance(exc, TraceStoreUnavailable):
         log.error("could not write traces: %s", exc)
 
 
@@ -325,3 +336,12 @@ def validation_error_detail(exc: ValidationError) -> list[dict[str, Any]]:
         {"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]}
         for e in exc.errors(include_url=False, include_context=False, include_input=False)
     ]
+
+
+def _trace_id(request: PlanRequest) -> str:
+    """A fresh id, or for a request with a request_id the same id on every retry of it: the trace
+    store keeps the first record of an id, so a decision retried after a lost answer (the planner
+    killed between its commit and the reply) is recorded once."""
+    if request.request_id is None:
+        return uuid.uuid4().hex
+    return hashlib.blake2b(f"{request.run_id}\0{request.request_id}".encode(), digest_size=16).hexdigest()

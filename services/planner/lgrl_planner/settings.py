@@ -71,6 +71,9 @@ class Settings(BaseSettings):
     )
     singleflight_lease_s: float = Field(default=30.0, gt=0, description="how long a cross-process in-flight lease lives if its holder dies")
     singleflight_poll_s: float = Field(default=0.01, gt=0, description="how often a waiter polls for another process's answer")
+    store_retry_s: float = Field(
+        default=5.0, gt=0, description="how often a cache that could not be opened (read-only or full data dir) is tried again"
+    )
 
     # --- trace store ------------------------------------------------------------------------
     trace_max_rows: int | None = Field(default=1_000_000, ge=1, description="keep at most this many decisions; None: no cap")
@@ -118,6 +121,11 @@ class Settings(BaseSettings):
     @property
     def trace_db(self) -> Path:
         return self.data_dir / "traces.sqlite3"
+
+    def secret_values(self) -> list[str]:
+        """Every secret these settings hold (tokens, API keys): what logs and traces must mask."""
+        keys = (self.deepseek_api_key, self.openai_api_key, self.compat_api_key)
+        return [s.get_secret_value() for s in (*self.auth_tokens, *keys) if s is not None and s.get_secret_value()]
 
     def public_dict(self) -> dict[str, Any]:
         """Settings safe to log: secrets masked, tokens counted."""

@@ -9,24 +9,34 @@ for it: every read first waits until what was queued before it is committed (`fl
 trace id handed to a client can be read back at once from this process. Reads use one
 connection per thread. Summary columns
 carry the filters (with indexes); the rest of a record is one JSON document.
+
+A data dir that cannot be written (read-only, full) does not stop decisions: a batch that cannot
+be committed is rolled back whole (SQLite, so no half-written row is ever read back), its
+records are counted as lost and the failure is logged once per kind (store_health.py); the
+writer tries again with the next batch, and opens the database when it can. Reads that cannot
+be answered raise TraceStoreUnavailable, which the API turns into a 503 saying why.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
+import functools
 import json
 import logging
 import queue
 import sqlite3
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 from pydantic import BaseModel, Field
+
+from lgrl_planner.store_health import StoreHealth, describe_error
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +67,7 @@ CREATE INDEX IF NOT EXISTS traces_episode ON traces (episode_id, seq);
 CREATE INDEX IF NOT EXISTS traces_backend ON traces (backend, seq);
 CREATE INDEX IF NOT EXISTS traces_cached ON traces (cached, seq);
 CREATE INDEX IF NOT EXISTS traces_ts ON traces (ts);
+CREATE TABLE IF NOT EXISTS readiness_probe (id INTEGER PRIMARY KEY CHECK (id = 1), ts REAL NOT NULL);
 """
 
 _COLUMNS = (
@@ -65,7 +76,7 @@ _COLUMNS = (
 )  # fmt: skip
 _BODY_FIELDS = (
     "world", "description", "prompt", "raw_completion", "reasoning", "parsed_subgoal", "plan",
-    "validation", "errors", "fallbacks", "attempts", "cache_key", "source_trace_id",
+    "validation", "errors", "fallbacks", "attempts", "cache_key", "source_trace_id", "request_id",
 )  # fmt: skip
 
 
@@ -109,6 +120,17 @@ class TraceRecord:
     prompt_version: str | None = None
     cache_key: str | None = None
     source_trace_id: str | None = None
+    request_id: str | None = None
+
+    def redact(self, redact: Callable[[str], str]) -> None:
+        """Pass every text an LLM or its API wrote (which may quote a key it was sent) through
+        `redact`; the world and the description are ours and hold none."""
+        for name in ("prompt", "raw_completion", "reasoning", "subgoal", "validation"):
+            if (value := getattr(self, name)) is not None:
+                setattr(self, name, redact(value))
+        self.errors = [redact(e) for e in self.errors]
+        if self.attempts:
+            self.attempts = json.loads(redact(json.dumps(self.attempts)))
 
     def row(self) -> tuple[Any, ...]:
         # By hand, not dataclasses.asdict: that deep-copies the world, the hot path's biggest cost.
@@ -154,6 +176,7 @@ class Trace(BaseModel):
     attempts: list[dict[str, Any]]
     cache_key: str | None
     source_trace_id: str | None = Field(description="on a hit: the decision whose answer was reused")
+    request_id: str | None = Field(default=None, description="the request's idempotency key, when it sent one")
 
 
 class TracePage(BaseModel):
@@ -172,6 +195,26 @@ class RunSummary(BaseModel):
 
 class CursorError(ValueError):
     """A cursor this store did not hand out."""
+
+
+class TraceStoreUnavailable(RuntimeError):
+    """The database cannot be opened, read or written now; the message says which and why."""
+
+
+_Method = TypeVar("_Method", bound=Callable[..., Any])
+
+
+def _reads(method: _Method) -> _Method:
+    """A read of the store: an SQLite error becomes TraceStoreUnavailable (a 503, not a 500)."""
+
+    @functools.wraps(method)
+    def read(self: TraceStore, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.Error as exc:
+            raise TraceStoreUnavailable(f"trace store {self.path} cannot be read: {describe_error(exc)}") from exc
+
+    return cast(_Method, read)
 
 
 def encode_cursor(seq: int) -> str:
@@ -201,14 +244,16 @@ class TraceStore:
         *,
         max_rows: int | None = None,
         max_age_s: float | None = None,
+        health: StoreHealth | None = None,
     ) -> None:
         self.path = path
         self.max_rows = max_rows
         self.max_age_s = max_age_s
-        path.parent.mkdir(parents=True, exist_ok=True)
+        self.health = health or StoreHealth("traces")
         self._local = threading.local()
-        with self._connect() as conn:
-            conn.executescript(_SCHEMA)
+        self._schema_lock = threading.Lock()
+        self._schema_ready = False
+        self._ensure_schema()  # when it fails, the planner still starts: the writer tries again
         self._queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
         self._writer = threading.Thread(target=self._write_loop, name="trace-writer", daemon=True)
         self._closed = False
@@ -222,10 +267,36 @@ class TraceStore:
         conn.execute("PRAGMA busy_timeout=30000")  # several --workers processes share the file
         return conn
 
+    def _ensure_schema(self) -> str | None:
+        """Create the data dir and the tables unless that is done; None once they exist, else why not."""
+        with self._schema_lock:
+            if self._schema_ready:
+                return None
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                conn = self._connect()
+                try:
+                    conn.executescript(_SCHEMA)
+                finally:
+                    conn.close()
+            except (OSError, sqlite3.Error) as exc:
+                failure = describe_error(exc)
+                self.health.failed("open", failure)
+                return failure
+            self._schema_ready = True
+        self.health.succeeded()
+        return None
+
     def _reader(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = self._connect()
+            failure = None if self._schema_ready else self._ensure_schema()
+            if failure is not None:
+                raise TraceStoreUnavailable(f"trace store {self.path} cannot be opened: {failure}")
+            try:
+                conn = self._connect()
+            except sqlite3.Error as exc:
+                raise TraceStoreUnavailable(f"trace store {self.path} cannot be opened: {describe_error(exc)}") from exc
             conn.row_factory = sqlite3.Row
             self._local.conn = conn
         return conn
@@ -241,13 +312,14 @@ class TraceStore:
         return done
 
     def flush(self, timeout_s: float = 30.0) -> None:
-        """Wait until everything queued so far is committed."""
+        """Wait until everything queued so far is committed or has failed (a read then sees what is there)."""
         if not self._closed:
-            self.add([]).result(timeout=timeout_s)
+            self.add([]).exception(timeout=timeout_s)
 
     def _write_loop(self) -> None:
-        conn = self._connect()
-        sql = f"INSERT INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+        conn: sqlite3.Connection | None = None  # opened by _commit once the store can be opened
+        # OR IGNORE: a retried decision (same request_id, same trace id) keeps its first record.
+        sql = f"INSERT OR IGNORE INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
         while True:
             job = self._queue.get()
             if job is None:
@@ -274,35 +346,63 @@ class TraceStore:
                     continue
                 rows.extend(job_rows)
                 written.append((j, len(job_rows)))
-            try:
-                conn.execute("BEGIN IMMEDIATE")
-                if rows:
-                    conn.executemany(sql, rows)
-                conn.execute("COMMIT")
-            except sqlite3.Error as exc:
-                log.error("trace write of %d batches failed: %s", len(written), exc)
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
+            conn, error = self._commit(conn, sql, rows)
+            if error is not None:
                 for j, _ in written:
-                    j.done.set_exception(exc)
+                    j.done.set_exception(error)
             else:
                 for j, n in written:
                     j.done.set_result(n)
             if stop:
                 break
-        conn.close()
+        if conn is not None:
+            conn.close()
+
+    def _commit(
+        self, conn: sqlite3.Connection | None, sql: str, rows: list[tuple[Any, ...]]
+    ) -> tuple[sqlite3.Connection | None, TraceStoreUnavailable | None]:
+        """Commit rows in one transaction: (the writer's connection, None), or (it, why not) with
+        the rows counted as lost. No rows (a flush) need no store and always succeed."""
+        if not rows:
+            return conn, None
+        try:
+            if conn is None:
+                failure = self._ensure_schema()
+                if failure is not None:
+                    self.health.failed("open", failure, records=len(rows))
+                    return None, TraceStoreUnavailable(f"trace store {self.path} cannot be opened: {failure}")
+                conn = self._connect()
+            conn.execute("BEGIN IMMEDIATE")
+            conn.executemany(sql, rows)
+            conn.execute("COMMIT")
+        except sqlite3.Error as exc:  # a read-only or full disk: SQLite rolls the batch back whole
+            if conn is not None and conn.in_transaction:
+                with contextlib.suppress(sqlite3.Error):  # a failed ROLLBACK must not stop the writer
+                    conn.execute("ROLLBACK")
+            self.health.failed("write", exc, records=len(rows))
+            error = TraceStoreUnavailable(f"trace store {self.path}: write failed: {describe_error(exc)}")
+            error.__cause__ = exc
+            return conn, error
+        self.health.succeeded()
+        return conn, None
 
     def enforce_retention(self, now: float | None = None) -> int:
         """Drop decisions older than max_age_s and beyond max_rows; the number dropped."""
         now = time.time() if now is None else now
-        conn = self._reader()
+        try:
+            conn = self._reader()
+        except TraceStoreUnavailable:
+            return 0  # nothing to drop from a store that cannot be opened; the writer reports it
         dropped = 0
-        if self.max_age_s is not None:
-            dropped += conn.execute("DELETE FROM traces WHERE ts < ?", (now - self.max_age_s,)).rowcount
-        if self.max_rows is not None:
-            row = conn.execute("SELECT seq FROM traces ORDER BY seq DESC LIMIT 1 OFFSET ?", (self.max_rows,)).fetchone()
-            if row is not None:
-                dropped += conn.execute("DELETE FROM traces WHERE seq <= ?", (row[0],)).rowcount
+        try:
+            if self.max_age_s is not None:
+                dropped += conn.execute("DELETE FROM traces WHERE ts < ?", (now - self.max_age_s,)).rowcount
+            if self.max_rows is not None:
+                row = conn.execute("SELECT seq FROM traces ORDER BY seq DESC LIMIT 1 OFFSET ?", (self.max_rows,)).fetchone()
+                if row is not None:
+                    dropped += conn.execute("DELETE FROM traces WHERE seq <= ?", (row[0],)).rowcount
+        except sqlite3.Error as exc:  # a full disk: logged once per kind; retention runs again later
+            self.health.failed("retention", exc)
         if dropped:
             log.info("trace retention dropped %d decisions", dropped)
         return dropped
@@ -316,11 +416,13 @@ class TraceStore:
         data["valid"] = bool(data["valid"])
         return Trace.model_validate(data)
 
+    @_reads
     def get(self, trace_id: str) -> Trace | None:
         self.flush()
         row = self._reader().execute("SELECT * FROM traces WHERE id = ?", (trace_id,)).fetchone()
         return None if row is None else self._to_trace(row)
 
+    @_reads
     def list(
         self,
         *,
@@ -354,6 +456,7 @@ class TraceStore:
             next_cursor=encode_cursor(rows[-1]["seq"]) if more else None,
         )
 
+    @_reads
     def runs(self) -> list[RunSummary]:
         self.flush()
         rows = self._reader().execute(
@@ -362,21 +465,28 @@ class TraceStore:
         ).fetchall()
         return [RunSummary(**dict(r)) for r in rows]
 
+    @_reads
     def count(self) -> int:
         self.flush()
         return self._reader().execute("SELECT COUNT(*) FROM traces").fetchone()[0]
 
     def check(self) -> str | None:
-        """None when the store can be read and written, else the reason."""
+        """None when the store can be read and written and no write failed lately, else the reason."""
         if self._closed or not self._writer.is_alive():
             return "trace writer is not running"
         try:
-            self._reader().execute("SELECT 1 FROM traces LIMIT 1").fetchall()
-            self._reader().execute("BEGIN IMMEDIATE")
-            self._reader().execute("ROLLBACK")
+            conn = self._reader()
+            conn.execute("SELECT 1 FROM traces LIMIT 1").fetchall()
+            # A real commit, one row rewritten: only a write finds out that the disk is full.
+            conn.execute("INSERT OR REPLACE INTO readiness_probe (id, ts) VALUES (1, ?)", (time.time(),))
+        except TraceStoreUnavailable as exc:
+            return str(exc)
         except sqlite3.Error as exc:
-            return f"trace store {self.path} unusable: {exc}"
-        return None
+            self.health.failed("write", exc)
+            return f"trace store {self.path} unusable: {describe_error(exc)}"
+        # A one-row probe can fit where a batch of traces did not: recent failures count too.
+        failure = self.health.reason()
+        return None if failure is None else f"trace store {self.path}: {failure}"
 
     def close(self) -> None:
         if self._closed:

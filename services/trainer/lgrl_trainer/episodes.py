@@ -19,6 +19,7 @@ explore) is a boundary as well: the planner is asked again, at most once per ste
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -93,6 +94,11 @@ def run_episode(
     )
 
 
+# Request ids must not repeat across evaluations that share a run_id and seeds (two evals of
+# one checkpoint): each process prefixes its own token.
+_PROCESS_TOKEN = uuid.uuid4().hex[:12]
+
+
 @dataclass
 class _Asker:
     """Asks the planner at one boundary until an answer is taken up by the tracker."""
@@ -114,6 +120,7 @@ class _Asker:
                 world=self.tracker.world_state(env),
                 history=self.tracker.history,
                 backend=self.backend,
+                request_id=f"{_PROCESS_TOKEN}-{self.episode_id}-{self.calls + 1}",
             )
             answer = self.planner.plan_batch([request])[0]
             self.calls += 1

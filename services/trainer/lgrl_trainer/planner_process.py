@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 
@@ -39,9 +40,9 @@ def console_script(name: str) -> str:
     return found
 
 
-def _ready(url: str) -> bool:
+def _ready(url: str, path: str = "/readyz") -> bool:
     try:
-        with urllib.request.urlopen(f"{url}/readyz", timeout=2) as resp:
+        with urllib.request.urlopen(f"{url}{path}", timeout=2) as resp:
             return resp.status == 200
     except OSError:
         return False
@@ -50,8 +51,11 @@ def _ready(url: str) -> bool:
 class PlannerProcess:
     """`with PlannerProcess(data_dir) as planner: ... planner.url ...`
 
-    `env` adds LGRL_PLANNER_* settings for this planner only; its output goes to
-    `data_dir/planner.log`, which error messages point at.
+    `env` adds LGRL_PLANNER_* settings for this planner only; its output goes to `log_path`
+    (default `data_dir/planner.log`), which error messages point at. `preexec_fn` runs in the
+    child before the planner starts (resource limits, dropped capabilities: fault tests), and
+    `ready_path` is the route that must answer 200 first (`/healthz` for a planner meant to start
+    unready).
     """
 
     def __init__(
@@ -63,6 +67,9 @@ class PlannerProcess:
         env: dict[str, str] | None = None,
         log_level: str = "WARNING",
         ready_timeout_s: float = 90.0,
+        log_path: Path | None = None,
+        preexec_fn: Callable[[], None] | None = None,
+        ready_path: str = "/readyz",
     ) -> None:
         self.data_dir = Path(data_dir)
         self.port = port or free_port()
@@ -71,7 +78,9 @@ class PlannerProcess:
         self.env = env or {}
         self.log_level = log_level
         self.ready_timeout_s = ready_timeout_s
-        self.log_path = self.data_dir / "planner.log"
+        self.log_path = Path(log_path) if log_path is not None else self.data_dir / "planner.log"
+        self.preexec_fn = preexec_fn
+        self.ready_path = ready_path
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> PlannerProcess:
@@ -80,12 +89,13 @@ class PlannerProcess:
                "--backend", self.backend, "--data-dir", str(self.data_dir), "--log-level", self.log_level]
         with open(self.log_path, "ab") as out:
             self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                         env={**os.environ, **self.env}, start_new_session=True)
+                                         env={**os.environ, **self.env}, start_new_session=True,
+                                         preexec_fn=self.preexec_fn)
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise PlannerStartError(f"the planner exited with code {self.proc.returncode}; see {self.log_path}")
-            if _ready(self.url):
+            if _ready(self.url, self.ready_path):
                 return self
             time.sleep(0.2)
         self.stop()

@@ -211,10 +211,13 @@ def _collector_main(conn, model: ACModel, spec: CollectorSpec, buffers: list[Rol
             _, index, env_ids = msg
             collector.set_env_ids(env_ids)
             conn.send(("ok", collector.collect(buffers[index])))
-    except (KeyboardInterrupt, EOFError):
-        pass  # the learner handles SIGINT and checkpoints; a closed pipe means it is gone
+    except (KeyboardInterrupt, EOFError, BrokenPipeError):
+        pass  # the learner handles SIGINT and checkpoints; a closed pipe means it is gone (killed)
     except Exception as exc:  # noqa: BLE001 - reported to the learner, which decides
-        conn.send(("error", type(exc).__name__, f"{exc}\n{traceback.format_exc()}"))
+        try:
+            conn.send(("error", type(exc).__name__, f"{exc}\n{traceback.format_exc()}"))
+        except OSError:
+            pass  # the learner is gone too
     finally:
         if collector is not None:
             collector.close()

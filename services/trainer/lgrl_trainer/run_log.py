@@ -39,6 +39,7 @@ COLUMNS: tuple[str, ...] = (
     "time/collect_s",
     "time/update_s",
     "time/elapsed_s",
+    "planner/no_plan",  # last: a log.csv written before this column still lines up on resume
 )
 
 

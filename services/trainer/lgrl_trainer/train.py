@@ -28,6 +28,7 @@ import torch
 
 from lgrl_trainer.buffer import RolloutBuffer
 from lgrl_trainer.checkpoint import (
+    CHECKPOINT_NAME,
     TrainState,
     check_vocab,
     load_checkpoint,
@@ -163,7 +164,11 @@ class Trainer:
         self.model = build_model(cfg)
         self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches)
         self.state = TrainState()
-        if resume:
+        if resume and not (self.run_dir / CHECKPOINT_NAME).exists():
+            # Stopped before its first checkpoint (run.json is written first): nothing to load,
+            # so the run starts again from update 0 under its own id and settings.
+            log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
+        elif resume:
             ckpt = load_checkpoint(self.run_dir)
             check_vocab(ckpt, self.run_dir)
             self.model.load_state_dict(ckpt["model"])
@@ -177,6 +182,7 @@ class Trainer:
             Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage) if cfg.curriculum else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
+        # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
         self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None)
 
     def slot_env_ids(self) -> list[str]:
@@ -298,6 +304,7 @@ class Trainer:
             "planner/calls": ps.calls,
             "planner/requests": ps.requests,
             "planner/errors": ps.errors,
+            "planner/no_plan": ps.no_plan,
             "planner/latency_ms": 1000 * ps.latency_s / ps.calls if ps.calls else 0.0,
             "planner/requests_per_vector_step": ps.calls / ps.vector_steps if ps.vector_steps else 0.0,
             "losses/policy_loss": upd.policy_loss,

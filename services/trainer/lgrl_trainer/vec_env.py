@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+import uuid
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -69,6 +70,12 @@ class Episode:
     subgoals: int
 
 
+def is_no_plan(error: PlanError) -> bool:
+    """The chain ended at the rule planner, which found no plan (lgrl_planner's rule_backend
+    words it "rule: no plan: ..." with status 502): the world allows none, nothing failed."""
+    return error.status == 502 and "rule: no plan:" in str(error.detail)
+
+
 @dataclass
 class PlannerStats:
     calls: int = 0
@@ -76,6 +83,10 @@ class PlannerStats:
     requests: int = 0
     """PlanRequests in them."""
     errors: int = 0
+    """failed decisions: PlanError items other than no_plan, and unusable plans."""
+    no_plan: int = 0
+    """PlanError items in which the rule planner says it has no plan for the world (e.g. the
+    agent destroyed the box): a legitimate answer, not a failed decision."""
     latency_s: float = 0.0
     vector_steps: int = 0
 
@@ -83,6 +94,7 @@ class PlannerStats:
         self.calls += other.calls
         self.requests += other.requests
         self.errors += other.errors
+        self.no_plan += other.no_plan
         self.latency_s += other.latency_s
         self.vector_steps += other.vector_steps
 
@@ -132,6 +144,10 @@ class EnvSlots:
         self._ret = np.zeros(n, dtype=np.float64)
         self._len = np.zeros(n, dtype=np.int64)
         self._episode_no = [0] * n
+        # Idempotency keys of plan requests: unique within the run across resumes (the prefix is
+        # this process's), equal on a retry of the same batch (HttpPlanner resends the same body).
+        self._request_prefix = uuid.uuid4().hex[:12]
+        self._requests_made = 0
         self._rng = np.random.default_rng(self.seed)
 
     # -- episodes ---------------------------------------------------------------------------
@@ -203,6 +219,10 @@ class EnvSlots:
 
     # -- planning -------------------------------------------------------------------------------
 
+    def _next_request_id(self) -> str:
+        self._requests_made += 1
+        return f"{self._request_prefix}-{self._requests_made}"
+
     def _plan_boundaries(self) -> None:
         """Ask the planner, in one batch, for every env at a subgoal boundary; update token rows."""
         trackers = self.trackers
@@ -220,6 +240,7 @@ class EnvSlots:
                     episode_id=f"s{i}-e{self._episode_no[i]}",
                     world=trackers[i].world_state(self.envs[i]),
                     history=trackers[i].history,
+                    request_id=self._next_request_id(),
                 )
                 for i in need
             ]
@@ -232,7 +253,10 @@ class EnvSlots:
             again = False
             for i, resp in zip(need, responses):
                 if isinstance(resp, PlanError):
-                    stats.errors += 1
+                    if is_no_plan(resp):
+                        stats.no_plan += 1
+                    else:
+                        stats.errors += 1
                     wait = trackers[i].plan_failed()
                     log.warning(
                         "planner error for env slot %d (%s): %s %s; asking again in %d steps",

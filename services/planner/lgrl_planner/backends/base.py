@@ -8,10 +8,18 @@ service can write a complete trace, whether the answer is used or not.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from lgrl_shared.schemas import Subgoal, WorldState
+
+
+DECISION_DEADLINE: ContextVar[float | None] = ContextVar("decision_deadline", default=None)
+"""The event-loop time at which the chain stops waiting for the backend it is asking (set by
+BackendChain). A backend that retries ends its own retries a little before it, so that it fails
+with its errors in hand (they go into the trace) instead of being cancelled without them."""
+DEADLINE_MARGIN_S = 0.05
 
 
 class BackendError(RuntimeError):

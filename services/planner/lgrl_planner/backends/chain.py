@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 from lgrl_shared.schemas import Subgoal, WorldState
 
-from lgrl_planner.backends.base import Backend, BackendAnswer, BackendError
+from lgrl_planner.backends.base import DECISION_DEADLINE, Backend, BackendAnswer, BackendError
 from lgrl_planner.backends.dialogue import CallLog
 from lgrl_planner.backends.noisy import NOISY_BACKEND, NoisyConfig, NoisyRuleBackend
 from lgrl_planner.backends.openai_compat import OpenAICompatBackend
@@ -165,8 +165,12 @@ class BackendChain:
             return await backend.plan(world, history, description)
         if remaining <= 0:
             raise TimeoutError(f"skipped: the chain's deadline of {self.deadline_s:g}s was spent")
-        async with asyncio.timeout(remaining):
-            return await backend.plan(world, history, description)
+        token = DECISION_DEADLINE.set(asyncio.get_running_loop().time() + remaining)
+        try:
+            async with asyncio.timeout(remaining):  # the hard stop, should the backend overrun
+                return await backend.plan(world, history, description)
+        finally:
+            DECISION_DEADLINE.reset(token)
 
     def _reason(self, exc: BaseException) -> str:
         if isinstance(exc, TimeoutError):

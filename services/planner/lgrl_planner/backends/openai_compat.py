@@ -31,7 +31,7 @@ from pydantic import SecretStr
 
 from lgrl_shared.schemas import Subgoal, WorldState
 
-from lgrl_planner.backends.base import BackendAnswer
+from lgrl_planner.backends.base import DEADLINE_MARGIN_S, DECISION_DEADLINE, BackendAnswer
 from lgrl_planner.backends.dialogue import CallFailed, CallLog, Completion, converse
 from lgrl_planner.prompts import PROMPT_VERSION, Message
 
@@ -124,6 +124,9 @@ class OpenAICompatBackend:
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
         deadline = asyncio.get_running_loop().time() + self.config.deadline_s
+        chain_deadline = DECISION_DEADLINE.get()
+        if chain_deadline is not None:
+            deadline = min(deadline, chain_deadline - DEADLINE_MARGIN_S)
 
         async def complete(messages: list[Message], log: CallLog) -> Completion:
             return await self._complete(messages, log, deadline)
@@ -166,7 +169,7 @@ class OpenAICompatBackend:
         while True:
             remaining = deadline - loop.time()
             if remaining <= 0:
-                raise self._fail(f"deadline of {self.config.deadline_s:g}s spent", log, retryable=True)
+                raise self._fail(f"the decision's deadline passed after {attempt} attempt(s)", log, retryable=True)
             timeout = min(self.config.attempt_timeout_s, remaining)
             status: int | None = None
             retry_after: float | None = None
@@ -193,7 +196,7 @@ class OpenAICompatBackend:
             delay = backoff_delay(attempt, retry_after, self.config, self._rng)
             if loop.time() + delay >= deadline:
                 raise self._fail(
-                    f"{detail}; the next try (in {delay:.3g}s) would pass the {self.config.deadline_s:g}s deadline",
+                    f"{detail}; the next try (in {delay:.3g}s) would pass the decision's deadline",
                     log, status=status, retryable=True,
                 )
             await self._sleep(delay)
