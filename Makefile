@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser demo test bench bench-planner bench-trainer docs-img scripted-eval clean
+.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -35,6 +35,10 @@ bench-planner: install
 
 bench-trainer: install
 	$(BIN)/lgrl-trainer bench --env MiniGrid-UnlockPickup-v0 --json results/bench/unlockpickup.json
+
+# Issue 8's load test: 4 trainers + a load generator on one planner for 5 min (after a ~1-3 min prefill).
+load-test: install
+	$(BIN)/lgrl-trainer soak --duration 300 --workers 4 --clients 16 --json results/reliability/load.json
 
 # The scripted (planner-only) evaluation of the grounding issue: 1000 seeds, full and partial.
 SCRIPTED_ENVS := MiniGrid-GoToDoor-8x8-v0,MiniGrid-GoToObject-8x8-N2-v0,BabyAI-GoToObj-v0,MiniGrid-KeyCorridorS3R1-v0,MiniGrid-KeyCorridorS3R2-v0,MiniGrid-KeyCorridorS3R3-v0,MiniGrid-KeyCorridorS4R3-v0,MiniGrid-KeyCorridorS5R3-v0,MiniGrid-KeyCorridorS6R3-v0,MiniGrid-UnlockPickup-v0,MiniGrid-BlockedUnlockPickup-v0,MiniGrid-DoorKey-8x8-v0,MiniGrid-Unlock-v0
