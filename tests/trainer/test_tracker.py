@@ -310,3 +310,39 @@ def test_a_repeated_subgoal_pays_only_once() -> None:
     assert rewards[0] > 0 and rewards[1] > 0
     assert rewards[2] == 0.0
     assert tracker.subgoals_done == 3
+
+
+@pytest.mark.parametrize("env_id", ["MiniGrid-GoToDoor-5x5-v0", "MiniGrid-GoToObject-6x6-N2-v0"])
+def test_a_subgoal_equal_to_a_done_mission_is_paid_with_the_mission(env_id: str) -> None:
+    """GoToDoor's one subgoal is its mission; it pays on `done`, with the mission, not on arrival
+    (paid on arrival, the agent learned to collect it and never press `done`)."""
+    from lgrl_trainer.episodes import run_episode
+    from lgrl_trainer.executor import ScriptedExecutor
+    from lgrl_trainer.local_planner import LocalPlanner
+    from lgrl_trainer.rewards import mission_reward, subgoal_reward
+
+    env = gym.make(env_id)
+    checked = 0
+    for seed in range(20):
+        tracker = SubgoalTracker(reward_mode="lgrl", observability="full", env_id=env_id)
+        rewards: list[tuple[float, bool]] = []
+        step = tracker.step
+
+        def recording(*args, _step=step, _rewards=rewards):
+            st = _step(*args)
+            _rewards.append((st.reward, st.completed is not None))
+            return st
+
+        tracker.step = recording
+        result = run_episode(env, seed, ScriptedExecutor("full"), tracker, LocalPlanner())
+        assert result.success
+        if not any(completed for _, completed in rewards):
+            continue  # the agent started at the target: an instant completion, which pays nothing
+        t, t_max = result.steps, env.unwrapped.max_steps
+        arrival = next(i for i, (_, completed) in enumerate(rewards) if completed)
+        assert arrival < len(rewards) - 1, "arrival and done are two steps"
+        assert [r for r, _ in rewards[:-1]] == [0.0] * (len(rewards) - 1)
+        expected = mission_reward(True, t, t_max) + subgoal_reward(1, 1, t, t_max)
+        assert rewards[-1][0] == pytest.approx(expected, **EXACT)
+        checked += 1
+    assert checked >= 5

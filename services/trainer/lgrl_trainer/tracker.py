@@ -120,6 +120,8 @@ class SubgoalTracker:
         self._retry_at: int | None = None
         self._failures = 0
         self._paid: set[tuple[str, str, str | None]] = set()
+        self._mission = ""
+        self._deferred: tuple[int, int] | None = None
 
     # -- episode boundaries -------------------------------------------------------------------
 
@@ -148,6 +150,8 @@ class SubgoalTracker:
         self._retry_at = None
         self._failures = 0
         self._paid = set()
+        self._mission = str(env_u.mission).strip().lower()
+        self._deferred: tuple[int, int] | None = None  # (i, n) of the mission-equal subgoal, paid on success
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -253,7 +257,11 @@ class SubgoalTracker:
         completed = None
         if check is not None and not self._held and self._holds(check, env_u, image):
             completed = check.subgoal
-            reward += self._complete(completed, pay=self._lgrl)
+            reward += self._complete(completed, pay=self._lgrl, success=success)
+        if success and self._deferred is not None and self._lgrl:
+            i, n = self._deferred
+            reward += subgoal_reward(i, n, t_used, env_u.max_steps, self.reward_cfg)
+            self._deferred = None
         if self._retry_at is not None and t_used >= self._retry_at and completed is None:
             self._retry_at = None
             self.needs_plan = self.planning
@@ -271,8 +279,15 @@ class SubgoalTracker:
 
     # -- internals ------------------------------------------------------------------------------
 
-    def _complete(self, subgoal: Subgoal, pay: bool) -> float:
+    def _complete(self, subgoal: Subgoal, pay: bool, success: bool = False) -> float:
         """Record the completion of the current subgoal; its LGRL share if `pay`, else 0.
+
+        A subgoal whose text is the whole mission ("go to the red door" in GoToDoor) is paid with
+        the mission, on success: where the mission ends with `done` (GoToDoor, GoToObject), paying
+        it on arrival made the subgoal reward a prize of its own, and the agent learned to take
+        it and never press `done` (a `done` anywhere else ends the episode; 0.01 success after
+        250k frames and 0.0 after 2M, against base's 0.27 at 250k). Where reaching the subgoal
+        is the success (a pickup mission), the step is the same and nothing changes.
 
         Each distinct subgoal pays at most once per episode. Without that rule the agent learns to
         undo its progress (drop the key, pick it up again: the planner re-issues the subgoal) and
@@ -287,7 +302,9 @@ class SubgoalTracker:
             i = len(self._paid) + 1
             # n = subgoals counted before this one + the remaining plan, which still starts with it.
             n = len(self._paid) + len(self._plan)
-            if pay:
+            if pay and subgoal.text.strip().lower() == self._mission and not success:
+                self._deferred = (i, n)
+            elif pay:
                 share = subgoal_reward(i, n, env_u.step_count, env_u.max_steps, self.reward_cfg)
             self._paid.add(key)
         self.history.append(subgoal)
