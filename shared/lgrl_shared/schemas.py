@@ -195,6 +195,11 @@ class PlanResponse(_Strict):
         return plan
 
 
+NO_PLAN_ERROR = "no plan"
+"""PlanError.error when the planner understood the world and found no plan for it (say, the box
+the mission names was destroyed): an answer, not a fault; clients back off instead of retrying."""
+
+
 class PlanError(_Strict):
     """One failed item of a batch; the others still answer."""
 

@@ -29,7 +29,7 @@ from pydantic import ValidationError
 
 from lgrl_shared.describe import describe
 from lgrl_shared.grammar import SubgoalParseError, parse_subgoal
-from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse, Subgoal
+from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanResponse, Subgoal
 
 from lgrl_planner.backends.base import BackendError
 from lgrl_planner.backends.chain import BackendChain, ChainExhausted, build_chain
@@ -228,7 +228,8 @@ class PlannerService:
             result = await item.chain.plan(request.world, request.history, item.description)
         except BackendError as exc:
             self.metrics.backend_errors.inc()
-            error, record = self._failure(item, 503 if exc.retryable else 502, "no backend could answer", str(exc))
+            what = NO_PLAN_ERROR if getattr(exc, "no_plan", False) else "no backend could answer"
+            error, record = self._failure(item, 503 if exc.retryable else 502, what, str(exc))
             record.errors = list(exc.errors) if isinstance(exc, ChainExhausted) else [str(exc)]
             if isinstance(exc, ChainExhausted):
                 record.fallbacks = [f.backend for f in exc.fallbacks]

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 import numpy as np
-from lgrl_shared.schemas import PlanError, PlanRequest
+from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest
 
 from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
 from lgrl_trainer.observation import install_fast_obs
@@ -71,9 +71,9 @@ class Episode:
 
 
 def is_no_plan(error: PlanError) -> bool:
-    """The chain ended at the rule planner, which found no plan (lgrl_planner's rule_backend
-    words it "rule: no plan: ..." with status 502): the world allows none, nothing failed."""
-    return error.status == 502 and "rule: no plan:" in str(error.detail)
+    """The planner found no plan for the world (it allows none, e.g. the box is gone): an
+    answer, not a failed decision."""
+    return error.error == NO_PLAN_ERROR
 
 
 @dataclass

@@ -32,6 +32,10 @@ class BackendError(RuntimeError):
         self.retryable = retryable
 
 
+class NoPlan(BackendError):
+    """The backend read the world and found no plan for it: an answer about the world, not a fault."""
+
+
 @dataclass
 class BackendAnswer:
     subgoal: Subgoal

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 from lgrl_shared.schemas import Subgoal, WorldState
 
-from lgrl_planner.backends.base import DECISION_DEADLINE, Backend, BackendAnswer, BackendError
+from lgrl_planner.backends.base import DECISION_DEADLINE, Backend, BackendAnswer, BackendError, NoPlan
 from lgrl_planner.backends.dialogue import CallLog
 from lgrl_planner.backends.noisy import NOISY_BACKEND, NoisyConfig, NoisyRuleBackend
 from lgrl_planner.backends.openai_compat import OpenAICompatBackend
@@ -59,9 +59,11 @@ class ChainExhausted(BackendError):
     """Every backend of the chain failed, the rule backend included (e.g. a mission it cannot
     plan for); `fallbacks`, `errors` and `attempts` say what each one did."""
 
-    def __init__(self, fallbacks: list[Fallback], attempts: list[dict[str, Any]]) -> None:
+    def __init__(self, fallbacks: list[Fallback], attempts: list[dict[str, Any]], no_plan: bool = False) -> None:
         last = fallbacks[-1]
         super().__init__("chain", f"every backend failed; last {last.backend}: {last.error}")
+        self.no_plan = no_plan
+        """the last backend (the rule planner) found no plan for the world: an answer, not a fault"""
         self.fallbacks = fallbacks
         self.errors = [f"{f.backend}: {f.error}" for f in fallbacks]
         self.attempts = attempts
@@ -133,6 +135,7 @@ class BackendChain:
         deadline = loop.time() + self.deadline_s
         fallbacks: list[Fallback] = []
         attempts: list[dict[str, Any]] = []
+        no_plan = False
         for backend in self.backends:
             last = backend is self.backends[-1]
             try:
@@ -147,6 +150,7 @@ class BackendChain:
                     logger.warning("backend %s failed, falling back: %s", backend.name, error)
                 fallbacks.append(Fallback(backend.name, error))
                 attempts.append(_failure_record(backend, error, exc))
+                no_plan = isinstance(exc, NoPlan)
                 continue
             attempts.append(_answer_record(answer))
             return ChainResult(
@@ -156,7 +160,7 @@ class BackendChain:
                 retries=sum(a["retries"] for a in attempts),
                 attempts=attempts,
             )
-        raise ChainExhausted(fallbacks, attempts)
+        raise ChainExhausted(fallbacks, attempts, no_plan=no_plan)
 
     async def _ask(
         self, backend: Backend, world: WorldState, history: Sequence[Subgoal], description: str, remaining: float | None

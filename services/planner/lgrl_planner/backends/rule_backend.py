@@ -11,7 +11,7 @@ from typing import Any
 
 from lgrl_shared.schemas import Subgoal, WorldState
 
-from lgrl_planner.backends.base import BackendAnswer, BackendError
+from lgrl_planner.backends.base import BackendAnswer, BackendError, NoPlan
 from lgrl_planner.backends.rule import backend_identity, rule_plan
 
 RULE_BACKEND = "rule"
@@ -22,9 +22,9 @@ def plan_or_fail(world: WorldState, history: Sequence[Subgoal], backend: str) ->
     try:
         plan = rule_plan(world, list(history))
     except ValueError as exc:  # NoPlanError, or a world it cannot plan on (no known grid)
-        raise BackendError(backend, f"no plan: {exc}") from exc
+        raise NoPlan(backend, f"no plan: {exc}") from exc
     if not plan:
-        raise BackendError(backend, "no plan: the rule planner returned an empty plan")
+        raise NoPlan(backend, "no plan: the rule planner returned an empty plan")
     return plan
 
 
