@@ -26,10 +26,11 @@ WORKERS = 4
 
 def test_soak_30s_four_trainers_and_load_generator(tmp_path: Path) -> None:
     out, work = tmp_path / "load.json", tmp_path / "work"
-    # 8 envs per trainer: four trainers start faster. Few misses (5%): without the five-minute
-    # run's prefill the planner's bounded caches fill during the window, at a pace set by the
-    # misses, so fewer misses keep that filling inside the bound on a fast machine too.
-    cmd = [console_script("lgrl-trainer"), "soak", "--duration", str(DURATION_S), "--warmup", "5", "--prefill", "0",
+    # 8 envs per trainer: four trainers start faster. The planner's in-memory bounds are small
+    # (2,000 entries) and a 4,000-decision prefill fills them, as the five-minute run's 60,000
+    # fill the default 20,000: memory must then stay flat however fast the machine is.
+    cmd = [console_script("lgrl-trainer"), "soak", "--duration", str(DURATION_S), "--warmup", "5", "--prefill", "4000",
+           "--planner-memory-entries", "2000",
            "--workers", str(WORKERS), "--num-envs", "8", "--miss-share", "0.05", "--work-dir", str(work), "--json", str(out)]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, check=False)
     assert proc.returncode == 0, f"soak exited with {proc.returncode}:\n{proc.stdout}\n{proc.stderr[-4000:]}"

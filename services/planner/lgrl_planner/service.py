@@ -42,7 +42,6 @@ from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore, TraceStoreUnav
 
 log = logging.getLogger(__name__)
 
-PREPARED_MEMO_ENTRIES = 20_000  # (description, key) pairs kept; a few KB each at most
 
 
 class _Prepared:
@@ -64,6 +63,8 @@ class _Prepared:
         return found
 
     def put(self, memo_key: tuple[Any, ...], value: tuple[str, str]) -> None:
+        if self.max_entries <= 0:
+            return
         self._entries[memo_key] = value
         if len(self._entries) > self.max_entries:
             self._entries.popitem(last=False)
@@ -89,7 +90,8 @@ class PlannerService:
         self.metrics = metrics
         self._chains: dict[str, BackendChain] = {settings.backend: build_chain(settings)}
         self._identities: dict[str, dict[str, Any]] = {}
-        self._prepared = _Prepared(PREPARED_MEMO_ENTRIES)
+        # (description, key) pairs, a few KB each: bounded like the answers kept in memory.
+        self._prepared = _Prepared(settings.cache_memory_entries)
         secrets = settings.secret_values()
         # Traces keep what an LLM's API answered, which may quote the key it was sent.
         self._redact = RedactingFilter(secrets).redact if secrets else None

@@ -19,6 +19,7 @@ explore) is a boundary as well: the planner is asked again, at most once per ste
 
 from __future__ import annotations
 
+import itertools
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -94,9 +95,11 @@ def run_episode(
     )
 
 
-# Request ids must not repeat across evaluations that share a run_id and seeds (two evals of
-# one checkpoint): each process prefixes its own token.
+# Request ids must be unique within a run_id: one eval process runs the same seeds on several
+# envs, and two evals of one checkpoint share the run_id, so ids are this process's token and a
+# counter. A retry resends the same request, hence the same id.
 _PROCESS_TOKEN = uuid.uuid4().hex[:12]
+_REQUESTS = itertools.count(1)
 
 
 @dataclass
@@ -120,7 +123,7 @@ class _Asker:
                 world=self.tracker.world_state(env),
                 history=self.tracker.history,
                 backend=self.backend,
-                request_id=f"{_PROCESS_TOKEN}-{self.episode_id}-{self.calls + 1}",
+                request_id=f"{_PROCESS_TOKEN}-{next(_REQUESTS)}",
             )
             answer = self.planner.plan_batch([request])[0]
             self.calls += 1

@@ -96,6 +96,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=300.0, help="measured seconds, after the warm-up (default 300)")
     p.add_argument("--warmup", type=float, default=20.0, help="seconds of load after the trainers are up, before the start RSS (default 20)")
     p.add_argument("--prefill", type=int, default=PREFILL, help=f"distinct decisions sent first, to fill the planner's bounded caches (default {PREFILL})")
+    p.add_argument("--planner-memory-entries", type=int, default=None,
+                   help="the planner's in-memory bound (LGRL_PLANNER_CACHE_MEMORY_ENTRIES; default its own): "
+                        "a short run with a small bound fills it in a short prefill")
     p.add_argument("--workers", type=int, default=4, help="trainer subprocesses (default 4)")
     p.add_argument("--clients", type=int, default=16, help="load generator connections, one request in flight each (default 16)")
     p.add_argument("--env", default=DEFAULT_ENV, help=f"the trainers' env(s), comma-separated (default {DEFAULT_ENV})")
@@ -426,7 +429,8 @@ class Soak:
     def __init__(self, args: argparse.Namespace, work_dir: Path) -> None:
         self.args = args
         self.work_dir = work_dir
-        self.planner = PlannerProcess(work_dir / "planner", log_level="WARNING")
+        memory = {} if args.planner_memory_entries is None else {"LGRL_PLANNER_CACHE_MEMORY_ENTRIES": str(args.planner_memory_entries)}
+        self.planner = PlannerProcess(work_dir / "planner", log_level="WARNING", env=memory)
         self.workers: list[TrainerWorker] = []
         self.rss_samples: list[tuple[float, float]] = []
         self._died: set[int] = set()
