@@ -22,12 +22,14 @@ def test_tagged_bodies_are_distinct_keys_on_the_same_worlds(worlds) -> None:
 
 def test_bench_misses_then_hits_and_prices_the_client(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
-    argv = ["bench", "--decisions", "96", "--batch-size", "32", "--requests", "48", "--clients", "4", "--json", str(out)]
+    # Sizes large enough that each pass costs the planner several clock ticks (10 ms): its CPU is
+    # read from /proc in ticks, and a fast machine did a 96-hit pass in under one.
+    argv = ["bench", "--decisions", "768", "--batch-size", "64", "--requests", "384", "--clients", "4", "--json", str(out)]
     assert main(argv) == 0
     f = json.loads(out.read_text())
-    assert (f["batch_miss_cached"], f["batch_hit_cached"]) == (0, 96)
-    assert (f["plan_miss_cached"], f["plan_hit_cached"]) == (0, 48)
-    assert (f["cache_misses"], f["cache_hits"]) == (96 + 48, 96 + 48)
+    assert (f["batch_miss_cached"], f["batch_hit_cached"]) == (0, 768)
+    assert (f["plan_miss_cached"], f["plan_hit_cached"]) == (0, 384)
+    assert (f["cache_misses"], f["cache_hits"]) == (768 + 384, 768 + 384)
     for prefix in ("batch_miss", "batch_hit", "plan_miss", "plan_hit"):
         assert f[f"{prefix}_decisions_per_s"] > 0
         assert f[f"{prefix}_client_cpu_ms_per_request"] > 0 and f[f"{prefix}_server_cpu_ms_per_decision"] > 0

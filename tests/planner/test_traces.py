@@ -87,3 +87,15 @@ def test_readyz_is_503_with_the_reason_when_the_store_is_closed(tmp_path: Path) 
     ok_status, ok_body, status, payload = asyncio.run(main())
     assert ok_status == 200 and ok_body["status"] == "ready"
     assert status == 503 and payload["reasons"] == ["trace writer is not running"]
+
+
+def test_pending_counts_what_the_writer_is_behind_by(tmp_path: Path) -> None:
+    """The service applies backpressure past trace_queue_max_records; the count must go back to 0."""
+    store = TraceStore(tmp_path / "t.sqlite3")
+    futures = [store.add([record(i * 10 + k) for k in range(10)]) for i in range(50)]
+    assert 0 <= store.pending <= 500  # the writer may have caught up already
+    for f in futures:
+        f.result(timeout=30)
+    store.flush()
+    assert store.pending == 0 and store.count() == 500
+    store.close()

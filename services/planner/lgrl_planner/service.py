@@ -151,7 +151,11 @@ class PlannerService:
                 results[i] = result
                 records.append(record)
         if records:
-            self._write(records)
+            written = self._write(records)
+            if self.traces.pending > self.settings.trace_queue_max_records:
+                # Backpressure: past the bound, answers wait for their traces' commit, so an
+                # overloaded planner slows down instead of queueing traces (memory) without end.
+                await asyncio.wait([asyncio.wrap_future(written)])
         for result in results:
             if isinstance(result, PlanError):
                 self.metrics.child(self.metrics.errors, str(result.status)).inc()
@@ -317,12 +321,15 @@ class PlannerService:
             request_id=request.request_id,
         )
 
-    def _write(self, records: list[TraceRecord]) -> None:
-        """Queue the traces; answers do not wait for the commit (reads of the store do)."""
+    def _write(self, records: list[TraceRecord]) -> Future:
+        """Queue the traces; answers do not wait for the commit (reads of the store do), unless
+        the writer is behind by more than trace_queue_max_records."""
         if self._redact is not None:
             for record in records:
                 record.redact(self._redact)
-        self.traces.add(records).add_done_callback(_log_write_failure)
+        done = self.traces.add(records)
+        done.add_done_callback(_log_write_failure)
+        return done
 
 
 def _log_write_failure(done: Future) -> None:

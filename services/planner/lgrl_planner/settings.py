@@ -76,6 +76,10 @@ class Settings(BaseSettings):
     )
 
     # --- trace store ------------------------------------------------------------------------
+    trace_queue_max_records: int = Field(
+        default=5_000, ge=1,
+        description="traces queued for the writer beyond which answers wait for their commit (bounds memory under overload)",
+    )
     trace_max_rows: int | None = Field(default=1_000_000, ge=1, description="keep at most this many decisions; None: no cap")
     trace_max_age_s: float | None = Field(default=30 * 24 * 3600.0, gt=0, description="drop decisions older than this; None: keep")
     trace_retention_interval_s: float = Field(default=60.0, gt=0, description="how often retention runs")

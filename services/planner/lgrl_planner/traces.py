@@ -254,6 +254,8 @@ class TraceStore:
         self._schema_lock = threading.Lock()
         self._schema_ready = False
         self._ensure_schema()  # when it fails, the planner still starts: the writer tries again
+        self._pending = 0
+        self._pending_lock = threading.Lock()
         self._queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
         self._writer = threading.Thread(target=self._write_loop, name="trace-writer", daemon=True)
         self._closed = False
@@ -308,8 +310,15 @@ class TraceStore:
         if self._closed:
             done.set_exception(RuntimeError("trace store is closed"))
             return done
+        with self._pending_lock:
+            self._pending += len(records)
         self._queue.put(_Job(records, done))
         return done
+
+    @property
+    def pending(self) -> int:
+        """Records queued and not yet committed (or failed): what the writer is behind by."""
+        return self._pending
 
     def flush(self, timeout_s: float = 30.0) -> None:
         """Wait until everything queued so far is committed or has failed (a read then sees what is there)."""
@@ -353,6 +362,8 @@ class TraceStore:
             else:
                 for j, n in written:
                     j.done.set_result(n)
+            with self._pending_lock:
+                self._pending -= sum(len(j.records) for j in jobs)
             if stop:
                 break
         if conn is not None:
