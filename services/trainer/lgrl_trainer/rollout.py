@@ -14,6 +14,7 @@ Two collectors with one interface, `start(buffer_index, env_ids)` then `wait() -
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import time
 import traceback
@@ -29,6 +30,8 @@ from lgrl_trainer.planning import Planner
 from lgrl_trainer.vec_env import EnvSlots, Episode, PlannerStats
 
 log = logging.getLogger(__name__)
+
+COLLECTOR_NICENESS = 5
 
 
 @dataclass(frozen=True)
@@ -199,6 +202,9 @@ def _collector_main(conn, model: ACModel, spec: CollectorSpec, buffers: list[Rol
 
     configure_logging(log_level, "collector")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner owns shutdown (checkpoint first)
+    # The learner's update is the critical path (the collector waits for it, with time to spare):
+    # on a machine with as many cores as busy threads, let the OS run the learner's threads first.
+    os.nice(COLLECTOR_NICENESS)
     torch.set_num_threads(threads)
     torch.manual_seed(spec.seed)  # action sampling: a fresh process would start from torch's fixed default seed
     collector = None
