@@ -611,17 +611,26 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
 # --- robustness ---------------------------------------------------------------------------------
 
 
-def run_robustness(s: Settings, method: str = "lgrl") -> int:
-    checkpoint = s.runs / "keycorridor" / method
-    if not (checkpoint / DONE_FILE).exists() and not s.dry_run:
-        raise ExperimentError(f"{checkpoint} has no finished run: run the keycorridor experiment first "
-                              f"(python -m lgrl_trainer.experiments keycorridor{' --small' if s.small else ''})")
+ROBUSTNESS_ENV = "KeyCorridorS3R3"
+
+
+def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = None, env: str = ROBUSTNESS_ENV) -> int:
+    """The agent of `checkpoint` (default: the keycorridor run of `method`) on `env` (a short
+    name of TABLE2_ENVS or any alias), subgoals from noisy-rule at each error rate."""
+    if checkpoint is None:
+        checkpoint = s.runs / "keycorridor" / method
+        if not (checkpoint / DONE_FILE).exists() and not s.dry_run:
+            raise ExperimentError(f"{checkpoint} has no finished run: run the keycorridor experiment first "
+                                  f"(python -m lgrl_trainer.experiments keycorridor{' --small' if s.small else ''})")
+    elif not (checkpoint / "checkpoint.pt").exists():
+        raise ExperimentError(f"--checkpoint {checkpoint} holds no checkpoint.pt")
+    env_id = TABLE2_ENVS.get(env) or resolve_env_id(env)
     results = s.results / "robustness"
     failed: list[str] = []
     for rate in s.error_rates:
-        out = results / "eval" / f"{method}_KeyCorridorS3R3_noisy-rule-{rate:g}.json"
-        batch = EvalBatch(f"robustness/{rate:g}", checkpoint, {str(out): TABLE2_ENVS["KeyCorridorS3R3"]}, "noisy-rule",
-                          s.episodes, {"method": method, "experiment": "robustness", "noisy_error_rate": rate})
+        out = results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
+        batch = EvalBatch(f"robustness/{env}/{rate:g}", checkpoint, {str(out): env_id}, "noisy-rule", s.episodes,
+                          {"method": method, "experiment": "robustness", "noisy_error_rate": rate, "checkpoint_dir": str(checkpoint)})
         if batch.done:
             log.info("%s: done, skipped", batch.label)
             continue
@@ -630,27 +639,29 @@ def run_robustness(s: Settings, method: str = "lgrl") -> int:
             failed += TaskPool(1, s.dry_run).run([batch], url)
     if s.dry_run:
         return 0
-    write_robustness_table(results, method, s.error_rates)
+    write_robustness_table(results, method, s.error_rates, env)
     return 1 if failed else 0
 
 
-def write_robustness_table(results: Path, method: str, rates: list[float]) -> dict:
+def write_robustness_table(results: Path, method: str, rates: list[float], env: str = ROBUSTNESS_ENV) -> dict:
     rows = []
     for rate in rates:
-        data = _read_json(results / "eval" / f"{method}_KeyCorridorS3R3_noisy-rule-{rate:g}.json")
+        data = _read_json(results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json")
         if data is not None:
             rows.append({"error_rate": rate, "success_rate": data["success_rate"], "avg_steps": data["avg_steps"],
                          "ci95": data.get("ci95"), "episodes": data["episodes"], "frames_trained": data.get("frames_trained")})
-    table = {"method": method, "env": TABLE2_ENVS["KeyCorridorS3R3"], "backend": "noisy-rule", "rows": rows}
-    _write_json(results / "table.json", table)
-    lines = [f"# Robustness: `{method}` on KeyCorridorS3R3 with subgoals from `noisy-rule`", "",
+    env_id = TABLE2_ENVS.get(env) or resolve_env_id(env)
+    table = {"method": method, "env": env_id, "backend": "noisy-rule", "rows": rows}
+    name = "table" if env == ROBUSTNESS_ENV else f"table_{env}"
+    _write_json(results / f"{name}.json", table)
+    lines = [f"# Robustness: `{method}` on {env} with subgoals from `noisy-rule`", "",
              "noisy-rule is the rule planner with seeded LLM-like errors (wrong colour, wrong object, skipped step,",
              "unparseable answer) at the given rate: a simulation of an imperfect LLM, not a model.", "",
              "| error rate | success | 95% CI | avg steps | episodes |", "|---|---|---|---|---|"]
     for r in rows:
         ci = f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]" if r["ci95"] else "-"
         lines.append(f"| {r['error_rate']:g} | {r['success_rate']:.3f} | {ci} | {r['avg_steps']:.2f} | {r['episodes']} |")
-    (results / "table.md").write_text("\n".join(lines) + "\n")
+    (results / f"{name}.md").write_text("\n".join(lines) + "\n")
     return table
 
 
@@ -689,6 +700,9 @@ def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
     p.add_argument("--results-dir", type=Path, default=None, help="default results/ (--small: runs/small/results)")
     p.add_argument("--runs-dir", type=Path, default=None, help="default runs/ (--small: runs/small/runs)")
     p.add_argument("--small", action="store_true", help="tiny budgets to test the plumbing (never a result)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="robustness: the run dir to evaluate (default: the keycorridor lgrl run)")
+    p.add_argument("--env", default=None, help=f"robustness: the env, a short name (default {ROBUSTNESS_ENV})")
     p.add_argument("--dry-run", action="store_true", help="print the commands that would run, run nothing")
 
 
@@ -706,13 +720,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     default_frames = {"keycorridor": KEYCORRIDOR_FRAMES, "convergence": CONVERGENCE_FRAMES}.get(args.experiment, 0)
     try:
+        if args.experiment != "robustness" and (args.checkpoint or args.env):
+            raise ExperimentError("--checkpoint and --env are options of robustness")
         s = settings_from_args(args, default_frames)
         if args.experiment == "keycorridor":
             return run_keycorridor(s)
         if args.experiment == "convergence":
             return run_convergence(s)
         if args.experiment == "robustness":
-            return run_robustness(s)
+            return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV)
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)
         print((s.results / "keycorridor" / "table.md").read_text())
         return 0
