@@ -57,13 +57,16 @@ clean:
 
 # The paper's experiments (issue 6). Resumable: rerun to continue. Budgets: results/<exp>/README.md.
 EXP := $(BIN)/python -m lgrl_trainer.experiments
-.PHONY: exp-keycorridor exp-convergence exp-robustness exp-table experiments unlockpickup-frames
+.PHONY: exp-keycorridor exp-convergence exp-robustness exp-robustness-unlockpickup exp-table experiments unlockpickup-frames
 exp-keycorridor: install   # <= 4 x 10M frames + 24,000 eval episodes
 	$(EXP) keycorridor
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
 	$(EXP) robustness
+# The same on UnlockPickup with the agent of `make unlockpickup-frames` (runs/unlockpickup/lgrl).
+exp-robustness-unlockpickup: install   # 4 x 1000 episodes on UnlockPickup
+	$(EXP) robustness --checkpoint runs/unlockpickup/lgrl --env UnlockPickup
 exp-table: install
 	$(EXP) table
 experiments: exp-keycorridor exp-robustness exp-convergence
