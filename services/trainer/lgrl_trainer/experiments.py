@@ -33,7 +33,7 @@ from pathlib import Path
 
 
 from lgrl_trainer.config import METHODS, resolve_env_id
-from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script
+from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script, stop_process
 
 log = logging.getLogger(__name__)
 
@@ -112,16 +112,6 @@ def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: 
     if s.dry_run or not needed:
         return nullcontext("http://127.0.0.1:PORT")
     return planner_server(data_dir, noisy_error_rate)
-
-
-def _stop(proc: subprocess.Popen, grace_s: float) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 # --- tasks: training runs and evaluations -------------------------------------------------------
@@ -306,7 +296,7 @@ class TaskPool:
         except KeyboardInterrupt:
             log.warning("interrupted: stopping %d running task(s); rerun the same command to resume", len(running))
             for task, proc, t0 in running:
-                _stop(proc, grace_s=120)
+                stop_process(proc, grace_s=120)
                 task.finished(proc.returncode, time.monotonic() - t0)
             raise
         finally:

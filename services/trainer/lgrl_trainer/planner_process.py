@@ -48,6 +48,18 @@ def _ready(url: str, path: str = "/readyz") -> bool:
         return False
 
 
+def stop_process(proc: subprocess.Popen, grace_s: float) -> None:
+    """SIGTERM, then SIGKILL if it is still running after grace_s; nothing if it has exited."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
 class PlannerProcess:
     """`with PlannerProcess(data_dir) as planner: ... planner.url ...`
 
@@ -121,15 +133,8 @@ class PlannerProcess:
         return 0
 
     def stop(self, grace_s: float = 15.0) -> None:
-        proc = self.proc
-        if proc is None or proc.poll() is not None:
-            return
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        if self.proc is not None:
+            stop_process(self.proc, grace_s)
 
     def __enter__(self) -> PlannerProcess:
         return self.start()
