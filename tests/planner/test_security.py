@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -23,6 +24,16 @@ TOKEN = "tok-0123456789abcdef"
 
 
 HEALTH = {"/healthz", "/readyz"}
+
+
+def assert_never_leaked(secret: str, answers: list[str], server) -> None:
+    """`secret` is in no answer body, not in the (stopped) planner's log, and in no file of its data dir."""
+    for text in answers:
+        assert secret not in text
+    assert secret not in server.log()
+    for path in server.data_dir.rglob("*"):
+        if path.is_file():
+            assert secret.encode() not in path.read_bytes(), path
 
 
 def test_tokens_guard_every_route_but_health(start_planner, worlds, body) -> None:
@@ -137,12 +148,7 @@ def test_a_canary_key_never_leaks(start_planner, scripted_llm, answer_for, world
         for path in ("/v1/traces?limit=500", "/v1/runs", "/v1/cache/stats", "/metrics", "/readyz", "/openapi.json"):
             bodies.append(c.get(path).text)
     server.stop()
-    for text in bodies:
-        assert canary not in text
-    assert canary not in server.log()
-    for path in server.data_dir.rglob("*"):
-        if path.is_file():
-            assert canary.encode() not in path.read_bytes(), path
+    assert_never_leaked(canary, bodies, server)
 
 
 def test_a_canary_key_echoed_by_the_backend_never_leaks(start_planner, openai_server: FakeOpenAI, worlds, body) -> None:
@@ -174,14 +180,9 @@ def test_a_canary_key_echoed_by_the_backend_never_leaks(start_planner, openai_se
     assert len(openai_server.requests) == 6, "the scripted faults were not all exercised"
     assert openai_server.requests[0]["authorization"] == f"Bearer {canary}"  # the key was really sent
     server.stop()
-    kept = [t["errors"] + [a.get("error") for a in t["attempts"]] for t in httpx.Response(200, text=texts[4]).json()["traces"]]
+    kept = [t["errors"] + [a.get("error") for a in t["attempts"]] for t in json.loads(texts[4])["traces"]]
     assert "Incorrect API key provided: ***" in str(kept), kept  # the traces kept the errors, the key masked
-    for text in texts:
-        assert canary not in text
-    assert canary not in server.log()
-    for path in server.data_dir.rglob("*"):
-        if path.is_file():
-            assert canary.encode() not in path.read_bytes(), path
+    assert_never_leaked(canary, texts, server)
 
 
 def test_redacting_filter_masks_secrets_and_bearer_tokens() -> None:

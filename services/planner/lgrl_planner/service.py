@@ -43,7 +43,6 @@ from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore, TraceStoreUnav
 log = logging.getLogger(__name__)
 
 
-
 class _Prepared:
     """A bounded LRU of (description, cache key) by (backend, world less step counters, history)."""
 
@@ -234,7 +233,7 @@ class PlannerService:
             result = await item.chain.plan(request.world, request.history, item.description)
         except BackendError as exc:
             self.metrics.backend_errors.inc()
-            what = NO_PLAN_ERROR if getattr(exc, "no_plan", False) else "no backend could answer"
+            what = NO_PLAN_ERROR if isinstance(exc, ChainExhausted) and exc.no_plan else "no backend could answer"
             error, record = self._failure(item, 503 if exc.retryable else 502, what, str(exc))
             record.errors = list(exc.errors) if isinstance(exc, ChainExhausted) else [str(exc)]
             if isinstance(exc, ChainExhausted):
