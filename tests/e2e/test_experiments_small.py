@@ -84,11 +84,12 @@ def test_robustness_needs_the_keycorridor_agent(tmp_path: Path) -> None:
     assert out.returncode == 2 and "run the keycorridor experiment first" in out.stderr
 
 
-def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixture[str]) -> None:
-    assert experiments.main(["convergence", "--dry-run", "--methods", "base,lgrl"]) == 0
+def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    # An empty runs dir: the repository's own runs/ may hold finished runs, which a plan skips.
+    assert experiments.main(["convergence", "--dry-run", "--methods", "base,lgrl", "--runs-dir", str(tmp_path)]) == 0
     cmds = capsys.readouterr().out.strip().splitlines()
     assert len(cmds) == 2 * 2 * 3  # tasks x methods x default seeds
-    mixed = [c for c in cmds if "/mixed/lgrl/seed2" in c]
+    mixed = [c for c in cmds if f"{tmp_path}/convergence/mixed/lgrl/seed2" in c]
     assert len(mixed) == 1
     assert "--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 --env-weights 1,3" in mixed[0]
     assert "--frames 2000000" in mixed[0] and "--seed 2" in mixed[0]
