@@ -106,3 +106,25 @@ def test_new_run_refuses_a_used_run_dir(tmp_path: Path) -> None:
     assert out.returncode == 2 and b"--resume" in out.stderr
 
 
+
+
+def test_run_from_before_text_layouts_loads_as_joint(tmp_path: Path) -> None:
+    # run.json files written before `text_layout` existed hold no such field; their weights are
+    # the joint layout's (one GRU state), and resume and eval must rebuild exactly that model.
+    from dataclasses import asdict
+
+    from lgrl_trainer.config import ModelConfig
+    from lgrl_trainer.train import _config_from_dict
+
+    old = TrainConfig(model=ModelConfig(text_layout="joint"), run_dir=str(tmp_path))
+    model = build_model(old)
+    save_checkpoint(tmp_path, model, PPO(model, old.ppo).optimizer, TrainState(frames=256, update=1))
+    settings = asdict(old)
+    del settings["model"]["text_layout"]
+    cfg = _config_from_dict(settings)
+    assert cfg.model.text_layout == "joint" and TrainConfig().model.text_layout == "split"
+    rebuilt = build_model(cfg)
+    rebuilt.load_state_dict(load_checkpoint(tmp_path)["model"])
+    assert rebuilt.text_dim == 128
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        build_model(TrainConfig()).load_state_dict(load_checkpoint(tmp_path)["model"])

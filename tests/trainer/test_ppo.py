@@ -21,7 +21,7 @@ def _collect(env_id: str, n: int = 4, steps: int = 32, seed: int = 0):
     torch.manual_seed(seed)
     cfg = TrainConfig(envs=[env_id], num_envs=n, rollout_len=steps, ppo=PPOConfig(batch_size=32))
     model = build_model(cfg)
-    collector = Collector(model, CollectorSpec("base", "full", seed, cfg.model.max_text_tokens, cfg.ppo.gamma, None))
+    collector = Collector(model, CollectorSpec("base", "full", seed, model.layout, cfg.ppo.gamma, None))
     collector.set_env_ids([env_id] * n)
     buf = RolloutBuffer(steps, n, cfg.model.max_text_tokens, model.memory_size)
     collector.collect(buf)

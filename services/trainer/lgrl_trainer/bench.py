@@ -73,6 +73,8 @@ class BenchSettings:
     threads: int = 1
     """torch threads per process, as the trainer's default."""
     seed: int = 1
+    text_layout: str = "split"
+    """how the policy's GRU reads mission and subgoal (the trainer's default; `joint` for comparison)."""
 
     @property
     def frames_per_update(self) -> int:
@@ -240,13 +242,13 @@ def raw_env_fps_workers(env_id: str, num_envs: int, steps: int, seed: int) -> fl
 
 
 def _train_config(s: BenchSettings, method: str, run_dir: Path, planner_url: str | None) -> TrainConfig:
-    from lgrl_trainer.config import PPOConfig
+    from lgrl_trainer.config import ModelConfig, PPOConfig
 
     updates = s.warmup_updates + max(1, -(-s.frames // (s.frames_per_update * s.repeats)))
     return TrainConfig(
         envs=[s.env], method=method, frames=updates * s.frames_per_update, num_envs=s.num_envs,
         rollout_len=s.rollout_len, seed=s.seed, run_dir=str(run_dir), planner_url=planner_url,
-        threads=s.threads, ppo=PPOConfig(recurrence=s.recurrence),
+        threads=s.threads, ppo=PPOConfig(recurrence=s.recurrence), model=ModelConfig(text_layout=s.text_layout),
     )
 
 
@@ -308,7 +310,7 @@ def rollout_fps(s: BenchSettings, method: str, planner_url: str | None) -> float
     torch.manual_seed(s.seed)
     model = build_model(cfg)
     planner = PlannerSpec(planner_url, "bench-rollout") if planner_url else None
-    collector = Collector(model, CollectorSpec(method, cfg.subgoals, s.seed, cfg.model.max_text_tokens, cfg.ppo.gamma, planner))
+    collector = Collector(model, CollectorSpec(method, cfg.subgoals, s.seed, model.layout, cfg.ppo.gamma, planner))
     buf = RolloutBuffer(s.rollout_len, s.num_envs, cfg.model.max_text_tokens, model.memory_size)
     try:
         collector.set_env_ids([s.env] * s.num_envs)
@@ -355,7 +357,7 @@ def component_times(s: BenchSettings, rollouts: int = 4, updates: int = 3) -> di
     cfg = _train_config(s, "base", Path("unused"), None)
     torch.manual_seed(s.seed)
     model = build_model(cfg)
-    collector = Collector(model, CollectorSpec("base", cfg.subgoals, s.seed, cfg.model.max_text_tokens, cfg.ppo.gamma, None))
+    collector = Collector(model, CollectorSpec("base", cfg.subgoals, s.seed, model.layout, cfg.ppo.gamma, None))
     buf = RolloutBuffer(s.rollout_len, s.num_envs, cfg.model.max_text_tokens, model.memory_size)
     try:
         collector.set_env_ids([s.env] * s.num_envs)
@@ -472,6 +474,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=d.repeats, help="training runs per method, in ABBA order")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--text-layout", choices=("split", "joint"), default=d.text_layout,
+                   help=f"the policy's text layout (default {d.text_layout}, the trainer's)")
 
 
 def format_summary(r: dict) -> str:
@@ -503,7 +507,7 @@ def run(args: argparse.Namespace) -> int:
     s = BenchSettings(
         env=resolve_env_id(args.env), frames=args.frames, warmup_updates=args.warmup_updates, num_envs=args.num_envs,
         rollout_len=args.rollout_len, recurrence=args.recurrence, raw_steps=args.raw_steps, rollouts=args.rollouts,
-        repeats=max(1, args.repeats), threads=args.threads, seed=args.seed,
+        repeats=max(1, args.repeats), threads=args.threads, seed=args.seed, text_layout=args.text_layout,
     )
     if s.rollout_len % s.recurrence or s.frames_per_update % 256:
         print(f"lgrl-trainer bench: rollout-len {s.rollout_len} must be a multiple of recurrence {s.recurrence}, and "

@@ -82,6 +82,9 @@ class ModelConfig:
     """hidden layer of the actor and critic heads."""
     max_text_tokens: int = 24
     """token ids per observation (mission and subgoal together), padded with PAD_ID."""
+    text_layout: str = "split"
+    """`split`: mission and subgoal each read by the GRU, states concatenated; `joint`: one
+    sentence, one state (runs made before `split`). See lgrl_trainer.text_layout."""
     vocab_size: int = 0
     """set from lgrl_shared.vocab at build time."""
     num_actions: int = 7

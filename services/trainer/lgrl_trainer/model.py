@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lgrl_trainer.config import ModelConfig
+from lgrl_trainer.text_layout import TextLayout
 
 
 class Obs(NamedTuple):
@@ -46,6 +47,9 @@ class ACModel(nn.Module):
             raise ValueError("ModelConfig.vocab_size must be set (len(VOCAB)) before building the model")
         self.cfg = cfg
         self.use_text = use_text
+        self.layout = TextLayout(cfg.text_layout, cfg.max_text_tokens)
+        self.text_dim = cfg.text_hidden * (2 if self.layout.split else 1)
+        """width of the text features: one GRU state per text of the layout."""
         self.image_conv = nn.Sequential(
             nn.Conv2d(3, 16, (2, 2)),
             nn.ReLU(),
@@ -58,7 +62,7 @@ class ACModel(nn.Module):
         self.memory_rnn = nn.LSTM(cfg.image_embedding, cfg.memory_hidden, batch_first=True)
         self.word_embedding = nn.Embedding(cfg.vocab_size, cfg.word_embedding, padding_idx=0)
         self.text_rnn = nn.GRU(cfg.word_embedding, cfg.text_hidden, batch_first=True)
-        embedding = cfg.memory_hidden + cfg.text_hidden
+        embedding = cfg.memory_hidden + self.text_dim
         self.actor = nn.Sequential(nn.Linear(embedding, cfg.head_hidden), nn.Tanh(), nn.Linear(cfg.head_hidden, cfg.num_actions))
         self.critic = nn.Sequential(nn.Linear(embedding, cfg.head_hidden), nn.Tanh(), nn.Linear(cfg.head_hidden, 1))
         self.apply(_init_linear)
@@ -82,9 +86,11 @@ class ACModel(nn.Module):
         return torch.relu(F.linear(h.flatten(1), last.weight.flatten(1), last.bias))
 
     def text_features(self, text: torch.Tensor, text_id: torch.Tensor | None = None) -> torch.Tensor:
-        """GRU state after the last real token of each row of `text` (B, L) -> (B, text_hidden).
+        """Text features of each row of `text` (B, L) -> (B, text_dim).
 
-        Runs once per distinct row, over the longest real length only (rows are right-padded).
+        `joint`: the GRU state after the row's last real token. `split`: the states after the
+        mission half and after the subgoal half, concatenated (zeros for an empty subgoal).
+        The GRU runs once per distinct text, over the longest real length only.
         """
         if text_id is not None:
             ids, inverse = torch.unique(text_id, return_inverse=True)
@@ -92,16 +98,29 @@ class ACModel(nn.Module):
             uniq = text[first]
         else:
             uniq, inverse = torch.unique(text, dim=0, return_inverse=True)
-        lengths = (uniq != 0).sum(1).clamp(min=1)
-        uniq = uniq[:, : int(lengths.max())]
-        out, _ = self.text_rnn(self.word_embedding(uniq))
-        last = out[torch.arange(uniq.shape[0]), lengths - 1]
-        return last[inverse]
+        if not self.layout.split:
+            return self._gru_last(uniq)[inverse]
+        if uniq.shape[1] != self.layout.tokens:
+            raise ValueError(f"split text rows hold {self.layout.tokens} token ids (mission half, subgoal half), got {uniq.shape[1]}")
+        rows = uniq.shape[0]
+        halves = torch.cat([uniq[:, : self.layout.slot], uniq[:, self.layout.slot :]])  # missions, then subgoals
+        texts, which = torch.unique(halves, dim=0, return_inverse=True)
+        feats = self._gru_last(texts)[which]
+        return torch.cat([feats[:rows], feats[rows:]], dim=1)[inverse]
+
+    def _gru_last(self, rows: torch.Tensor) -> torch.Tensor:
+        # Rows are right-padded with PAD_ID (0): the state after the last real token is the
+        # row's feature; an empty row's feature is zero.
+        lengths = (rows != 0).sum(1)
+        steps = max(int(lengths.max()), 1)
+        out, _ = self.text_rnn(self.word_embedding(rows[:, :steps]))
+        last = out[torch.arange(rows.shape[0]), (lengths - 1).clamp(min=0)]
+        return last * (lengths > 0).unsqueeze(1).to(last.dtype)
 
     def _text_or_zeros(self, obs: Obs, rows: int) -> torch.Tensor:
         if self.use_text:
             return self.text_features(obs.text, obs.text_id)
-        return torch.zeros(rows, self.cfg.text_hidden)
+        return torch.zeros(rows, self.text_dim)
 
     def heads(self, memory_out: torch.Tensor, text_feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Actor logits (B, A) and critic values (B,) from the two branches' features."""

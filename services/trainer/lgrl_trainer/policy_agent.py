@@ -16,7 +16,6 @@ from lgrl_shared.schemas import Subgoal
 from lgrl_trainer.checkpoint import check_vocab, load_checkpoint, read_run_file
 from lgrl_trainer.config import TrainConfig, policy_sees_subgoal
 from lgrl_trainer.model import Obs
-from lgrl_trainer.vec_env import encode_text, policy_text
 
 
 def load_run_config(run_dir: Path) -> TrainConfig:
@@ -47,7 +46,7 @@ class PolicyAgent:
         self._show_subgoal = policy_sees_subgoal(self.method)
         self._gen = torch.Generator().manual_seed(seed)
         self._memory = torch.zeros(1, self.model.memory_size)
-        self._text_key: str | None = None
+        self._text_key: tuple[str, str] | None = None
         self._text: torch.Tensor | None = None
         self._text_feat: torch.Tensor | None = None
 
@@ -56,10 +55,10 @@ class PolicyAgent:
 
     @torch.no_grad()
     def act(self, env, obs, subgoal: Subgoal | None, plan: Sequence[Subgoal]) -> int:
-        text = policy_text(obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else "")
+        text = (obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else "")
         if text != self._text_key:  # tokenise and run the text GRU only when the text changes
             self._text_key = text
-            self._text = torch.from_numpy(encode_text(text, self.cfg.model.max_text_tokens)).unsqueeze(0)
+            self._text = torch.from_numpy(self.model.layout.encode(*text)).unsqueeze(0)
             self._text_feat = self.model.text_features(self._text)
         image = torch.from_numpy(obs["image"]).unsqueeze(0)
         logits, _, self._memory = self.model(Obs(image, self._text), self._memory, self._text_feat)

@@ -27,6 +27,7 @@ import torch.multiprocessing as mp
 from lgrl_trainer.buffer import RolloutBuffer
 from lgrl_trainer.model import ACModel, Obs
 from lgrl_trainer.planning import Planner
+from lgrl_trainer.text_layout import TextLayout
 from lgrl_trainer.vec_env import EnvSlots, Episode, PlannerStats
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,7 @@ class CollectorSpec:
     method: str
     observability: str
     seed: int
-    text_len: int
+    text_layout: TextLayout
     gamma: float
     planner: PlannerSpec | None
 
@@ -111,7 +112,7 @@ class Collector:
             self.slots.close()
         run_id = self.spec.planner.run_id if self.spec.planner else "run"
         self.slots = EnvSlots(
-            list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_len, self.planner, run_id
+            list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_layout, self.planner, run_id
         )
         self._seed += 1
         self.slots.reset_all()
@@ -130,7 +131,7 @@ class Collector:
         memory, mask = self.memory, self.mask
         # The weights are fixed for the whole rollout: run the text GRU once per distinct text
         # (ids grow as new texts appear) and look the features up by id on every step.
-        table = torch.zeros(0, self.model.cfg.text_hidden)
+        table = torch.zeros(0, self.model.text_dim)
 
         def text_features() -> torch.Tensor | None:
             nonlocal table

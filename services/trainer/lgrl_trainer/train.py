@@ -44,6 +44,7 @@ from lgrl_trainer.model import ACModel
 from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
 from lgrl_trainer.run_log import RunLog
+from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
 log = logging.getLogger(__name__)
@@ -93,6 +94,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model sizes")
     for name in ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden", "max_text_tokens"):
         g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dm, name))
+    g.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=dm.text_layout,
+                   help=f"how the GRU reads mission and subgoal (default {dm.text_layout}; see lgrl_trainer.text_layout)")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -125,7 +128,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def _config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
-    model, ppo = ModelConfig(**d.pop("model")), PPOConfig(**d.pop("ppo"))
+    model, ppo = ModelConfig(**{"text_layout": LEGACY_TEXT_LAYOUT, **d.pop("model")}), PPOConfig(**d.pop("ppo"))
     d.pop("frames_per_update", None), d.pop("num_updates", None)
     return TrainConfig(model=model, ppo=ppo, **d)
 
@@ -200,7 +203,7 @@ class Trainer:
             else:
                 log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend)", cfg.method)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.
-        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, cfg.model.max_text_tokens, cfg.ppo.gamma, planner)
+        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner)
         shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)
         if cfg.concurrent:
             self.buffers = [RolloutBuffer(*shape, shared=True) for _ in range(2)]

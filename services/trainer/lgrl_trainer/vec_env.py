@@ -24,6 +24,7 @@ from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.rewards import reward_mode_for
+from lgrl_trainer.text_layout import TextLayout
 from lgrl_trainer.tracker import SubgoalTracker
 
 log = logging.getLogger(__name__)
@@ -39,24 +40,10 @@ def make_env(env_id: str):
     return env
 
 
-def encode_text(text: str, max_len: int) -> np.ndarray:
-    from lgrl_shared.vocab import VOCAB
-
-    row = np.zeros(max_len, dtype=np.int64)
-    ids = VOCAB.encode(text, max_len)[:max_len]
-    row[: len(ids)] = ids
-    return row
-
-
 def vocab_size() -> int:
     from lgrl_shared.vocab import VOCAB
 
     return len(VOCAB)
-
-
-def policy_text(mission: str, subgoal_text: str) -> str:
-    """What the policy reads: the mission, then the current subgoal (if the method shows it)."""
-    return f"{mission} {subgoal_text}" if subgoal_text else mission
 
 
 @dataclass
@@ -116,7 +103,7 @@ class EnvSlots:
     method: str
     observability: str = "full"
     seed: int = 1
-    text_len: int = 24
+    text_layout: TextLayout = field(default_factory=TextLayout)
     planner: Planner | None = None
     run_id: str = "run"
     episodes: list[Episode] = field(default_factory=list)
@@ -135,10 +122,10 @@ class EnvSlots:
             ]
         self._show_subgoal = policy_sees_subgoal(self.method)
         self.image = np.zeros((n, 7, 7, 3), dtype=np.uint8)
-        self.text = np.zeros((n, self.text_len), dtype=np.int64)
-        self._texts: list[str] = [""] * n
-        # Every distinct text gets an id, in order of first use; rows[id] is its token row.
-        self._text_ids: dict[str, int] = {}
+        self.text = np.zeros((n, self.text_layout.tokens), dtype=np.int64)
+        self._texts: list[tuple[str, str] | None] = [None] * n
+        # Every distinct (mission, subgoal) gets an id, in order of first use; rows[id] is its token row.
+        self._text_ids: dict[tuple[str, str], int] = {}
         self.token_rows: list[np.ndarray] = []
         self.text_id = np.zeros(n, dtype=np.int64)
         self._ret = np.zeros(n, dtype=np.float64)
@@ -169,12 +156,12 @@ class EnvSlots:
 
     def _set_text(self, i: int) -> None:
         sub = self.trackers[i].subgoal_text if (self.trackers is not None and self._show_subgoal) else ""
-        text = policy_text(self.envs[i].mission, sub)
+        text = (self.envs[i].mission, sub)
         if text != self._texts[i]:
             tid = self._text_ids.get(text)
             if tid is None:
                 tid = self._text_ids[text] = len(self.token_rows)
-                self.token_rows.append(encode_text(text, self.text_len))
+                self.token_rows.append(self.text_layout.encode(*text))
             self.text[i] = self.token_rows[tid]
             self.text_id[i] = tid
             self._texts[i] = text
@@ -214,7 +201,7 @@ class EnvSlots:
             self._plan_boundaries()
         idx = np.asarray(truncated, dtype=np.int64)
         final_image = np.stack(finals) if finals else np.zeros((0, 7, 7, 3), dtype=np.uint8)
-        final_text = np.stack(final_texts) if final_texts else np.zeros((0, self.text_len), dtype=np.int64)
+        final_text = np.stack(final_texts) if final_texts else np.zeros((0, self.text_layout.tokens), dtype=np.int64)
         return StepResult(reward, done, idx, final_image, final_text)
 
     # -- planning -------------------------------------------------------------------------------
