@@ -95,6 +95,15 @@ def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixt
     assert "--frames 2000000" in mixed[0] and "--seed 2" in mixed[0]
 
 
+def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert experiments.main(["keycorridor", "--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]) == 0
+    cmds = [c for c in capsys.readouterr().out.strip().splitlines() if " train " in c]
+    assert len(cmds) == 4  # one curriculum run per method
+    for c in cmds:
+        assert "--curriculum GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3" in c
+        assert "--curriculum-threshold 0.95 --curriculum-stage-frames 2000000" in c and "--frames 10000000" in c
+
+
 def _eval_json(path: Path, env: str, success: float, steps: float, rate: float | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"env": env, "episodes": 1000, "success_rate": success, "avg_steps": steps, "ci95": [0.0, 1.0], "frames_trained": 10}

@@ -92,11 +92,14 @@ def test_stopped_run_resumes_from_its_last_checkpoint(tmp_path: Path, sig: signa
 
 
 def test_resume_restores_the_curriculum_stage(tmp_path: Path) -> None:
-    cfg = TrainConfig(curriculum=["GoToDoor", "GoToObject", "KeyCorridorS3R1"], run_dir=str(tmp_path))
+    cfg = TrainConfig(curriculum=["GoToDoor", "GoToObject", "KeyCorridorS3R1"], run_dir=str(tmp_path),
+                      curriculum_stage_frames=4096)
     model = build_model(cfg)
-    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, TrainState(frames=512, update=2, stage=2))
+    state = TrainState(frames=2048, update=2, stage=1, stage_start_frames=1024)
+    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, state)
     trainer = Trainer(cfg, "run-x", resume=True, tensorboard=False)
-    assert trainer.curriculum.stage == 2 and trainer.slot_env_ids()[0] == "MiniGrid-KeyCorridorS3R1-v0"
+    assert trainer.curriculum.stage == 1 and trainer.slot_env_ids()[0] == "MiniGrid-GoToObject-6x6-N2-v0"
+    assert trainer.curriculum.stage_start_frames == 1024 and trainer.curriculum.stage_frames == 4096
     trainer.runlog.close()
 
 

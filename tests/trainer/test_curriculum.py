@@ -63,3 +63,28 @@ def test_bad_weights_are_rejected() -> None:
         assign_env_ids(["A", "B"], [1, 0], 4)
     with pytest.raises(ValueError, match="slots"):
         assign_env_ids(["A", "B", "C"], [], 2)
+
+
+def test_stage_budget_promotes_below_the_threshold_and_never_leaves_the_last_stage() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject", "KeyCorridorS3R1"], threshold=0.9, window=4, stage_frames=1000)
+    assert not cur.record(_eps(cur.env_id, [False] * 4), frames=999)
+    assert cur.record(_eps(cur.env_id, [False]), frames=1000)  # exactly the budget
+    assert cur.stage == 1 and cur.stage_start_frames == 1000 and cur.promoted_by == "frames"
+    assert not cur.record(_eps(cur.env_id, [False]), frames=1998)
+    assert cur.record(_eps(cur.env_id, [True] * 4), frames=1999)  # 4/4 before the budget
+    assert cur.stage == 2 and cur.promoted_by == "threshold" and cur.stage_start_frames == 1999
+    assert not cur.record(_eps(cur.env_id, [False]), frames=10**9)  # the last stage is never left
+    assert cur.stage == 2 and not cur.finished
+
+
+def test_stage_budget_counts_from_the_stage_start_after_a_resume() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject"], window=4, stage=0, stage_frames=1000, stage_start_frames=5000)
+    assert not cur.record(_eps(cur.env_id, [False]), frames=5999)
+    assert cur.record(_eps(cur.env_id, [False]), frames=6000)
+
+
+def test_no_stage_budget_by_default() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject"], window=4)
+    assert not cur.record(_eps(cur.env_id, [False] * 4), frames=10**9)
+    with pytest.raises(ValueError, match="stage frames"):
+        Curriculum(["GoToDoor"], stage_frames=-1)

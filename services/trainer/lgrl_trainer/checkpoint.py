@@ -32,6 +32,8 @@ class TrainState:
     episodes: int = 0
     stage: int = 0
     """curriculum stage index."""
+    stage_start_frames: int = 0
+    """frames when the current stage began (checkpoints from before this field: 0)."""
 
 
 def new_run_id() -> str:

@@ -120,6 +120,9 @@ class TrainConfig:
     """rolling success rate that promotes to the next curriculum stage."""
     curriculum_window: int = 200
     """episodes in the rolling success window of the curriculum and of the logged success rate."""
+    curriculum_stage_frames: int = 0
+    """frames after which a stage is promoted even below the threshold (0: never; the last
+    stage is never left)."""
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
     frames: int = 300_000
@@ -157,6 +160,11 @@ class TrainConfig:
         self.curriculum = [resolve_env_id(e) for e in self.curriculum]
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
+        if self.curriculum_stage_frames < 0:
+            raise ValueError(f"curriculum_stage_frames must be >= 0 (0: no budget per stage), got {self.curriculum_stage_frames}")
+        from lgrl_trainer.text_layout import TextLayout
+
+        TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length
         if self.rollout_len % self.ppo.recurrence:
             raise ValueError(f"rollout_len {self.rollout_len} is not a multiple of recurrence {self.ppo.recurrence}")
         if self.ppo.batch_size % self.ppo.recurrence:

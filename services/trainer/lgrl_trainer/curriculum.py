@@ -1,5 +1,7 @@
 """The curriculum: stages of env ids, promoted on a rolling success rate (paper section 4:
-GoToDoor -> GoToObject -> KeyCorridorS3R1 -> S3R2 -> S3R3 -> larger).
+GoToDoor -> GoToObject -> KeyCorridorS3R1 -> S3R2 -> S3R3 -> larger), or, with a stage budget,
+once a stage has had that many frames: a stage the agent cannot pass would otherwise spend the
+whole budget and leave the later stages, the ones evaluated, untrained.
 
 Short names map to gymnasium ids through `lgrl_trainer.config.ENV_ALIASES`:
 GoToDoor = MiniGrid-GoToDoor-5x5-v0, GoToObject = MiniGrid-GoToObject-6x6-N2-v0,
@@ -17,7 +19,10 @@ from lgrl_trainer.vec_env import Episode
 
 
 class Curriculum:
-    def __init__(self, stages: list[str], threshold: float = 0.9, window: int = 200, stage: int = 0) -> None:
+    def __init__(
+        self, stages: list[str], threshold: float = 0.9, window: int = 200, stage: int = 0,
+        stage_frames: int = 0, stage_start_frames: int = 0,
+    ) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
         if not 0.0 < threshold <= 1.0:
@@ -26,10 +31,17 @@ class Curriculum:
             raise ValueError(f"curriculum window must be >= 1, got {window}")
         if not 0 <= stage < len(stages):
             raise ValueError(f"stage {stage} is outside the curriculum's {len(stages)} stages")
+        if stage_frames < 0:
+            raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
         self.stages = [resolve_env_id(s) for s in stages]
         self.threshold = threshold
         self.window = window
         self.stage = stage
+        self.stage_frames = stage_frames
+        self.stage_start_frames = stage_start_frames
+        """the run's frame count when the current stage began."""
+        self.promoted_by: str | None = None
+        """why the last promotion happened: "threshold" or "frames"."""
         self._results: deque[bool] = deque(maxlen=window)
 
     @property
@@ -48,16 +60,26 @@ class Curriculum:
     def _promotable(self) -> bool:
         return len(self._results) == self.window and self.success_rate >= self.threshold
 
-    def record(self, episodes: Iterable[Episode]) -> bool:
+    def _out_of_frames(self, frames: int) -> bool:
+        return self.stage_frames > 0 and frames - self.stage_start_frames >= self.stage_frames
+
+    def record(self, episodes: Iterable[Episode], frames: int = 0) -> bool:
         """Count finished episodes of the current stage's env; True when this promoted a stage.
 
-        Episodes of other envs (a rollout collected before the last promotion) are ignored.
+        `frames` is the run's frame count after them, for the stage budget. Episodes of other
+        envs (a rollout collected before the last promotion) are ignored. The last stage is
+        never left: it trains until the run's own budget or the threshold ends the run.
         """
         for ep in episodes:
             if ep.env_id == self.env_id:
                 self._results.append(ep.success)
-        if self._promotable() and self.stage < len(self.stages) - 1:
-            self.stage += 1
-            self._results.clear()
-            return True
-        return False
+        if self.stage == len(self.stages) - 1:
+            return False
+        reason = "threshold" if self._promotable() else "frames" if self._out_of_frames(frames) else None
+        if reason is None:
+            return False
+        self.stage += 1
+        self.stage_start_frames = frames
+        self.promoted_by = reason
+        self._results.clear()
+        return True

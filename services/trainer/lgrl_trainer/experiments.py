@@ -62,6 +62,15 @@ KEYCORRIDOR_FRAMES = 10_000_000
 KEYCORRIDOR_THRESHOLD = 0.95
 """rolling success (200 episodes) that promotes a stage and ends the run on S3R3; above the
 trainer's 0.9 so that the final agent is trained towards the paper's 0.97, not stopped at 0.9."""
+KEYCORRIDOR_STAGE_FRAMES = 2_000_000
+"""frames after which a stage is promoted below the threshold: the budget over the five stages.
+Without it the first lgrl run spent 2.3M frames on GoToObject at 0.5-0.6 (two objects: the agent
+went to either), and S3R3, the stage evaluated, would never have been reached. The last stage has
+no cap: it keeps whatever the earlier stages left."""
+EXPERIMENT_TEXT_LAYOUT = "joint"
+"""The policy's text layout in every experiment run. The experiments began before the trainer's
+default became `split` (lgrl_trainer.text_layout), and their finished runs are `joint`; all the
+methods of one table keep one model."""
 CONVERGENCE_FRAMES = 2_000_000
 """per run (task x method x seed)."""
 NOISY_ERROR_RATE = 0.2
@@ -339,13 +348,14 @@ class Settings:
     small: bool
     dry_run: bool
     curriculum_threshold: float
+    curriculum_stage_frames: int
     noisy_error_rate: float
     error_rates: list[float]
     tasks: list[str]
 
     @property
     def train_extra(self) -> list[str]:
-        return ["--threads", "1", *(SMALL_TRAIN_ARGS if self.small else [])]
+        return ["--threads", "1", "--text-layout", EXPERIMENT_TEXT_LAYOUT, *(SMALL_TRAIN_ARGS if self.small else [])]
 
 
 def settings_from_args(args: argparse.Namespace, default_frames: int) -> Settings:
@@ -372,6 +382,8 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
         small=small,
         dry_run=args.dry_run,
         curriculum_threshold=args.curriculum_threshold,
+        curriculum_stage_frames=(args.curriculum_stage_frames if args.curriculum_stage_frames is not None
+                                 else 0 if small else KEYCORRIDOR_STAGE_FRAMES),
         noisy_error_rate=args.noisy_error_rate,
         error_rates=args.error_rates or list(ROBUSTNESS_RATES),
         tasks=tasks,
@@ -385,7 +397,8 @@ def keycorridor_runs(s: Settings, seed: int = KEYCORRIDOR_SEED) -> list[TrainRun
     stages = ",".join(KEYCORRIDOR_CURRICULUM)
     return [
         TrainRun(f"keycorridor/{m}", s.runs / "keycorridor" / m,
-                 ["--curriculum", stages, "--curriculum-threshold", str(s.curriculum_threshold), "--method", m,
+                 ["--curriculum", stages, "--curriculum-threshold", str(s.curriculum_threshold),
+                  "--curriculum-stage-frames", str(s.curriculum_stage_frames), "--method", m,
                   "--seed", str(seed), *s.train_extra], s.frames)
         for m in s.methods
     ]
@@ -419,7 +432,7 @@ def run_keycorridor(s: Settings) -> int:
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
     if csvs:
         _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum")
-    write_keycorridor_table(results, s.noisy_error_rate, budget=_budget(s, runs))
+    write_keycorridor_table(results, s.noisy_error_rate, budget=_budget(s, runs) | {"stage_frames": s.curriculum_stage_frames})
     return _finish("keycorridor", failed, runs, results)
 
 
@@ -547,7 +560,9 @@ def _keycorridor_markdown(ours: dict, targets: list[dict], episodes: list[int], 
         lines.append(f"| {t['env']} | {_fmt((t['paper_success'], t['paper_avg_steps']))} | {_fmt(o)} | {gap} | {steps} | {beats} |")
     if budget:
         lines += ["", f"Training budget: {budget['frames_per_run']:,} frames per method (curriculum "
-                  f"{' -> '.join(KEYCORRIDOR_CURRICULUM)}; a run ends early when S3R3 reaches the threshold).", ""]
+                  f"{' -> '.join(KEYCORRIDOR_CURRICULUM)}, a stage promoted at the threshold or after "
+                  f"{budget.get('stage_frames', KEYCORRIDOR_STAGE_FRAMES):,} frames on it; a run ends early when S3R3 "
+                  "reaches the threshold).", ""]
         lines += ["| run | frames trained | last stage | rolling success | wall s | done |", "|---|---|---|---|---|---|"]
         for r in budget["runs"]:
             lines.append(f"| {r['run']} | {r['frames_trained']:,} | {r['last_env']} | {r['rolling_success_rate']:.3f} | "
@@ -683,6 +698,9 @@ def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
     p.add_argument("--jobs", type=int, default=2, help="training runs at a time (default 2, one per core here)")
     p.add_argument("--curriculum-threshold", type=float, default=KEYCORRIDOR_THRESHOLD,
                    help=f"keycorridor: rolling success that promotes a stage and ends the run (default {KEYCORRIDOR_THRESHOLD})")
+    p.add_argument("--curriculum-stage-frames", type=int, default=None,
+                   help=f"keycorridor: frames after which a stage is promoted below the threshold "
+                        f"(default {KEYCORRIDOR_STAGE_FRAMES:,}; --small: 0, none)")
     p.add_argument("--noisy-error-rate", type=float, default=NOISY_ERROR_RATE,
                    help=f"keycorridor: error rate of the noisy-rule evaluation row (default {NOISY_ERROR_RATE})")
     p.add_argument("--error-rates", type=_floats, default=None,

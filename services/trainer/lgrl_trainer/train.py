@@ -67,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum", type=_csv, default=[], help="stages, e.g. GoToDoor,GoToObject,KeyCorridorS3R1 (replaces --env)")
     p.add_argument("--curriculum-threshold", type=float, default=d.curriculum_threshold)
     p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
+    p.add_argument("--curriculum-stage-frames", type=int, default=None,
+                   help="promote a stage after this many frames on it even below the threshold (default 0: never; "
+                        "on --resume, the run's own unless given)")
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
@@ -107,6 +110,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum=args.curriculum,
         curriculum_threshold=args.curriculum_threshold,
         curriculum_window=args.curriculum_window,
+        curriculum_stage_frames=args.curriculum_stage_frames or 0,
         method=args.method,
         subgoals=args.subgoals,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
@@ -182,7 +186,10 @@ class Trainer:
                 self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
             log.info("resumed %s at update %d, %d frames, stage %d", run_id, self.state.update, self.state.frames, self.state.stage)
         self.curriculum = (
-            Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage) if cfg.curriculum else None
+            Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage,
+                       cfg.curriculum_stage_frames, self.state.stage_start_frames)
+            if cfg.curriculum
+            else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
         # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
@@ -257,10 +264,11 @@ class Trainer:
             state.frames += stats.frames
             state.episodes += len(stats.episodes)
             self.recent.extend(stats.episodes)
-            if self.curriculum is not None and self.curriculum.record(stats.episodes):
-                state.stage = self.curriculum.stage
+            if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
+                state.stage, state.stage_start_frames = self.curriculum.stage, state.frames
                 env_ids = self.slot_env_ids()
-                log.info("curriculum: promoted to stage %d (%s)", state.stage, self.curriculum.env_id)
+                log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s", state.stage,
+                         self.curriculum.env_id, state.frames, self.curriculum.promoted_by)
             now = time.perf_counter()
             self.runlog.write(self._row(stats, upd, update_s, now - t_last, now - t_start), cfg.frames)
             t_last = now
@@ -328,10 +336,11 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
-        # What may change on resume, when given: the budget, the stop rule, where the planner is,
-        # the process layout. Everything else is the run's own.
+        # What may change on resume, when given: the budget, the stop rules (target, stage budget),
+        # where the planner is, the process layout. Everything else is the run's own.
         given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
-                 "concurrent": args.concurrent, "parallel_branches": args.parallel_branches}
+                 "concurrent": args.concurrent, "parallel_branches": args.parallel_branches,
+                 "curriculum_stage_frames": args.curriculum_stage_frames}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None})
         run_id = info["run_id"]
     else:
