@@ -75,6 +75,8 @@ class BenchSettings:
     seed: int = 1
     text_layout: str = "split"
     """how the policy's GRU reads mission and subgoal (the trainer's default; `joint` for comparison)."""
+    parallel_branches: bool = True
+    """the PPO update's text branch on a second thread (the trainer's default)."""
 
     @property
     def frames_per_update(self) -> int:
@@ -249,6 +251,7 @@ def _train_config(s: BenchSettings, method: str, run_dir: Path, planner_url: str
         envs=[s.env], method=method, frames=updates * s.frames_per_update, num_envs=s.num_envs,
         rollout_len=s.rollout_len, seed=s.seed, run_dir=str(run_dir), planner_url=planner_url,
         threads=s.threads, ppo=PPOConfig(recurrence=s.recurrence), model=ModelConfig(text_layout=s.text_layout),
+        parallel_branches=s.parallel_branches,
     )
 
 
@@ -476,6 +479,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--text-layout", choices=("split", "joint"), default=d.text_layout,
                    help=f"the policy's text layout (default {d.text_layout}, the trainer's)")
+    p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=d.parallel_branches,
+                   help="the PPO update's text branch on a second thread (default on, the trainer's)")
 
 
 def format_summary(r: dict) -> str:
@@ -508,6 +513,7 @@ def run(args: argparse.Namespace) -> int:
         env=resolve_env_id(args.env), frames=args.frames, warmup_updates=args.warmup_updates, num_envs=args.num_envs,
         rollout_len=args.rollout_len, recurrence=args.recurrence, raw_steps=args.raw_steps, rollouts=args.rollouts,
         repeats=max(1, args.repeats), threads=args.threads, seed=args.seed, text_layout=args.text_layout,
+        parallel_branches=args.parallel_branches,
     )
     if s.rollout_len % s.recurrence or s.frames_per_update % 256:
         print(f"lgrl-trainer bench: rollout-len {s.rollout_len} must be a multiple of recurrence {s.recurrence}, and "
