@@ -2,8 +2,11 @@
 
 Contract (torch-ac's): `forward(obs, memory) -> (logits, value, memory)` for one step of a batch
 of envs, and `memory_size`. `forward_sequence` runs a minibatch of recurrence chunks during the
-PPO update. Three things keep it fast on a CPU:
-- the text GRU runs once per distinct token row of a batch (most envs share a mission/subgoal);
+PPO update. The text input is laid out as `lgrl_trainer.text_layout` says: `split` (mission and
+subgoal read apart, states concatenated) or `joint` (one sentence). Three things keep it fast
+on a CPU:
+- the text GRU runs once per distinct text of a batch (most envs share a mission/subgoal; in
+  `split`, once per distinct mission and once per distinct subgoal);
 - the ConvNet runs over every frame of a minibatch at once;
 - the LSTM runs in one nn.LSTM call over the chunks, cut into segments at episode starts so
   that no memory leaks from one episode into the next.
