@@ -64,9 +64,9 @@ KEYCORRIDOR_THRESHOLD = 0.95
 trainer's 0.9 so that the final agent is trained towards the paper's 0.97, not stopped at 0.9."""
 KEYCORRIDOR_STAGE_FRAMES = 2_000_000
 """frames after which a stage is promoted below the threshold: the budget over the five stages.
-Without it the first lgrl run spent 2.3M frames on GoToObject at 0.5-0.6 (two objects: the agent
-went to either), and S3R3, the stage evaluated, would never have been reached. The last stage has
-no cap: it keeps whatever the earlier stages left."""
+Without it the lgrl run spent 3.7M frames on GoToObject, climbing from 0.5 (two objects: the agent
+went to either) to 0.88, and S3R3, the stage evaluated, might not have been reached within the
+budget. The last stage has no cap: it keeps whatever the earlier stages left."""
 EXPERIMENT_TEXT_LAYOUT = "joint"
 """The policy's text layout in every experiment run. The experiments began before the trainer's
 default became `split` (lgrl_trainer.text_layout), and their finished runs are `joint`; all the
