@@ -45,8 +45,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lgrl_trainer.config import TrainConfig
+from lgrl_trainer.config import ModelConfig, TrainConfig
 from lgrl_trainer.planner_process import PlannerProcess
+from lgrl_trainer.text_layout import TEXT_LAYOUTS
 
 log = logging.getLogger(__name__)
 
@@ -73,9 +74,9 @@ class BenchSettings:
     threads: int = 1
     """torch threads per process, as the trainer's default."""
     seed: int = 1
-    text_layout: str = "split"
+    text_layout: str = ModelConfig.text_layout
     """how the policy's GRU reads mission and subgoal (the trainer's default; `joint` for comparison)."""
-    parallel_branches: bool = True
+    parallel_branches: bool = TrainConfig.parallel_branches
     """the PPO update's text branch on a second thread (the trainer's default)."""
 
     @property
@@ -244,7 +245,7 @@ def raw_env_fps_workers(env_id: str, num_envs: int, steps: int, seed: int) -> fl
 
 
 def _train_config(s: BenchSettings, method: str, run_dir: Path, planner_url: str | None) -> TrainConfig:
-    from lgrl_trainer.config import ModelConfig, PPOConfig
+    from lgrl_trainer.config import PPOConfig
 
     updates = s.warmup_updates + max(1, -(-s.frames // (s.frames_per_update * s.repeats)))
     return TrainConfig(
@@ -477,7 +478,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=d.repeats, help="training runs per method, in ABBA order")
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--text-layout", choices=("split", "joint"), default=d.text_layout,
+    p.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=d.text_layout,
                    help=f"the policy's text layout (default {d.text_layout}, the trainer's)")
     p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=d.parallel_branches,
                    help="the PPO update's text branch on a second thread (default on, the trainer's)")

@@ -265,7 +265,7 @@ class Trainer:
             state.episodes += len(stats.episodes)
             self.recent.extend(stats.episodes)
             if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
-                state.stage, state.stage_start_frames = self.curriculum.stage, state.frames
+                state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
                 env_ids = self.slot_env_ids()
                 log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s", state.stage,
                          self.curriculum.env_id, state.frames, self.curriculum.promoted_by)
