@@ -131,3 +131,12 @@ def test_run_from_before_text_layouts_loads_as_joint(tmp_path: Path) -> None:
     assert rebuilt.text_dim == 128
     with pytest.raises(RuntimeError, match="size mismatch"):
         build_model(TrainConfig()).load_state_dict(load_checkpoint(tmp_path)["model"])
+
+
+@pytest.mark.parametrize("bad", [["--curriculum-threshold", "2"], ["--curriculum-window", "0"], ["--curriculum-stage-frames", "-1"]])
+def test_bad_curriculum_settings_refuse_the_run_and_write_nothing(tmp_path: Path, bad: list[str]) -> None:
+    run_dir = tmp_path / "run"
+    out = subprocess.run(TRAIN + ["--curriculum", "GoToDoor", "--frames", "256", "--run-dir", str(run_dir), *bad],
+                         capture_output=True, timeout=120)
+    assert out.returncode == 2 and b"curriculum" in out.stderr and b"Traceback" not in out.stderr
+    assert not (run_dir / "run.json").exists()

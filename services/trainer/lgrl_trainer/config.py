@@ -66,6 +66,17 @@ def uses_lgrl_reward(method: str) -> bool:
     return method in ("lgrl", "no-guidance")
 
 
+def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -> None:
+    """The curriculum's settings. TrainConfig checks them before a run dir is written (so a bad
+    value refuses the run instead of leaving a run.json behind), and Curriculum checks them again."""
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"curriculum threshold must be in (0, 1], got {threshold}")
+    if window < 1:
+        raise ValueError(f"curriculum window must be >= 1, got {window}")
+    if stage_frames < 0:
+        raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
+
+
 @dataclass
 class ModelConfig:
     """Sizes of the actor-critic (rl-starter-files' defaults, which the paper builds on)."""
@@ -160,8 +171,7 @@ class TrainConfig:
         self.curriculum = [resolve_env_id(e) for e in self.curriculum]
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
-        if self.curriculum_stage_frames < 0:
-            raise ValueError(f"curriculum_stage_frames must be >= 0 (0: no budget per stage), got {self.curriculum_stage_frames}")
+        check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
         from lgrl_trainer.text_layout import TextLayout
 
         TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length

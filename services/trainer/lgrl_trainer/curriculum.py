@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable
 
-from lgrl_trainer.config import resolve_env_id
+from lgrl_trainer.config import check_curriculum_numbers, resolve_env_id
 from lgrl_trainer.vec_env import Episode
 
 
@@ -25,14 +25,9 @@ class Curriculum:
     ) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
-        if not 0.0 < threshold <= 1.0:
-            raise ValueError(f"curriculum threshold must be in (0, 1], got {threshold}")
-        if window < 1:
-            raise ValueError(f"curriculum window must be >= 1, got {window}")
+        check_curriculum_numbers(threshold, window, stage_frames)
         if not 0 <= stage < len(stages):
             raise ValueError(f"stage {stage} is outside the curriculum's {len(stages)} stages")
-        if stage_frames < 0:
-            raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
         self.stages = [resolve_env_id(s) for s in stages]
         self.threshold = threshold
         self.window = window
