@@ -6,7 +6,8 @@ new `Wall` object per out-of-grid cell), rotates it one to four times through `G
 encodes cell by cell into a numpy array. `egocentric_obs` computes the same dict
 (`image`, `direction`, `mission`) straight from the world grid:
 
-- the cell of the world seen at each view position comes from a table per agent direction,
+- the view's square of the world is cut out row by row with list slices (cells outside the
+  grid read as a wall, as in `Grid.slice`), then reordered by a table per agent direction,
   derived once by running Minigrid's own `Grid.rotate_left` on labelled cells;
 - visibility is `Grid.process_vis` on a flat Python list (same rule, same order);
 - the image is written into a bytearray and wrapped by numpy once.
@@ -48,6 +49,28 @@ def view_table(view: int) -> tuple[tuple[tuple[int, int], ...], ...]:
             grid = grid.rotate_left()
         tables.append(tuple(grid.grid))
     return tuple(tables)
+
+
+@cache
+def _slice_order(view: int, agent_dir: int) -> tuple[int, ...]:
+    """For each view index k, the row-major index j * view + i of the unrotated slice."""
+    return tuple(j * view + i for i, j in view_table(view)[agent_dir])
+
+
+def _world_square(world: list, width: int, height: int, top_x: int, top_y: int, view: int) -> list:
+    """Grid.slice(top_x, top_y, view, view) as a flat row-major list: one list slice per row."""
+    x0, x1 = max(top_x, 0), min(top_x + view, width)
+    left, right = [_OUTSIDE] * (x0 - top_x), [_OUTSIDE] * (top_x + view - x1)
+    out: list = []
+    for y in range(top_y, top_y + view):
+        if 0 <= y < height:
+            start = y * width
+            out += left
+            out += world[start + x0 : start + x1]
+            out += right
+        else:
+            out += [_OUTSIDE] * view
+    return out
 
 
 @cache
@@ -93,11 +116,8 @@ def egocentric_obs(env: MiniGridEnv) -> dict:
         return MiniGridEnv.gen_obs(env)
     view = env.agent_view_size
     top_x, top_y, _, _ = env.get_view_exts()
-    width, height, world = grid.width, grid.height, grid.grid
-    cells = []
-    for i, j in view_table(view)[env.agent_dir]:
-        x, y = top_x + i, top_y + j
-        cells.append(world[y * width + x] if 0 <= x < width and 0 <= y < height else _OUTSIDE)
+    square = _world_square(grid.grid, grid.width, grid.height, top_x, top_y, view)
+    cells = [square[s] for s in _slice_order(view, env.agent_dir)]
     agent_k = (view - 1) * view + view // 2
     # Visibility is decided with the world's own cell under the agent, before the carried
     # object is put there (gen_obs_grid's order).
