@@ -481,7 +481,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=d.text_layout,
                    help=f"the policy's text layout (default {d.text_layout}, the trainer's)")
     p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=d.parallel_branches,
-                   help="the PPO update's text branch on a second thread (default on, the trainer's)")
+                   help=f"the PPO update's text branch on a second thread (default: the trainer's, {d.parallel_branches})")
 
 
 def format_summary(r: dict) -> str:

@@ -155,9 +155,10 @@ class TrainConfig:
     """collect the next rollout in a subprocess while the learner updates on the last one."""
     threads: int = 1
     """torch threads per process."""
-    parallel_branches: bool = True
-    """the PPO update runs the text branch on a second thread (lgrl_trainer.ppo): same gradients,
-    and the core the collector leaves idle does the text GRU."""
+    parallel_branches: bool = False
+    """the PPO update runs the text branch on a second thread (lgrl_trainer.ppo): same gradients.
+    Off by default: since the split text layout made the text branch cheap, the thread mostly
+    competes with the collector for the second core (docs/performance.md, seven bench pairs)."""
     model: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
