@@ -133,3 +133,34 @@ def test_keycorridor_table_against_the_paper(tmp_path: Path) -> None:
     _eval_json(ev / "lgrl_KeyCorridorS3R3_noisy-rule.json", TABLE2_ENVS["KeyCorridorS3R3"], 0.9, 90.0, rate=0.4)
     with pytest.raises(ExperimentError, match="mixes noisy-rule error rates"):
         write_keycorridor_table(tmp_path, noisy_error_rate=0.2)
+
+
+def test_publish_only_writes_results_from_unfinished_runs_and_trains_nothing(tmp_path: Path) -> None:
+    res, runs = tmp_path / "results", tmp_path / "runs"
+    _drive(tmp_path, "convergence", "--tasks", "unlockpickup", "--methods", "base", "--seeds", "1", "--frames", "256")
+    run_dir = runs / "convergence" / "unlockpickup" / "base" / "seed1"
+    # As if the run were still training: not done, and halfway through writing its next row.
+    (run_dir / "done.json").unlink()
+    log_csv = run_dir / "log.csv"
+    with log_csv.open("a") as f:
+        f.write("2,512,0,MiniGrid-Unlo")
+    before = log_csv.read_bytes()
+    for p in (res / "convergence").rglob("*.*"):
+        p.unlink()
+
+    out = _drive(tmp_path, "convergence", "--publish-only", "--tasks", "unlockpickup", "--methods", "base", "--seeds", "1",
+                 "--frames", "256")
+    assert "planner at" not in out.stderr and "runs not finished: convergence/unlockpickup/base/seed1" in out.stderr
+    assert log_csv.read_bytes() == before and not (run_dir / "done.json").exists()
+    published = (res / "convergence" / "unlockpickup" / "base_seed1.csv").read_text().splitlines()
+    assert [ln.split(",")[0] for ln in published[1:]] == ["1"]  # the half-written row is left out
+    for name in ("success.png", "return.png", "summary.json"):
+        assert (res / "convergence" / "unlockpickup" / name).stat().st_size > 0
+    status = _json(res / "convergence" / "status.json")
+    assert [r["done"] for r in status["runs"]] == [False]
+
+
+def test_publish_only_is_refused_where_there_is_nothing_to_publish(tmp_path: Path) -> None:
+    cmd = [*DRIVER, "robustness", "--publish-only", "--results-dir", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "x")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--publish-only is an option of keycorridor and convergence" in out.stderr

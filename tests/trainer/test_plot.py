@@ -64,6 +64,13 @@ def test_read_curve_sorts_and_keeps_the_last_row_of_repeated_frames(tmp_path: Pa
     np.testing.assert_allclose(read_curve(run / "log.csv", "charts/success_rate").values, [0.05, 0.15, 0.2])
 
 
+def test_read_curve_leaves_out_a_half_written_last_row(tmp_path: Path) -> None:
+    run = write_log(tmp_path / "r", [256, 512], [0.1, 0.2])
+    with (run / "log.csv").open("a") as f:
+        f.write("3,768,0")  # a run still training, caught mid-row
+    np.testing.assert_allclose(read_curve(run, "charts/return").frames, [256, 512])
+
+
 def test_parse_run_spec() -> None:
     assert parse_run_spec("lgrl=a,b") == ("lgrl", [Path("a"), Path("b")])
     for bad in ("lgrl", "=a", "lgrl="):

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import signal
 import subprocess
 import sys
@@ -118,7 +117,7 @@ def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: flo
 def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True):
     """The experiment's planner; none when nothing is left to run, nor for a dry run (which
     prints its commands with a placeholder URL)."""
-    if s.dry_run or not needed:
+    if s.dry_run or s.publish_only or not needed:
         return nullcontext("http://127.0.0.1:PORT")
     return planner_server(data_dir, noisy_error_rate)
 
@@ -141,14 +140,20 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+def _complete_lines(path: Path) -> bytes:
+    """The file up to its last newline: a run still training may be halfway through a row."""
+    data = path.read_bytes()
+    return data[: data.rfind(b"\n") + 1]
+
+
 def _last_log_row(run_dir: Path) -> dict[str, str] | None:
     import csv
+    import io
 
     path = run_dir / "log.csv"
     if not path.exists():
         return None
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = list(csv.DictReader(io.StringIO(_complete_lines(path).decode())))
     return rows[-1] if rows else None
 
 
@@ -347,6 +352,7 @@ class Settings:
     jobs: int
     small: bool
     dry_run: bool
+    publish_only: bool
     curriculum_threshold: float
     curriculum_stage_frames: int
     noisy_error_rate: float
@@ -381,6 +387,7 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
         jobs=args.jobs,
         small=small,
         dry_run=args.dry_run,
+        publish_only=args.publish_only,
         curriculum_threshold=args.curriculum_threshold,
         curriculum_stage_frames=(args.curriculum_stage_frames if args.curriculum_stage_frames is not None
                                  else 0 if small else KEYCORRIDOR_STAGE_FRAMES),
@@ -422,18 +429,20 @@ def run_keycorridor(s: Settings) -> int:
     runs = keycorridor_runs(s)
     results = s.results / "keycorridor"
     needed = any(not t.done for t in [*runs, *keycorridor_evals(s, runs)])
-    with planner_for(s, s.runs / "keycorridor" / "planner-data", s.noisy_error_rate, needed) as url:
-        pool = TaskPool(s.jobs, s.dry_run)
-        failed = pool.run(runs, url)
-        trained = runs if s.dry_run else [r for r in runs if r.done]
-        failed += pool.run(keycorridor_evals(s, trained), url)
+    failed: list[str] = []
+    if not s.publish_only:
+        with planner_for(s, s.runs / "keycorridor" / "planner-data", s.noisy_error_rate, needed) as url:
+            pool = TaskPool(s.jobs, s.dry_run)
+            failed = pool.run(runs, url)
+            trained = runs if s.dry_run else [r for r in runs if r.done]
+            failed += pool.run(keycorridor_evals(s, trained), url)
     if s.dry_run:
         return 0
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
     if csvs:
         _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum")
     write_keycorridor_table(results, s.noisy_error_rate, budget=_budget(s, runs) | {"stage_frames": s.curriculum_stage_frames})
-    return _finish("keycorridor", failed, runs, results)
+    return _finish("keycorridor", failed, runs, results, s.publish_only)
 
 
 def _budget(s: Settings, runs: list[TrainRun]) -> dict:
@@ -449,7 +458,7 @@ def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
         if src.exists() and _last_log_row(run.run_dir) is not None:
             target = dest / name(run)
             target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, target)
+            target.write_bytes(_complete_lines(src))
             copies.append(str(target))
     return copies
 
@@ -466,7 +475,8 @@ def _method_order(name: str) -> int:
     return METHODS.index(name) if name in METHODS else len(METHODS)
 
 
-def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path) -> int:
+def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path, published_only: bool = False) -> int:
+    """Write status.json; 0 once every run is done (or when only publishing), else 1."""
     _write_json(results / "status.json", {"experiment": name, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
                                           "runs": [r.status() for r in runs], "failed": failed})
     if failed:
@@ -475,7 +485,7 @@ def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path) -
     pending = [r.label for r in runs if not r.done]
     if pending:
         log.warning("%s: runs not finished: %s", name, ", ".join(pending))
-        return 1
+        return 0 if published_only else 1
     log.info("%s: all runs and evaluations done; outputs in %s", name, results)
     return 0
 
@@ -584,8 +594,10 @@ def convergence_runs(s: Settings) -> list[TrainRun]:
 def run_convergence(s: Settings) -> int:
     runs = convergence_runs(s)
     needed = any(not r.done for r in runs)
-    with planner_for(s, s.runs / "convergence" / "planner-data", s.noisy_error_rate, needed) as url:
-        failed = TaskPool(s.jobs, s.dry_run).run(runs, url)
+    failed: list[str] = []
+    if not s.publish_only:
+        with planner_for(s, s.runs / "convergence" / "planner-data", s.noisy_error_rate, needed) as url:
+            failed = TaskPool(s.jobs, s.dry_run).run(runs, url)
     if s.dry_run:
         return 0
     results = s.results / "convergence"
@@ -599,7 +611,7 @@ def run_convergence(s: Settings) -> int:
             title = "UnlockPickup" if task == "unlockpickup" else "UnlockPickup : GoToObject = 1 : 3"
             _plot_curves(results / task, by_method, title)
         _write_json(results / task / "summary.json", _convergence_summary(mine, s))
-    return _finish("convergence", failed, runs, results)
+    return _finish("convergence", failed, runs, results, s.publish_only)
 
 
 def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
@@ -712,6 +724,9 @@ def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
                    help="robustness: the run dir to evaluate (default: the keycorridor lgrl run)")
     p.add_argument("--env", default=None, help=f"robustness: the env, a short name (default {ROBUSTNESS_ENV})")
     p.add_argument("--dry-run", action="store_true", help="print the commands that would run, run nothing")
+    p.add_argument("--publish-only", action="store_true",
+                   help="keycorridor, convergence: write results/ (logs, plots, tables, status) from the runs as they "
+                        "stand, finished or not; train and evaluate nothing (safe while the experiment runs)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -730,6 +745,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.experiment != "robustness" and (args.checkpoint or args.env):
             raise ExperimentError("--checkpoint and --env are options of robustness")
+        if args.publish_only and args.experiment not in ("keycorridor", "convergence"):
+            raise ExperimentError("--publish-only is an option of keycorridor and convergence")
         s = settings_from_args(args, default_frames)
         if args.experiment == "keycorridor":
             return run_keycorridor(s)

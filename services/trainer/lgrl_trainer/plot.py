@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import logging
 import sys
 from dataclasses import dataclass
@@ -79,11 +80,12 @@ def read_curve(run: Path, metric: str) -> Curve:
     path = log_path(run)
     if not path.exists():
         raise PlotError(f"{path} does not exist: expected a run directory with log.csv or a CSV file")
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames is None or "frames" not in reader.fieldnames or metric not in reader.fieldnames:
-            raise PlotError(f"{path} has no 'frames' or {metric!r} column (columns: {reader.fieldnames})")
-        rows = [(float(r["frames"]), float(r[metric])) for r in reader]
+    text = path.read_text()
+    # A run still training may be halfway through writing its last row: read complete lines.
+    reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1]))
+    if reader.fieldnames is None or "frames" not in reader.fieldnames or metric not in reader.fieldnames:
+        raise PlotError(f"{path} has no 'frames' or {metric!r} column (columns: {reader.fieldnames})")
+    rows = [(float(r["frames"]), float(r[metric])) for r in reader]
     if not rows:
         raise PlotError(f"{path} has no rows yet")
     # Later rows win on equal frames (a resumed run rewrites updates after its checkpoint).
