@@ -1,16 +1,35 @@
 """Prometheus metrics of the planner, on a registry of its own (one per app, so tests that build
 several apps in one process do not collide).
 
-Names are `lgrl_planner_*`; with several --workers each process exposes its own counters.
+Names are `lgrl_planner_*`. With several --workers, `lgrl-planner serve` points
+prometheus_client's multiprocess mode at a folder (`PROMETHEUS_MULTIPROC_DIR`, default
+`<data-dir>/metrics`): every worker writes its counts there, and `/metrics`, whichever worker
+answers it, sums them over all workers.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest, multiprocess
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
+
+
+def prepare_multiprocess_dir(default: Path) -> Path:
+    """The folder the workers' counts go to (`PROMETHEUS_MULTIPROC_DIR` if set, else `default`),
+    created and emptied of an earlier serve's counts, and set in the environment the workers
+    inherit. Call before the workers start: prometheus_client reads it when it is imported."""
+    folder = Path(os.environ.get(MULTIPROC_ENV) or default)
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob("*.db"):
+        stale.unlink()
+    os.environ[MULTIPROC_ENV] = str(folder)
+    return folder
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 
@@ -72,4 +91,8 @@ class Metrics:
         self.child(self.decisions, backend, "true" if cached else "false").inc()
 
     def render(self) -> bytes:
+        if os.environ.get(MULTIPROC_ENV):
+            merged = CollectorRegistry()
+            multiprocess.MultiProcessCollector(merged)
+            return generate_latest(merged)
         return generate_latest(self.registry)
