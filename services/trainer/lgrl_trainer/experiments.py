@@ -11,6 +11,8 @@ checkpoint, written when `train` exits 0 with at least the requested budget), an
 whose JSON exists are skipped. Each command starts its own `lgrl-planner serve` on loopback (a
 free port, data under the runs dir) and stops it at the end. Weights and logs of the runs live
 under `runs/<experiment>/` (not committed); what is published goes to `results/<experiment>/`.
+`--publish-only` (keycorridor, convergence) publishes the runs as they stand, finished or not,
+without training or evaluating: interim results of an experiment that spans sessions.
 
 `--small` shrinks everything (a few thousand frames, 10 episodes, small rollouts) and, unless
 told otherwise, writes under `runs/small/`: the plumbing test, never a result.
@@ -117,7 +119,7 @@ def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: flo
 def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True):
     """The experiment's planner; none when nothing is left to run, nor for a dry run (which
     prints its commands with a placeholder URL)."""
-    if s.dry_run or s.publish_only or not needed:
+    if s.dry_run or not needed:
         return nullcontext("http://127.0.0.1:PORT")
     return planner_server(data_dir, noisy_error_rate)
 
