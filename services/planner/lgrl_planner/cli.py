@@ -11,7 +11,6 @@ import json
 import logging
 import os
 import sys
-from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
@@ -60,7 +59,7 @@ def serve(args: argparse.Namespace) -> int:
     # Worker processes build their own app from the environment: hand them the flags there.
     for name, value in overrides.items():
         os.environ[ENV_PREFIX + name.upper()] = value if isinstance(value, str) else json.dumps(value)
-    metrics_dir = prepare_multiprocess_dir(Path(settings.data_dir) / "metrics")
+    metrics_dir = prepare_multiprocess_dir(settings.data_dir / "metrics")
     log.info("%d workers; /metrics sums their counts, kept in %s", settings.workers, metrics_dir)
     uvicorn.run("lgrl_planner.app:create_app", factory=True, workers=settings.workers, **common)
     return 0

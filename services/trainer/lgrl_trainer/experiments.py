@@ -35,6 +35,7 @@ from pathlib import Path
 
 from lgrl_trainer.config import METHODS, resolve_env_id
 from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script, stop_process
+from lgrl_trainer.run_log import complete_text, read_rows
 
 log = logging.getLogger(__name__)
 
@@ -142,20 +143,11 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def _complete_lines(path: Path) -> bytes:
-    """The file up to its last newline: a run still training may be halfway through a row."""
-    data = path.read_bytes()
-    return data[: data.rfind(b"\n") + 1]
-
-
 def _last_log_row(run_dir: Path) -> dict[str, str] | None:
-    import csv
-    import io
-
     path = run_dir / "log.csv"
     if not path.exists():
         return None
-    rows = list(csv.DictReader(io.StringIO(_complete_lines(path).decode())))
+    rows = read_rows(path)
     return rows[-1] if rows else None
 
 
@@ -460,7 +452,8 @@ def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
         if src.exists() and _last_log_row(run.run_dir) is not None:
             target = dest / name(run)
             target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(_complete_lines(src))
+            with open(target, "w", newline="") as f:
+                f.write(complete_text(src))
             copies.append(str(target))
     return copies
 

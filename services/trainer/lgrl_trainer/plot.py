@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lgrl_trainer.run_log import complete_text
+
 log = logging.getLogger(__name__)
 
 BANDS = ("minmax", "std")
@@ -80,9 +82,7 @@ def read_curve(run: Path, metric: str) -> Curve:
     path = log_path(run)
     if not path.exists():
         raise PlotError(f"{path} does not exist: expected a run directory with log.csv or a CSV file")
-    text = path.read_text()
-    # A run still training may be halfway through writing its last row: read complete lines.
-    reader = csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1]))
+    reader = csv.DictReader(io.StringIO(complete_text(path)))  # a run may still be writing its last row
     if reader.fieldnames is None or "frames" not in reader.fieldnames or metric not in reader.fieldnames:
         raise PlotError(f"{path} has no 'frames' or {metric!r} column (columns: {reader.fieldnames})")
     rows = [(float(r["frames"]), float(r[metric])) for r in reader]

@@ -8,11 +8,25 @@ uses the same names as its columns.
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import sys
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+
+
+def complete_text(path: Path) -> str:
+    """A log.csv as it stands, up to its last line end, line ends as written: a run still
+    training may be halfway through writing a row, and that row is left out."""
+    with open(path, newline="") as f:
+        text = f.read()
+    return text[: text.rfind("\n") + 1]
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    """The complete rows of a log.csv (see complete_text), oldest first."""
+    return list(csv.DictReader(io.StringIO(complete_text(path))))
 
 COLUMNS: tuple[str, ...] = (
     "update",

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import csv
 import json
 import logging
 import os
@@ -44,6 +43,7 @@ from lgrl_shared.schemas import BatchPlanResponse, PlanError, PlanResponse
 from pydantic import ValidationError
 
 from lgrl_trainer.planner_process import PlannerProcess, console_script
+from lgrl_trainer.run_log import read_rows
 from lgrl_trainer.vec_env import is_no_plan
 
 log = logging.getLogger(__name__)
@@ -326,9 +326,8 @@ class TrainerWorker:
     def totals(self) -> WorkerTotals:
         """Sums over the complete rows of log.csv so far (a row being written is left out)."""
         path = self.run_dir / "log.csv"
-        text = path.read_text() if path.exists() else ""
         totals = WorkerTotals()
-        for row in csv.DictReader(text[: text.rfind("\n") + 1].splitlines()):
+        for row in read_rows(path) if path.exists() else []:
             totals.updates += 1
             totals.requests += int(row["planner/requests"])
             totals.errors += int(row["planner/errors"])
