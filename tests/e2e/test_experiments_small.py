@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from lgrl_trainer import experiments
-from lgrl_trainer.experiments import PAPER_TABLE2, TABLE2_ENVS, ExperimentError, write_keycorridor_table
+from lgrl_trainer.experiments import PAPER_TABLE2, RETENTION_ENVS, TABLE2_ENVS, ExperimentError, write_keycorridor_table
 
 DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
 
@@ -44,7 +44,11 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
     assert log_csv[0].startswith("update,frames,") and [ln.split(",")[0] for ln in log_csv[1:]] == ["1", "2"]
 
     evals = sorted(p.name for p in (res / "keycorridor" / "eval").glob("*.json"))
-    assert evals == sorted(f"lgrl_{env}_{b}.json" for env in TABLE2_ENVS for b in ("rule", "noisy-rule"))
+    table2 = [f"lgrl_{env}_{b}.json" for env in TABLE2_ENVS for b in ("rule", "noisy-rule")]
+    assert evals == sorted(table2 + [f"lgrl_{stage}_rule.json" for stage in ("GoToDoor", "GoToObject")])
+    for short, env_id in RETENTION_ENVS.items():
+        e = _json(res / "keycorridor" / "eval" / f"lgrl_{short}_rule.json")
+        assert (e["env"], e["episodes"], e["backend"], e["retention"], e["frames_trained"]) == (env_id, 2, "rule", True, 512)
     for short, env_id in TABLE2_ENVS.items():
         for backend in ("rule", "noisy-rule"):
             e = _json(res / "keycorridor" / "eval" / f"lgrl_{short}_{backend}.json")
@@ -53,10 +57,11 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
             assert e.get("noisy_error_rate") == (0.2 if backend == "noisy-rule" else None)
 
     table = _json(res / "keycorridor" / "table.json")
-    assert len(table["ours"]) == 6 and table["paper"]["KeyCorridorS3R3"]["lgrl"] == {"success_rate": 0.974, "avg_steps": 79.78}
+    assert len(table["ours"]) == 6 and [r["env"] for r in table["retention"]] == ["GoToDoor", "GoToObject"] and table["paper"]["KeyCorridorS3R3"]["lgrl"] == {"success_rate": 0.974, "avg_steps": 79.78}
     assert table["budget"]["frames_per_run"] == 512 and table["budget"]["runs"][0]["done"]
     md = (res / "keycorridor" / "table.md").read_text()
     assert "| lgrl | 0.974 / 79.78 |" in md and "| base | 0.925 / 97.26 | - | - |" in md
+    assert "| method | GoToDoor (MiniGrid-GoToDoor-5x5-v0) | GoToObject (MiniGrid-GoToObject-6x6-N2-v0) |" in md
     for name in ("return.png", "success.png", "return.csv", "status.json"):
         assert (res / "keycorridor" / name).stat().st_size > 0
 
@@ -129,6 +134,13 @@ def test_keycorridor_table_against_the_paper(tmp_path: Path) -> None:
     assert "| lgrl | 0.974 / 79.78 | 0.980 / 75.00 | - | 1.000 / 5.76 | - | - | 0.871 / 33.67 | 0.800 / 40.00 | 0.700 / 50.00 |" in md
     assert "| KeyCorridorS3R3 | 0.974 / 79.78 | 0.980 / 75.00 | +0.006 | -4.78 | yes |" in md
     assert PAPER_TABLE2["GoToObj"]["lgrl"] == (1.0, 5.76)
+    assert "first stages" not in md and table["retention"] == []  # no retention JSON: no section
+
+    _eval_json(ev / "base_GoToObject_rule.json", RETENTION_ENVS["GoToObject"], 0.25, 12.5)
+    table = write_keycorridor_table(tmp_path, noisy_error_rate=0.2)
+    assert [(r["method"], r["env"], r["success_rate"]) for r in table["retention"]] == [("base", "GoToObject", 0.25)]
+    assert "| base | - | 0.250 / 12.50 |" in (tmp_path / "table.md").read_text()
+    assert "| base | 0.925 / 97.26 | - |" in (tmp_path / "table.md").read_text()  # Table 2 rows unchanged
 
     _eval_json(ev / "lgrl_KeyCorridorS3R3_noisy-rule.json", TABLE2_ENVS["KeyCorridorS3R3"], 0.9, 90.0, rate=0.4)
     with pytest.raises(ExperimentError, match="mixes noisy-rule error rates"):

@@ -46,6 +46,10 @@ TABLE2_ENVS: dict[str, str] = {
     "GoToObj": "BabyAI-GoToObj-v0",
     "UnlockPickup": "MiniGrid-UnlockPickup-v0",
 }
+# The curriculum's first two stages, evaluated again after the whole curriculum (rule subgoals):
+# what the agent kept of them. The KeyCorridor stages' plans are made of open / pick up / drop, so
+# "go to" (all of GoToObj) is practised only there.
+RETENTION_ENVS: dict[str, str] = {short: resolve_env_id(short) for short in KEYCORRIDOR_CURRICULUM[:2]}
 # Paper Table 2 (Yang, Liu, Li 2025): (success rate, average steps) over 1000 episodes.
 PAPER_TABLE2: dict[str, dict[str, tuple[float, float]]] = {
     "KeyCorridorS3R3": {"base": (0.925, 97.26), "reasoning-only": (0.955, 85.53), "lgrl": (0.974, 79.78), "no-guidance": (0.936, 94.51)},
@@ -416,6 +420,9 @@ def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
                 extra["noisy_error_rate"] = s.noisy_error_rate
             envs = {str(out / f"{method}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
             batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra))
+        kept = {str(out / f"{method}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
+        batches.append(EvalBatch(f"eval/{method}/retention", run.run_dir, kept, "rule", s.episodes,
+                                 {"method": method, "experiment": "keycorridor", "retention": True}))
     return batches
 
 
@@ -489,11 +496,11 @@ def _fmt(cell: tuple[float, float] | None) -> str:
     return "-" if cell is None else f"{cell[0]:.3f} / {cell[1]:.2f}"
 
 
-def keycorridor_rows(results: Path) -> list[dict]:
+def keycorridor_rows(results: Path, envs: Sequence[str] = tuple(TABLE2_ENVS), backends: Sequence[str] = BACKENDS) -> list[dict]:
     rows = []
     for method in METHODS:
-        for short in TABLE2_ENVS:
-            for backend in BACKENDS:
+        for short in envs:
+            for backend in backends:
                 data = _read_json(results / "eval" / f"{method}_{short}_{backend}.json")
                 if data is None:
                     continue
@@ -524,15 +531,33 @@ def write_keycorridor_table(results: Path, noisy_error_rate: float, budget: dict
                         "success_gap": round(o[0] - p_succ, 4) if o else None,
                         "steps_gap": round(o[1] - p_steps, 2) if o else None,
                         "beats_paper": (o[0] >= p_succ and o[1] <= p_steps) if o else None})
+    retention = keycorridor_rows(results, tuple(RETENTION_ENVS), ("rule",))
     table = {"paper": {env: {m: {"success_rate": v[0], "avg_steps": v[1]} for m, v in d.items()} for env, d in PAPER_TABLE2.items()},
-             "ours": rows, "lgrl_vs_paper": targets, "noisy_error_rate": noisy_error_rate, "episodes": episodes}
+             "ours": rows, "lgrl_vs_paper": targets, "retention": retention, "noisy_error_rate": noisy_error_rate,
+             "episodes": episodes}
     if budget is not None:
         table["budget"] = budget
     elif (old := _read_json(results / "table.json")) is not None and "budget" in old:
         table["budget"] = old["budget"]
     _write_json(results / "table.json", table)
-    (results / "table.md").write_text(_keycorridor_markdown(ours, targets, episodes, noisy_error_rate, table.get("budget")))
+    md = _keycorridor_markdown(ours, targets, episodes, noisy_error_rate, table.get("budget"))
+    (results / "table.md").write_text(md + _retention_markdown(retention))
     return table
+
+
+def _retention_markdown(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    cells = {(r["method"], r["env"]): (r["success_rate"], r["avg_steps"]) for r in rows}
+    episodes = " or ".join(map(str, sorted({r["episodes"] for r in rows})))
+    lines = ["", f"The curriculum's first stages, evaluated again after the whole curriculum ({episodes} episodes, "
+             "rule subgoals): what the agent kept of them.", "",
+             "| method | " + " | ".join(f"{short} ({env})" for short, env in RETENTION_ENVS.items()) + " |",
+             "|---|" + "---|" * len(RETENTION_ENVS)]
+    for method in METHODS:
+        if any((method, short) in cells for short in RETENTION_ENVS):
+            lines.append(f"| {method} | " + " | ".join(_fmt(cells.get((method, short))) for short in RETENTION_ENVS) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _keycorridor_markdown(ours: dict, targets: list[dict], episodes: list[int], rate: float, budget: dict | None) -> str:
