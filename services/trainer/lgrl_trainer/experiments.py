@@ -35,7 +35,7 @@ from pathlib import Path
 
 from lgrl_trainer.config import METHODS, resolve_env_id
 from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script, stop_process
-from lgrl_trainer.run_log import complete_text, read_rows
+from lgrl_trainer.run_log import complete_text, read_rows, training_seconds
 
 log = logging.getLogger(__name__)
 
@@ -147,12 +147,9 @@ def _write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def _last_log_row(run_dir: Path) -> dict[str, str] | None:
+def _log_rows(run_dir: Path) -> list[dict[str, str]]:
     path = run_dir / "log.csv"
-    if not path.exists():
-        return None
-    rows = read_rows(path)
-    return rows[-1] if rows else None
+    return read_rows(path) if path.exists() else []
 
 
 @dataclass
@@ -194,24 +191,25 @@ class TrainRun:
         info = {"wall_s": info["wall_s"] + wall_s, "invocations": info["invocations"] + 1, "last_exit": returncode}
         _write_json(self.run_dir / "driver.json", info)
         if returncode == 0:
-            row = _last_log_row(self.run_dir) or {}
+            rows = _log_rows(self.run_dir)
+            row = rows[-1] if rows else {}
             _write_json(self.run_dir / DONE_FILE, {
                 "frames_budget": self.frames,
                 "frames_trained": int(row.get("frames", 0)),
                 "stage": int(row.get("charts/stage", 0)),
                 "env": row.get("charts/env", ""),
                 "success_rate": float(row.get("charts/success_rate", 0.0)),
-                "wall_s": round(info["wall_s"], 1),
+                "wall_s": round(training_seconds(rows), 1),
             })
 
     def status(self) -> dict:
-        row = _last_log_row(self.run_dir) or {}
-        driver = _read_json(self.run_dir / "driver.json") or {}
+        rows = _log_rows(self.run_dir)
+        row = rows[-1] if rows else {}
         return {"run": self.label, "run_dir": str(self.run_dir), "frames_budget": self.frames,
                 "frames_trained": int(row.get("frames", 0)), "done": self.done,
                 "stage": int(row.get("charts/stage", 0)), "last_env": row.get("charts/env", ""),
                 "rolling_success_rate": float(row.get("charts/success_rate", 0.0)),
-                "wall_s": round(driver.get("wall_s", 0.0), 1)}
+                "wall_s": round(training_seconds(rows), 1)}
 
 
 @dataclass
@@ -456,7 +454,7 @@ def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
     copies = []
     for run in runs:
         src = run.run_dir / "log.csv"
-        if src.exists() and _last_log_row(run.run_dir) is not None:
+        if src.exists() and _log_rows(run.run_dir):
             target = dest / name(run)
             target.parent.mkdir(parents=True, exist_ok=True)
             with open(target, "w", newline="") as f:

@@ -28,6 +28,20 @@ def read_rows(path: Path) -> list[dict[str, str]]:
     """The complete rows of a log.csv (see complete_text), oldest first."""
     return list(csv.DictReader(io.StringIO(complete_text(path))))
 
+
+def training_seconds(rows: list[dict[str, str]]) -> float:
+    """Wall time a run spent training, over all its invocations, from its log rows: each process
+    counts `time/elapsed_s` from its own start, so a value below the one before marks a resume.
+    Unlike timing the process from outside, this survives a process killed without notice; only
+    the updates after its last checkpoint, which the log drops on resume, are not counted."""
+    total, last = 0.0, 0.0
+    for row in rows:
+        elapsed = float(row["time/elapsed_s"])
+        if elapsed < last:
+            total += last
+        last = elapsed
+    return total + last
+
 COLUMNS: tuple[str, ...] = (
     "update",
     "frames",
