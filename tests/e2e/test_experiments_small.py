@@ -147,6 +147,20 @@ def test_keycorridor_table_against_the_paper(tmp_path: Path) -> None:
         write_keycorridor_table(tmp_path, noisy_error_rate=0.2)
 
 
+def _log_row(frames: int, episodes: int, success: float) -> dict[str, str]:
+    return {"frames": str(frames), "charts/episodes": str(episodes), "charts/success_rate": str(success)}
+
+
+def test_frames_to_success_waits_for_a_full_window() -> None:
+    rows = [_log_row(2048, 1, 1.0), _log_row(4096, 150, 0.6), _log_row(6144, 200, 0.55), _log_row(8192, 260, 0.92),
+            _log_row(10240, 300, 0.85)]
+    # 1.0 on one episode does not count; the first full-window crossing does, and is not undone.
+    assert experiments.frames_to_success(rows, 0.5) == 6144
+    assert experiments.frames_to_success(rows, 0.9) == 8192
+    assert experiments.frames_to_success(rows, 0.95) is None
+    assert experiments.frames_to_success(rows, 0.5, window=100) == 4096
+
+
 def test_publish_only_writes_results_from_unfinished_runs_and_trains_nothing(tmp_path: Path) -> None:
     res, runs = tmp_path / "results", tmp_path / "runs"
     _drive(tmp_path, "convergence", "--tasks", "unlockpickup", "--methods", "base", "--seeds", "1", "--frames", "256")
@@ -166,8 +180,9 @@ def test_publish_only_writes_results_from_unfinished_runs_and_trains_nothing(tmp
     assert log_csv.read_bytes() == before and not (run_dir / "done.json").exists()
     published = (res / "convergence" / "unlockpickup" / "base_seed1.csv").read_text().splitlines()
     assert [ln.split(",")[0] for ln in published[1:]] == ["1"]  # the half-written row is left out
-    for name in ("success.png", "return.png", "summary.json"):
+    for name in ("success.png", "return.png", "summary.json", "summary.md"):
         assert (res / "convergence" / "unlockpickup" / name).stat().st_size > 0
+    assert "| base | 1 | 256 (training) |" in (res / "convergence" / "unlockpickup" / "summary.md").read_text()
     status = _json(res / "convergence" / "status.json")
     assert [r["done"] for r in status["runs"]] == [False]
 

@@ -628,19 +628,71 @@ def run_convergence(s: Settings) -> int:
         if by_method:
             title = "UnlockPickup" if task == "unlockpickup" else "UnlockPickup : GoToObject = 1 : 3"
             _plot_curves(results / task, by_method, title)
-        _write_json(results / task / "summary.json", _convergence_summary(mine, s))
+        summary = _convergence_summary(mine, s)
+        _write_json(results / task / "summary.json", summary)
+        (results / task / "summary.md").write_text(_convergence_markdown(task, summary))
     return _finish("convergence", failed, runs, results, s.publish_only)
+
+
+# Rolling success levels whose first crossing the summary reports, and the log's window (the
+# trainer's --curriculum-window default): before the window is full, one lucky episode reads 1.0.
+CONVERGENCE_LEVELS = (0.5, 0.9)
+ROLLING_WINDOW = 200
+
+
+def frames_to_success(rows: list[dict[str, str]], level: float, window: int = ROLLING_WINDOW) -> int | None:
+    """Frames at the first logged update whose rolling success reaches `level`, counted once
+    `window` episodes have ended; None if the run never reaches it."""
+    for row in rows:
+        if int(row["charts/episodes"]) >= window and float(row["charts/success_rate"]) >= level:
+            return int(row["frames"])
+    return None
 
 
 def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
     by_method: dict[str, list[dict]] = {}
     for r in runs:
-        by_method.setdefault(r.run_dir.parent.name, []).append(r.status())
+        rows = _log_rows(r.run_dir)
+        reached = {f"frames_to_{lv:g}": frames_to_success(rows, lv) for lv in CONVERGENCE_LEVELS}
+        best = max((float(x["charts/success_rate"]) for x in rows if int(x["charts/episodes"]) >= ROLLING_WINDOW), default=None)
+        by_method.setdefault(r.run_dir.parent.name, []).append(r.status() | {"best_rolling_success_rate": best} | reached)
     methods = {}
     for m, st in by_method.items():
         finals = [x["rolling_success_rate"] for x in st if x["frames_trained"]]
-        methods[m] = {"seeds": len(st), "mean_final_rolling_success": sum(finals) / len(finals) if finals else None, "runs": st}
-    return {"frames_per_run": s.frames, "seeds": s.seeds, "methods": methods}
+        methods[m] = {"seeds": len(st), "mean_final_rolling_success": sum(finals) / len(finals) if finals else None}
+        for lv in CONVERGENCE_LEVELS:
+            hits = [x[f"frames_to_{lv:g}"] for x in st if x[f"frames_to_{lv:g}"] is not None]
+            methods[m][f"seeds_reaching_{lv:g}"] = len(hits)
+            methods[m][f"mean_frames_to_{lv:g}"] = round(sum(hits) / len(hits)) if hits else None
+        methods[m]["runs"] = st
+    return {"frames_per_run": s.frames, "seeds": s.seeds, "rolling_window": ROLLING_WINDOW, "methods": methods}
+
+
+def _convergence_markdown(task: str, summary: dict) -> str:
+    levels = " / ".join(f"{lv:g}" for lv in CONVERGENCE_LEVELS)
+    lines = [f"# Convergence, `{task}`: {summary['frames_per_run']:,} frames per run", "",
+             f"Rolling success over the last {summary['rolling_window']} episodes (counted once that many have ended).",
+             "Frames to a level: the first logged update at or above it; `never` within the budget; unfinished runs",
+             "are marked.", "",
+             f"| method | seed | frames trained | final | best | frames to {levels} |", "|---|---|---|---|---|---|"]
+    for m in sorted(summary["methods"], key=_method_order):
+        for r in summary["methods"][m]["runs"]:
+            to = " / ".join(f"{r[f'frames_to_{lv:g}']:,}" if r[f"frames_to_{lv:g}"] is not None else "never"
+                            for lv in CONVERGENCE_LEVELS)
+            best = "-" if r["best_rolling_success_rate"] is None else f"{r['best_rolling_success_rate']:.3f}"
+            done = "" if r["done"] else (" (training)" if r["frames_trained"] else " (not started)")
+            lines.append(f"| {m} | {r['run'].rsplit('seed', 1)[1]} | {r['frames_trained']:,}{done} | "
+                         f"{r['rolling_success_rate']:.3f} | {best} | {to} |")
+    lines += ["", f"| method | seeds | mean final | seeds reaching {levels} | mean frames to {levels} (of those) |",
+              "|---|---|---|---|---|"]
+    for m in sorted(summary["methods"], key=_method_order):
+        d = summary["methods"][m]
+        final = "-" if d["mean_final_rolling_success"] is None else f"{d['mean_final_rolling_success']:.3f}"
+        reach = " / ".join(str(d[f"seeds_reaching_{lv:g}"]) for lv in CONVERGENCE_LEVELS)
+        means = " / ".join(f"{d[f'mean_frames_to_{lv:g}']:,}" if d[f"mean_frames_to_{lv:g}"] is not None else "-"
+                           for lv in CONVERGENCE_LEVELS)
+        lines.append(f"| {m} | {d['seeds']} | {final} | {reach} | {means} |")
+    return "\n".join(lines) + "\n"
 
 
 # --- robustness ---------------------------------------------------------------------------------
