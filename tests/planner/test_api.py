@@ -141,3 +141,18 @@ def test_restart_keeps_cache_and_traces(start_planner, worlds, body) -> None:
         assert again["cached"] is True and again["subgoal"] == first["subgoal"]
         assert c.get(f"/v1/traces/{first['trace_id']}").status_code == 200
         assert c.get(f"/v1/traces/{again['trace_id']}").json()["source_trace_id"] == first["trace_id"]
+
+
+def test_no_plan_is_logged_as_information(start_planner, worlds, body) -> None:
+    # The rule planner's "no plan" is an answer about the world (the agent destroyed the box); a
+    # training run gets thousands, so they must not fill the log at WARNING.
+    server = start_planner()
+    world = next(w for w in worlds if w["mission"] == "pick up the purple box")
+    no_box = {**world, "objects": [o for o in world["objects"] if o["type"] != "box"]}
+    with server.client() as c:
+        r = c.post("/v1/plan", json=body(no_box, episode_id="destroyed"))
+    assert r.status_code == 502 and PlanError.model_validate(r.json()).error == "no plan", r.text
+    server.stop()
+    said = [ln for ln in server.log().splitlines() if "no purple box" in ln]
+    assert len(said) == 2, said  # the chain's fallback and the failed decision
+    assert all(" INFO " in ln for ln in said), said

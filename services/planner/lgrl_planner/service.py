@@ -297,7 +297,10 @@ class PlannerService:
         record = self._record(item, _trace_id(item.request), latency_ms, backend=item.request.backend or self.settings.backend, cached=False, valid=False)
         record.validation = error
         record.errors = [detail]
-        log.warning("decision for run %s episode %s failed: %s: %s", item.request.run_id, item.request.episode_id, error, detail)
+        # "no plan" is an answer about the world (the agent destroyed the box), traced and counted
+        # in /metrics; a training run gets thousands, which at WARNING would bury real faults.
+        level = logging.INFO if error == NO_PLAN_ERROR else logging.WARNING
+        log.log(level, "decision for run %s episode %s failed: %s: %s", item.request.run_id, item.request.episode_id, error, detail)
         return PlanError(error=error, detail=detail, status=status), record
 
     def _record(self, item: _Item, trace_id: str, latency_ms: float, *, backend: str, cached: bool, valid: bool) -> TraceRecord:

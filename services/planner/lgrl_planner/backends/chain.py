@@ -146,8 +146,9 @@ class BackendChain:
                 error = self._reason(exc)
                 if not isinstance(exc, BackendError):
                     logger.exception("backend %s raised unexpectedly; falling back", backend.name)
-                else:
-                    logger.warning("backend %s failed, falling back: %s", backend.name, error)
+                else:  # a backend's "no plan" is an answer about the world, not a fault
+                    logger.log(logging.INFO if isinstance(exc, NoPlan) else logging.WARNING,
+                               "backend %s failed, falling back: %s", backend.name, error)
                 fallbacks.append(Fallback(backend.name, error))
                 attempts.append(_failure_record(backend, error, exc))
                 no_plan = isinstance(exc, NoPlan)
