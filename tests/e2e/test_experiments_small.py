@@ -59,6 +59,7 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
     table = _json(res / "keycorridor" / "table.json")
     assert len(table["ours"]) == 6 and [r["env"] for r in table["retention"]] == ["GoToDoor", "GoToObject"] and table["paper"]["KeyCorridorS3R3"]["lgrl"] == {"success_rate": 0.974, "avg_steps": 79.78}
     assert table["budget"]["frames_per_run"] == 512 and table["budget"]["runs"][0]["done"]
+    assert [st["env"] for st in table["budget"]["runs"][0]["stages"]][0] == "MiniGrid-GoToDoor-5x5-v0"
     md = (res / "keycorridor" / "table.md").read_text()
     assert "| lgrl | 0.974 / 79.78 |" in md and "| base | 0.925 / 97.26 | - | - |" in md
     assert "| method | GoToDoor (MiniGrid-GoToDoor-5x5-v0) | GoToObject (MiniGrid-GoToObject-6x6-N2-v0) |" in md
@@ -159,6 +160,28 @@ def test_frames_to_success_waits_for_a_full_window() -> None:
     assert experiments.frames_to_success(rows, 0.9) == 8192
     assert experiments.frames_to_success(rows, 0.95) is None
     assert experiments.frames_to_success(rows, 0.5, window=100) == 4096
+
+
+def test_stage_summary_counts_a_stage_once_the_window_is_its_own() -> None:
+    def row(env: str, frames: int, eps: int, success: float, elapsed: float) -> dict[str, str]:
+        return {"charts/env": env, "frames": str(frames), "charts/episodes": str(eps),
+                "charts/success_rate": str(success), "time/elapsed_s": str(elapsed)}
+
+    rows = [
+        row("A", 10, 3, 0.5, 1), row("A", 20, 5, 1.0, 2), row("A", 30, 8, 0.5, 3),
+        row("B", 40, 10, 0.5, 4),  # the update that promoted B in: 0.5 < 0.9, so A left by its budget
+        row("B", 50, 12, 0.9, 5),  # episodes of A still in the window, from here on 2 x 2 must end
+        row("B", 60, 14, 0.8, 6), row("B", 70, 16, 0.25, 7),
+        row("B", 80, 17, 1.0, 0.5),  # resumed: the window starts empty again
+        row("B", 90, 20, 0.5, 1.5),
+        row("C", 100, 22, 0.95, 2.5),  # promoted by the threshold
+    ]
+    stages = experiments.stage_summary(rows, threshold=0.9, window=2)
+    assert stages == [
+        {"env": "A", "first_frames": 10, "last_frames": 30, "best_success": 1.0, "final_success": 0.5, "left_by": "stage budget"},
+        {"env": "B", "first_frames": 40, "last_frames": 90, "best_success": 0.5, "final_success": 0.5, "left_by": "threshold"},
+        {"env": "C", "first_frames": 100, "last_frames": 100, "best_success": None, "final_success": None, "left_by": "end"},
+    ]
 
 
 def test_publish_only_writes_results_from_unfinished_runs_and_trains_nothing(tmp_path: Path) -> None:

@@ -87,6 +87,9 @@ SMALL_EPISODES = 10
 SMALL_TRAIN_ARGS = ["--num-envs", "8", "--rollout-len", "32", "--no-concurrent", "--save-every", "1", "--no-tensorboard"]
 KEYCORRIDOR_SEED = 1
 DONE_FILE = "done.json"
+# The log's rolling window (the trainer's --curriculum-window default): before it is full, one
+# lucky episode reads as 1.0 success.
+ROLLING_WINDOW = 200
 
 
 class ExperimentError(RuntimeError):
@@ -440,13 +443,61 @@ def run_keycorridor(s: Settings) -> int:
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
     if csvs:
         _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum")
-    write_keycorridor_table(results, s.noisy_error_rate, budget=_budget(s, runs) | {"stage_frames": s.curriculum_stage_frames})
+    budget = _budget(s, runs) | {"stage_frames": s.curriculum_stage_frames}
+    for run, status in zip(runs, budget["runs"]):
+        status["stages"] = stage_summary(_log_rows(run.run_dir), s.curriculum_threshold)
+    write_keycorridor_table(results, s.noisy_error_rate, budget=budget)
     return _finish("keycorridor", failed, runs, results, s.publish_only)
 
 
 def _budget(s: Settings, runs: list[TrainRun]) -> dict:
     return {"frames_per_run": s.frames, "episodes": s.episodes, "small": s.small,
             "runs": [r.status() for r in runs]}
+
+
+def stage_summary(rows: list[dict[str, str]], threshold: float, window: int = ROLLING_WINDOW) -> list[dict]:
+    """Per curriculum stage of a run's log: frames at its first and last logged update, how it
+    was left, and the best and the last rolling success on it once the log's window is the
+    stage's own (the promoting update itself is logged under the next stage, and after a resume
+    its window may be short of `window` episodes).
+
+    A row is logged after its update under the stage that follows it, so a stage's first row is
+    the update that promoted it in, and the next stage's first row says whether the threshold did
+    (else the stage budget). The log's window holds the last `window` episodes of any stage: for
+    a while after a promotion it still holds the previous stage's episodes, those of the rollout
+    collected during the promoting update and those the envs were in, up to one per env, while
+    the new stage's long episodes end slowly. So a value counts once 2 x `window` episodes have
+    ended after the stage's second row. A resumed trainer starts its window empty and its envs
+    afresh (a resume shows as a drop in `time/elapsed_s`), and counting starts again there."""
+    stages: list[dict] = []
+    since: int | None = None
+    prev_eps, last_elapsed = 0, 0.0
+    for row in rows:
+        env, eps, elapsed = row["charts/env"], int(row["charts/episodes"]), float(row["time/elapsed_s"])
+        if not stages or stages[-1]["env"] != env:
+            stages.append({"env": env, "first_frames": int(row["frames"]), "rows": 0, "best_success": None,
+                           "final_success": None, "entry_success": float(row["charts/success_rate"])})
+            since = 0 if len(stages) == 1 else None  # the first stage has no previous one to clear
+        elif elapsed < last_elapsed:
+            since = prev_eps
+        stage = stages[-1]
+        stage["rows"] += 1
+        stage["last_frames"] = int(row["frames"])
+        if since is None and stage["rows"] == 2:
+            since = eps
+        elif since is not None and eps - since >= 2 * window:
+            success = float(row["charts/success_rate"])
+            stage["best_success"] = max(stage["best_success"] or 0.0, success)
+            stage["final_success"] = success
+        last_elapsed, prev_eps = elapsed, eps
+    for stage, following in zip(stages, [*stages[1:], None]):
+        if following is None:
+            stage["left_by"] = "end"
+            continue
+        stage["left_by"] = "threshold" if following["entry_success"] >= threshold else "stage budget"
+    for stage in stages:
+        del stage["rows"], stage["entry_success"]
+    return stages
 
 
 def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
@@ -543,6 +594,22 @@ def write_keycorridor_table(results: Path, noisy_error_rate: float, budget: dict
     return table
 
 
+def _stages_markdown(runs: list[dict]) -> list[str]:
+    staged = [r for r in runs if r.get("stages")]
+    if not staged:
+        return []
+    lines = ["", "Stage by stage (from each run's log; rolling success over the last 200 episodes, counted once the",
+             "window holds only the stage's own episodes, `-` before that: see experiments.stage_summary):", "",
+             "| run | stage | frames | left by | best rolling success | last rolling success |", "|---|---|---|---|---|---|"]
+    for r in staged:
+        for st in r["stages"]:
+            best = "-" if st["best_success"] is None else f"{st['best_success']:.3f}"
+            final = "-" if st["final_success"] is None else f"{st['final_success']:.3f}"
+            left = st["left_by"] if st["left_by"] != "end" else ("end" if r["done"] else "training")
+            lines.append(f"| {r['run']} | {st['env']} | {st['first_frames']:,}-{st['last_frames']:,} | {left} | {best} | {final} |")
+    return lines
+
+
 def _retention_markdown(rows: list[dict]) -> str:
     if not rows:
         return ""
@@ -595,6 +662,7 @@ def _keycorridor_markdown(ours: dict, targets: list[dict], episodes: list[int], 
         for r in budget["runs"]:
             lines.append(f"| {r['run']} | {r['frames_trained']:,} | {r['last_env']} | {r['rolling_success_rate']:.3f} | "
                          f"{r['wall_s']:.0f} | {'yes' if r['done'] else 'no'} |")
+        lines += _stages_markdown(budget["runs"])
     return "\n".join(lines) + "\n"
 
 
@@ -634,10 +702,8 @@ def run_convergence(s: Settings) -> int:
     return _finish("convergence", failed, runs, results, s.publish_only)
 
 
-# Rolling success levels whose first crossing the summary reports, and the log's window (the
-# trainer's --curriculum-window default): before the window is full, one lucky episode reads 1.0.
+# Rolling success levels whose first crossing the convergence summary reports.
 CONVERGENCE_LEVELS = (0.5, 0.9)
-ROLLING_WINDOW = 200
 
 
 def frames_to_success(rows: list[dict[str, str]], level: float, window: int = ROLLING_WINDOW) -> int | None:
