@@ -173,6 +173,8 @@ class TrainRun:
         # any budget; otherwise a larger budget continues it.
         return marker["frames_trained"] < marker["frames_budget"] or marker["frames_budget"] >= self.frames
 
+    ready = True  # a training run waits for nothing
+
     def prepare(self) -> None:
         if not (self.run_dir / "checkpoint.pt").exists() and (self.run_dir / "run.json").exists():
             # Killed before its first checkpoint: nothing to resume, so start it again.
@@ -228,6 +230,12 @@ class EvalBatch:
     extra: dict = field(default_factory=dict)
     """added to every JSON (method, error rate, ...)."""
     seed: int = 0
+    after: TrainRun | None = None
+    """the training run that makes the checkpoint, when it is part of the same experiment."""
+
+    @property
+    def ready(self) -> bool:
+        return self.after is None or self.after.done
 
     @property
     def pending(self) -> dict[str, str]:
@@ -238,7 +246,8 @@ class EvalBatch:
 
     @property
     def done(self) -> bool:
-        return not self.pending
+        # Not while its run has training to do: the JSONs may be of the checkpoint it resumes from.
+        return self.ready and not self.pending
 
     @property
     def _tmp(self) -> Path:
@@ -280,7 +289,9 @@ class TaskPool:
         self.dry_run = dry_run
 
     def run(self, tasks: Sequence[TrainRun | EvalBatch], planner_url: str) -> list[str]:
-        """Run the tasks not yet done; the labels of those that failed."""
+        """Run the tasks not yet done, in order, each as soon as a job is free and what it waits
+        for is done (an evaluation waits for its training run); the labels of those that failed
+        or could not run."""
         queue = [t for t in tasks if not t.done]
         for t in tasks:
             if t.done:
@@ -294,8 +305,14 @@ class TaskPool:
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             while queue or running:
-                while queue and len(running) < self.jobs:
-                    running.append(self._start(queue.pop(0), planner_url))
+                while len(running) < self.jobs and (task := next((t for t in queue if t.ready), None)):
+                    queue.remove(task)
+                    running.append(self._start(task, planner_url))
+                if queue and not running:  # what they wait for has ended without finishing
+                    for task in queue:
+                        log.error("%s: not run, since %s did not finish", task.label, getattr(task.after, "label", "?"))
+                    failed += [t.label for t in queue]
+                    break
                 time.sleep(0.5)
                 for item in [r for r in running if r[1].poll() is not None]:
                     running.remove(item)
@@ -420,24 +437,24 @@ def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
             if backend == "noisy-rule":
                 extra["noisy_error_rate"] = s.noisy_error_rate
             envs = {str(out / f"{method}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
-            batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra))
+            batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra, after=run))
         kept = {str(out / f"{method}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
         batches.append(EvalBatch(f"eval/{method}/retention", run.run_dir, kept, "rule", s.episodes,
-                                 {"method": method, "experiment": "keycorridor", "retention": True}))
+                                 {"method": method, "experiment": "keycorridor", "retention": True}, after=run))
     return batches
 
 
 def run_keycorridor(s: Settings) -> int:
     runs = keycorridor_runs(s)
     results = s.results / "keycorridor"
-    needed = any(not t.done for t in [*runs, *keycorridor_evals(s, runs)])
+    # Each method's evaluations follow its training run in the queue: they start as soon as it
+    # is done, before the next method's training, so results come in method by method.
+    tasks = [t for run in runs for t in (run, *keycorridor_evals(s, [run]))]
+    needed = any(not t.done for t in tasks)
     failed: list[str] = []
     if not s.publish_only:
         with planner_for(s, s.runs / "keycorridor" / "planner-data", s.noisy_error_rate, needed) as url:
-            pool = TaskPool(s.jobs, s.dry_run)
-            failed = pool.run(runs, url)
-            trained = runs if s.dry_run else [r for r in runs if r.done]
-            failed += pool.run(keycorridor_evals(s, trained), url)
+            failed = TaskPool(s.jobs, s.dry_run).run(tasks, url)
     if s.dry_run:
         return 0
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
