@@ -22,3 +22,18 @@ def _rows(*elapsed: float) -> list[dict[str, str]]:
 )
 def test_training_seconds_adds_each_invocation(elapsed: tuple[float, ...], expected: float) -> None:
     assert training_seconds(_rows(*elapsed)) == pytest.approx(expected)
+
+
+def test_resume_drops_a_half_written_last_row(tmp_path) -> None:
+    from lgrl_trainer.run_log import COLUMNS, RunLog, read_rows
+
+    run = RunLog(tmp_path, tensorboard=False)
+    for update in (1, 2):
+        run.write({c: 0 for c in COLUMNS} | {"update": update, "frames": 256 * update, "charts/env": "E"}, 512)
+    run.close()
+    with open(tmp_path / "log.csv", "a") as f:
+        f.write("3,768,0,E")  # killed while writing the row of update 3, after its checkpoint
+    RunLog(tmp_path, tensorboard=False, resume_update=3).close()
+    rows = read_rows(tmp_path / "log.csv")
+    assert [r["update"] for r in rows] == ["1", "2"]
+    assert (tmp_path / "log.csv").read_text().endswith("\n")

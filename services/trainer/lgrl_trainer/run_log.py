@@ -92,8 +92,8 @@ class RunLog:
         self._tty = self._stream.isatty()
 
     def _truncate(self, last_update: int) -> None:
-        with open(self.path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= last_update]
+        # Complete rows only: a run killed while writing its last row left part of one behind.
+        rows = [r for r in read_rows(self.path) if int(r["update"]) <= last_update]
         tmp = self.path.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
