@@ -13,7 +13,8 @@ from lgrl_trainer.plot import Curve, PlotError, aggregate, parse_run_spec, read_
 from lgrl_trainer.run_log import COLUMNS
 
 
-def write_log(run_dir: Path, frames: list[int], returns: list[float], success: list[float] | None = None) -> Path:
+def write_log(run_dir: Path, frames: list[int], returns: list[float], success: list[float] | None = None,
+              episodes: list[int] | None = None) -> Path:
     """A log.csv with the trainer's columns (unlisted ones 0)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     success = success if success is not None else [r / 2 for r in returns]
@@ -22,7 +23,8 @@ def write_log(run_dir: Path, frames: list[int], returns: list[float], success: l
         writer.writeheader()
         for i, (fr, r, s) in enumerate(zip(frames, returns, success), start=1):
             writer.writerow({"update": i, "frames": fr, "charts/env": "MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0",
-                             "charts/return": r, "charts/success_rate": s})
+                             "charts/return": r, "charts/success_rate": s,
+                             "charts/episodes": episodes[i - 1] if episodes else 10 * i})
     return run_dir
 
 
@@ -69,6 +71,15 @@ def test_read_curve_leaves_out_a_half_written_last_row(tmp_path: Path) -> None:
     with (run / "log.csv").open("a") as f:
         f.write("3,768,0")  # a run still training, caught mid-row
     np.testing.assert_allclose(read_curve(run, "charts/return").frames, [256, 512])
+
+
+def test_read_curve_can_wait_for_a_full_window(tmp_path: Path) -> None:
+    run = write_log(tmp_path / "r", [256, 512, 768], [1.0, 0.2, 0.3], episodes=[1, 199, 200])
+    curve = read_curve(run, "charts/return", min_episodes=200)
+    np.testing.assert_allclose(curve.frames, [768])
+    np.testing.assert_allclose(read_curve(run, "charts/return", min_episodes=0).values, [1.0, 0.2, 0.3])
+    with pytest.raises(PlotError, match="no rows yet with 201 episodes ended"):
+        read_curve(run, "charts/return", min_episodes=201)
 
 
 def test_parse_run_spec() -> None:

@@ -536,7 +536,7 @@ def _plot_curves(dest: Path, curves: dict[str, list[Path]], title: str) -> None:
 
     for metric, stem in (("charts/return", "return"), ("charts/success_rate", "success")):
         plot(sorted(curves.items(), key=lambda kv: _method_order(kv[0])), dest / f"{stem}.png", metric,
-             smooth_window=5, title=title)
+             smooth_window=5, title=title, min_episodes=ROLLING_WINDOW)
 
 
 def _method_order(name: str) -> int:

@@ -78,16 +78,21 @@ def log_path(run: Path) -> Path:
     return run / "log.csv" if run.is_dir() else run
 
 
-def read_curve(run: Path, metric: str) -> Curve:
+def read_curve(run: Path, metric: str, min_episodes: int = 0) -> Curve:
+    """`metric` against frames; with `min_episodes`, only rows logged once that many episodes
+    had ended (a rolling mean over a window that is not full yet swings: one lucky episode is 1.0)."""
     path = log_path(run)
     if not path.exists():
         raise PlotError(f"{path} does not exist: expected a run directory with log.csv or a CSV file")
     reader = csv.DictReader(io.StringIO(complete_text(path)))  # a run may still be writing its last row
     if reader.fieldnames is None or "frames" not in reader.fieldnames or metric not in reader.fieldnames:
         raise PlotError(f"{path} has no 'frames' or {metric!r} column (columns: {reader.fieldnames})")
-    rows = [(float(r["frames"]), float(r[metric])) for r in reader]
+    if min_episodes and "charts/episodes" not in reader.fieldnames:
+        raise PlotError(f"{path} has no 'charts/episodes' column, which --min-episodes needs")
+    rows = [(float(r["frames"]), float(r[metric])) for r in reader
+            if not min_episodes or int(r["charts/episodes"]) >= min_episodes]
     if not rows:
-        raise PlotError(f"{path} has no rows yet")
+        raise PlotError(f"{path} has no rows yet" + (f" with {min_episodes} episodes ended" if min_episodes else ""))
     # Later rows win on equal frames (a resumed run rewrites updates after its checkpoint).
     by_frames = dict(rows)
     frames = np.array(sorted(by_frames), dtype=float)
@@ -170,6 +175,7 @@ def plot(
     band: str = "minmax",
     title: str | None = None,
     csv_out: Path | None = None,
+    min_episodes: int = 0,
 ) -> list[Aggregate]:
     """Aggregate every method's runs, draw the PNG at `out` and write the CSV (default: `out` as .csv)."""
     if band not in BANDS:
@@ -178,7 +184,7 @@ def plot(
         raise PlotError(f"--points must be >= 2, got {points}")
     aggregates = []
     for name, paths in runs:
-        curves = [read_curve(p, metric) for p in paths]
+        curves = [read_curve(p, metric, min_episodes) for p in paths]
         curves = [Curve(c.source, c.frames, smooth(c.values, smooth_window)) for c in curves]
         aggregates.append(aggregate(name, curves, points))
     draw(aggregates, out, metric, title, band)
@@ -196,12 +202,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smooth", type=int, default=1, help="trailing mean over this many logged updates per seed (default 1: none)")
     parser.add_argument("--band", choices=BANDS, default="minmax", help="shaded spread over seeds (default minmax)")
     parser.add_argument("--points", type=int, default=200, help="frames grid points per method (default 200)")
+    parser.add_argument("--min-episodes", type=int, default=0, metavar="N",
+                        help="leave out rows logged before N episodes had ended, e.g. the rolling window's 200 (default 0: none)")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         runs = [parse_run_spec(s) for s in args.runs]
-        aggregates = plot(runs, args.out, args.metric, args.smooth, args.points, args.band, args.title, args.csv)
+        if args.min_episodes < 0:
+            raise PlotError(f"--min-episodes must be >= 0, got {args.min_episodes}")
+        aggregates = plot(runs, args.out, args.metric, args.smooth, args.points, args.band, args.title, args.csv,
+                          args.min_episodes)
     except PlotError as exc:
         print(f"lgrl-trainer plot: {exc}", file=sys.stderr)
         return 2
