@@ -93,12 +93,31 @@ def test_robustness_needs_the_keycorridor_agent(tmp_path: Path) -> None:
 def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     # An empty runs dir: the repository's own runs/ may hold finished runs, which a plan skips.
     assert experiments.main(["convergence", "--dry-run", "--methods", "base,lgrl", "--runs-dir", str(tmp_path)]) == 0
-    cmds = capsys.readouterr().out.strip().splitlines()
+    out = capsys.readouterr().out.strip().splitlines()
+    cmds = [c for c in out if " train " in c]
     assert len(cmds) == 2 * 2 * 3  # tasks x methods x default seeds
+    evals = [c for c in out if " eval " in c]  # each mixed run, on each of its envs alone
+    assert len(evals) == 2 * 3 and all("--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 " in c for c in evals)
+    assert out.index(next(c for c in evals if "mixed/lgrl/seed2" in c)) == out.index(mixed_train := next(
+        c for c in cmds if "mixed/lgrl/seed2" in c)) + 1  # queued right after its training run
+    assert "--backend rule" in evals[0] and mixed_train
     mixed = [c for c in cmds if f"{tmp_path}/convergence/mixed/lgrl/seed2" in c]
     assert len(mixed) == 1
     assert "--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 --env-weights 1,3" in mixed[0]
     assert "--frames 2000000" in mixed[0] and "--seed 2" in mixed[0]
+
+
+def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) -> None:
+    res = tmp_path / "results" / "convergence" / "mixed"
+    _drive(tmp_path, "convergence", "--tasks", "mixed", "--methods", "lgrl", "--seeds", "1", "--frames", "256", "--episodes", "2")
+    for short, env_id in experiments.MIXED_EVAL_ENVS.items():
+        e = _json(res / "eval" / f"lgrl_seed1_{short}.json")
+        assert (e["env"], e["episodes"], e["backend"], e["task"], e["train_seed"], e["frames_trained"]) == (
+            env_id, 2, "rule", "mixed", "seed1", 256)
+    run = _json(res / "summary.json")["methods"]["lgrl"]["runs"][0]
+    assert set(run["eval"]) == {"UnlockPickup", "GoToObject"} and run["eval"]["GoToObject"]["episodes"] == 2
+    md = (res / "summary.md").read_text()
+    assert "| UnlockPickup eval | GoToObject eval |" in md and "| lgrl | 1 | 256 |" in md
 
 
 def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

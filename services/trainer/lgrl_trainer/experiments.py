@@ -379,6 +379,11 @@ class Settings:
     def train_extra(self) -> list[str]:
         return ["--threads", "1", "--text-layout", EXPERIMENT_TEXT_LAYOUT, *(SMALL_TRAIN_ARGS if self.small else [])]
 
+    @property
+    def plot_min_episodes(self) -> int:
+        """Curves start once the log's window is full; --small runs never fill it."""
+        return 0 if self.small else ROLLING_WINDOW
+
 
 def settings_from_args(args: argparse.Namespace, default_frames: int) -> Settings:
     small = args.small
@@ -459,7 +464,7 @@ def run_keycorridor(s: Settings) -> int:
         return 0
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
     if csvs:
-        _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum")
+        _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum", s.plot_min_episodes)
     budget = _budget(s, runs) | {"stage_frames": s.curriculum_stage_frames}
     for run, status in zip(runs, budget["runs"]):
         status["stages"] = stage_summary(_log_rows(run.run_dir), s.curriculum_threshold)
@@ -531,12 +536,18 @@ def _publish_logs(runs: list[TrainRun], dest: Path, name) -> list[str]:
     return copies
 
 
-def _plot_curves(dest: Path, curves: dict[str, list[Path]], title: str) -> None:
+def _plot_curves(dest: Path, curves: dict[str, list[Path]], title: str, min_episodes: int) -> None:
+    """return.png and success.png, from the rows logged once `min_episodes` episodes had ended;
+    a run with no such row yet is left out (and a method with none of them)."""
     from lgrl_trainer.plot import plot
 
+    ready = {m: kept for m, paths in curves.items()
+             if (kept := [p for p in paths if any(int(r["charts/episodes"]) >= min_episodes for r in read_rows(p))])}
+    if not ready:
+        return
     for metric, stem in (("charts/return", "return"), ("charts/success_rate", "success")):
-        plot(sorted(curves.items(), key=lambda kv: _method_order(kv[0])), dest / f"{stem}.png", metric,
-             smooth_window=5, title=title, min_episodes=ROLLING_WINDOW)
+        plot(sorted(ready.items(), key=lambda kv: _method_order(kv[0])), dest / f"{stem}.png", metric,
+             smooth_window=5, title=title, min_episodes=min_episodes)
 
 
 def _method_order(name: str) -> int:
@@ -694,13 +705,34 @@ def convergence_runs(s: Settings) -> list[TrainRun]:
     ]
 
 
+# The mixed task's envs, each evaluated on its own once a run is trained: the log's rolling
+# success is over the episodes of both, most of them GoToObject's (3 envs in 4, shorter episodes).
+MIXED_EVAL_ENVS: dict[str, str] = {"UnlockPickup": resolve_env_id("UnlockPickup"), "GoToObject": resolve_env_id("GoToObject")}
+
+
+def convergence_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
+    """For each run of the mixed task: rule subgoals, `s.episodes` episodes on each of its envs."""
+    batches = []
+    for run in runs:
+        task, method, seed = run.run_dir.parent.parent.name, run.run_dir.parent.name, run.run_dir.name
+        if task != "mixed":
+            continue
+        out = s.results / "convergence" / task / "eval"
+        envs = {str(out / f"{method}_{seed}_{short}.json"): env for short, env in MIXED_EVAL_ENVS.items()}
+        batches.append(EvalBatch(f"eval/{task}/{method}/{seed}", run.run_dir, envs, "rule", s.episodes,
+                                 {"method": method, "experiment": "convergence", "task": task, "train_seed": seed},
+                                 after=run))
+    return batches
+
+
 def run_convergence(s: Settings) -> int:
     runs = convergence_runs(s)
-    needed = any(not r.done for r in runs)
+    tasks = [t for run in runs for t in (run, *convergence_evals(s, [run]))]
+    needed = any(not t.done for t in tasks)
     failed: list[str] = []
     if not s.publish_only:
         with planner_for(s, s.runs / "convergence" / "planner-data", s.noisy_error_rate, needed) as url:
-            failed = TaskPool(s.jobs, s.dry_run).run(runs, url)
+            failed = TaskPool(s.jobs, s.dry_run).run(tasks, url)
     if s.dry_run:
         return 0
     results = s.results / "convergence"
@@ -712,7 +744,7 @@ def run_convergence(s: Settings) -> int:
             by_method.setdefault(Path(c).stem.rsplit("_seed", 1)[0], []).append(Path(c))
         if by_method:
             title = "UnlockPickup" if task == "unlockpickup" else "UnlockPickup : GoToObject = 1 : 3"
-            _plot_curves(results / task, by_method, title)
+            _plot_curves(results / task, by_method, title, s.plot_min_episodes)
         summary = _convergence_summary(mine, s)
         _write_json(results / task / "summary.json", summary)
         (results / task / "summary.md").write_text(_convergence_markdown(task, summary))
@@ -732,13 +764,26 @@ def frames_to_success(rows: list[dict[str, str]], level: float, window: int = RO
     return None
 
 
+def _run_evals(s: Settings, run: TrainRun) -> dict:
+    """The run's own evaluations (mixed task): env short name -> success, steps, episodes."""
+    found = {}
+    for batch in convergence_evals(s, [run]):
+        for out, env in batch.envs.items():
+            if (data := _read_json(Path(out))) is not None:
+                short = next(k for k, v in MIXED_EVAL_ENVS.items() if v == env)
+                found[short] = {"success_rate": data["success_rate"], "avg_steps": data["avg_steps"],
+                                "episodes": data["episodes"], "frames_trained": data.get("frames_trained")}
+    return found
+
+
 def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
     by_method: dict[str, list[dict]] = {}
     for r in runs:
         rows = _log_rows(r.run_dir)
         reached = {f"frames_to_{lv:g}": frames_to_success(rows, lv) for lv in CONVERGENCE_LEVELS}
         best = max((float(x["charts/success_rate"]) for x in rows if int(x["charts/episodes"]) >= ROLLING_WINDOW), default=None)
-        by_method.setdefault(r.run_dir.parent.name, []).append(r.status() | {"best_rolling_success_rate": best} | reached)
+        evals = {"eval": e} if (e := _run_evals(s, r)) else {}
+        by_method.setdefault(r.run_dir.parent.name, []).append(r.status() | {"best_rolling_success_rate": best} | reached | evals)
     methods = {}
     for m, st in by_method.items():
         finals = [x["rolling_success_rate"] for x in st if x["frames_trained"]]
@@ -751,21 +796,32 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
     return {"frames_per_run": s.frames, "seeds": s.seeds, "rolling_window": ROLLING_WINDOW, "methods": methods}
 
 
+def _cell(run: dict, short: str) -> tuple[float, float] | None:
+    e = run.get("eval", {}).get(short)
+    return (e["success_rate"], e["avg_steps"]) if e else None
+
+
 def _convergence_markdown(task: str, summary: dict) -> str:
     levels = " / ".join(f"{lv:g}" for lv in CONVERGENCE_LEVELS)
+    evals = task == "mixed"
+    eval_head = "".join(f" {short} eval |" for short in MIXED_EVAL_ENVS) if evals else ""
     lines = [f"# Convergence, `{task}`: {summary['frames_per_run']:,} frames per run", "",
              f"Rolling success over the last {summary['rolling_window']} episodes (counted once that many have ended).",
              "Frames to a level: the first logged update at or above it; `never` within the budget; unfinished runs",
-             "are marked.", "",
-             f"| method | seed | frames trained | final | best | frames to {levels} |", "|---|---|---|---|---|---|"]
+             "are marked."]
+    if evals:
+        lines.append("Eval: the trained agent on each env alone, success / average steps (eval/*.json; rule subgoals).")
+    lines += ["", f"| method | seed | frames trained | final | best | frames to {levels} |{eval_head}",
+              "|---|---|---|---|---|---|" + "---|" * (len(MIXED_EVAL_ENVS) if evals else 0)]
     for m in sorted(summary["methods"], key=_method_order):
         for r in summary["methods"][m]["runs"]:
             to = " / ".join(f"{r[f'frames_to_{lv:g}']:,}" if r[f"frames_to_{lv:g}"] is not None else "never"
                             for lv in CONVERGENCE_LEVELS)
             best = "-" if r["best_rolling_success_rate"] is None else f"{r['best_rolling_success_rate']:.3f}"
             done = "" if r["done"] else (" (training)" if r["frames_trained"] else " (not started)")
+            cells = "".join(f" {_fmt(_cell(r, short))} |" for short in MIXED_EVAL_ENVS) if evals else ""
             lines.append(f"| {m} | {r['run'].rsplit('seed', 1)[1]} | {r['frames_trained']:,}{done} | "
-                         f"{r['rolling_success_rate']:.3f} | {best} | {to} |")
+                         f"{r['rolling_success_rate']:.3f} | {best} | {to} |{cells}")
     lines += ["", f"| method | seeds | mean final | seeds reaching {levels} | mean frames to {levels} (of those) |",
               "|---|---|---|---|---|"]
     for m in sorted(summary["methods"], key=_method_order):
