@@ -36,6 +36,7 @@ import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
 
 from lgrl_trainer.episodes import Agent, EpisodeResult, run_episode
 from lgrl_trainer.executor import ScriptedExecutor
+from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.tracker import SubgoalTracker
 
@@ -122,6 +123,8 @@ def evaluate_env(
     agent_name: str = "scripted",
 ) -> EvalSummary:
     env = gym.make(env_id)
+    # The trainer's observation, bit for bit Minigrid's: a third of a policy's eval step was gen_obs.
+    install_fast_obs(env.unwrapped)
     tracker = SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id)
     start = time.perf_counter()
     try:
