@@ -59,7 +59,7 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
     table = _json(res / "keycorridor" / "table.json")
     assert len(table["ours"]) == 6 and [r["env"] for r in table["retention"]] == ["GoToDoor", "GoToObject"] and table["paper"]["KeyCorridorS3R3"]["lgrl"] == {"success_rate": 0.974, "avg_steps": 79.78}
     assert table["budget"]["frames_per_run"] == 512 and table["budget"]["runs"][0]["done"]
-    assert [st["env"] for st in table["budget"]["runs"][0]["stages"]][0] == "MiniGrid-GoToDoor-5x5-v0"
+    assert table["budget"]["runs"][0]["stages"][0]["env"] == "MiniGrid-GoToDoor-5x5-v0"
     md = (res / "keycorridor" / "table.md").read_text()
     assert "| lgrl | 0.974 / 79.78 |" in md and "| base | 0.925 / 97.26 | - | - |" in md
     assert "| method | GoToDoor (MiniGrid-GoToDoor-5x5-v0) | GoToObject (MiniGrid-GoToObject-6x6-N2-v0) |" in md
@@ -171,7 +171,7 @@ class _Step:
     """A TaskPool task: a real subprocess that notes its start (and whether what it waits for was
     done by then) and, unless told to fail, leaves a marker that makes it done."""
 
-    def __init__(self, tmp: Path, label: str, after: "_Step | None" = None, fail: bool = False) -> None:
+    def __init__(self, tmp: Path, label: str, after: _Step | None = None, fail: bool = False) -> None:
         self.label, self.after, self.fail = label, after, fail
         self.marker, self.log_file, self.order = tmp / f"{label}.done", tmp / "tasks.log", tmp / "order.txt"
 

@@ -643,8 +643,8 @@ def _retention_markdown(rows: list[dict]) -> str:
         return ""
     cells = {(r["method"], r["env"]): (r["success_rate"], r["avg_steps"]) for r in rows}
     episodes = " or ".join(map(str, sorted({r["episodes"] for r in rows})))
-    lines = ["", f"The curriculum's first stages, evaluated again after the whole curriculum ({episodes} episodes, "
-             "rule subgoals): what the agent kept of them.", "",
+    lines = ["", (f"The curriculum's first stages, evaluated again after the whole curriculum ({episodes} episodes, "
+                  "rule subgoals): what the agent kept of them."), "",
              "| method | " + " | ".join(f"{short} ({env})" for short, env in RETENTION_ENVS.items()) + " |",
              "|---|" + "---|" * len(RETENTION_ENVS)]
     for method in METHODS:
