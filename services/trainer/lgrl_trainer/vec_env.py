@@ -240,12 +240,16 @@ class EnvSlots:
             again = False
             for i, resp in zip(need, responses):
                 if isinstance(resp, PlanError):
-                    if is_no_plan(resp):
+                    no_plan = is_no_plan(resp)
+                    if no_plan:
                         stats.no_plan += 1
                     else:
                         stats.errors += 1
                     wait = trackers[i].plan_failed()
-                    log.warning(
+                    # A "no plan" is an answer (the agent destroyed the box), counted in the log's
+                    # planner/no_plan column; thousands a run at WARNING would bury real errors.
+                    log.log(
+                        logging.INFO if no_plan else logging.WARNING,
                         "planner error for env slot %d (%s): %s %s; asking again in %d steps",
                         i, self.env_ids[i], resp.error, resp.detail, wait,
                     )
