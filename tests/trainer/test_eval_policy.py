@@ -37,3 +37,39 @@ def test_policy_eval_is_the_same_with_the_fast_observation(trained_run: Path, en
     fast = summary()
     monkeypatch.setattr(evaluate, "install_fast_obs", lambda env: False)  # Minigrid's own gen_obs
     assert summary() == fast
+
+
+@pytest.mark.parametrize("greedy", [False, True])
+def test_batched_eval_does_not_depend_on_the_batch(trained_run: Path, greedy: bool) -> None:
+    from lgrl_trainer.policy_agent import BatchedPolicy
+
+    # GoToObject ends an episode on the first toggle or done, so a barely trained policy's
+    # episode lengths show every sampled action.
+    def summary(slots: int, seed: int = 5) -> dict:
+        policy = BatchedPolicy(trained_run, slots, greedy=greedy, seed=seed)
+        out = asdict(evaluate.evaluate_env_batched("MiniGrid-GoToObject-6x6-N2-v0", 6, 20, "full", policy, LocalPlanner(),
+                                                   slots=slots))
+        out.pop("wall_s")
+        return out
+
+    one = summary(1)
+    assert one["episodes"] == 6 and one["agent"] == "policy"
+    assert summary(4) == one and summary(8) == one  # 8 slots for 6 episodes: only 6 are used
+    if not greedy:  # the draws are the episode's own: another seed draws others
+        assert summary(4, seed=6)["avg_steps"] != one["avg_steps"]
+
+
+def test_batch_is_for_a_checkpoint(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "--env", "DoorKey5x5", "--episodes", "2", "--batch", "4"]) == 2
+    assert "--batch" in capsys.readouterr().err
+
+
+def test_eval_command_with_batch_writes_the_json(trained_run: Path, tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "e.json"
+    assert main(["eval", "--checkpoint", str(trained_run), "--env", "DoorKey5x5,GoToObj", "--episodes", "3",
+                 "--batch", "2", "--json", str(out)]) == 0  # fmt: skip
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["env"], r["episodes"], r["agent"]) for r in rows] == [
+        ("MiniGrid-DoorKey-5x5-v0", 3, "policy"), ("BabyAI-GoToObj-v0", 3, "policy")]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import itertools
 import uuid
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -52,7 +52,11 @@ class EpisodeResult:
     planner_errors: list[str] = field(default_factory=list)
 
 
-def run_episode(
+ActionRequest = tuple[dict, "Subgoal | None", list[Subgoal]]
+"""What an episode asks its agent for an action with: (obs, subgoal, remaining plan)."""
+
+
+def episode_loop(
     env,
     seed: int,
     agent: Agent,
@@ -60,7 +64,10 @@ def run_episode(
     planner: Planner,
     run_id: str = "eval",
     backend: str | None = None,
-) -> EpisodeResult:
+) -> Generator[ActionRequest, int, EpisodeResult]:
+    """One episode as a generator: it yields each (obs, subgoal, plan) the agent must act on and
+    is sent the action; it returns the EpisodeResult. `agent` gives `reset` and `stuck`; who picks
+    the action is up to the caller, so many episodes can share one batched policy forward."""
     obs, _ = env.reset(seed=seed)
     tracker.reset(env, obs)
     agent.reset(env, obs)
@@ -71,7 +78,7 @@ def run_episode(
     while True:
         if tracker.needs_plan:
             current, plan = asker.ask(env)
-        action = agent.act(env, obs, current, plan)
+        action = yield obs, current, plan
         if getattr(agent, "stuck", False) and current is not None and not asked_again and not tracker.held:
             # The agent sees no way to do this subgoal (a search with nothing left to explore,
             # a target walled off): the subgoal has failed, which is a boundary too.
@@ -93,6 +100,25 @@ def run_episode(
         subgoals_done=st.subgoals_done,
         planner_errors=asker.errors,
     )
+
+
+def run_episode(
+    env,
+    seed: int,
+    agent: Agent,
+    tracker: SubgoalTracker,
+    planner: Planner,
+    run_id: str = "eval",
+    backend: str | None = None,
+) -> EpisodeResult:
+    """One episode, `agent.act` choosing every action."""
+    loop = episode_loop(env, seed, agent, tracker, planner, run_id, backend)
+    try:
+        obs, subgoal, plan = next(loop)
+        while True:
+            obs, subgoal, plan = loop.send(agent.act(env, obs, subgoal, plan))
+    except StopIteration as end:
+        return end.value
 
 
 # Request ids must be unique within a run_id: one eval process runs the same seeds on several

@@ -28,13 +28,14 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Generator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
 
-from lgrl_trainer.episodes import Agent, EpisodeResult, run_episode
+from lgrl_trainer.episodes import Agent, EpisodeResult, episode_loop, run_episode
 from lgrl_trainer.executor import ScriptedExecutor
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
@@ -73,6 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-url", default=None, help="planner service URL (default: rule backend in-process)")
     parser.add_argument("--backend", default=None, help="backend the planner service should use")
     parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
+    parser.add_argument("--batch", type=int, default=1, metavar="N",
+                        help="with --checkpoint: N episodes in lockstep, one batched policy forward per step, each "
+                             "episode sampling with its own generator (results do not depend on N). Default 1: one "
+                             "episode at a time, one generator for all, as the committed evaluations were made")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--greedy", dest="greedy", action="store_true", default=False, help="policy: most likely action")
     mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions as in training (default)")
@@ -136,6 +141,58 @@ def evaluate_env(
         env.close()
     wall = time.perf_counter() - start
     return summarize(env_id, results, observability, seed, agent_name, backend or "rule", wall)
+
+
+def evaluate_env_batched(
+    env_id: str,
+    episodes: int,
+    seed: int,
+    observability: str,
+    policy,
+    planner: Planner,
+    backend: str | None = None,
+    slots: int = 32,
+) -> EvalSummary:
+    """`evaluate_env` for a BatchedPolicy: `slots` episodes in lockstep, one policy forward per
+    step for all of them; a slot whose episode ends starts the next seed. Each episode samples
+    with its own generator (policy_agent.episode_generator), so results do not depend on `slots`."""
+    n = min(slots, episodes)
+    seeds = iter(range(seed, seed + episodes))
+    envs = [gym.make(env_id) for _ in range(n)]
+    for env in envs:
+        install_fast_obs(env.unwrapped)
+    trackers = [SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id) for _ in range(n)]
+    agents = [policy.slot_agent(i) for i in range(n)]
+    loops: dict[int, Generator] = {}
+    waiting: dict[int, tuple] = {}  # slot -> (obs, subgoal, plan) its episode acts on next
+    results: list[EpisodeResult] = []
+
+    def start(i: int) -> None:
+        if (s := next(seeds, None)) is None:
+            return
+        agents[i].episode_seed = s
+        loops[i] = episode_loop(envs[i], s, agents[i], trackers[i], planner, run_id=f"eval-{observability}", backend=backend)
+        waiting[i] = next(loops[i])  # every episode acts at least once
+
+    start_t = time.perf_counter()
+    try:
+        for i in range(n):
+            start(i)
+        while waiting:
+            order = sorted(waiting)
+            actions = policy.act([(i, waiting[i][0], waiting[i][1]) for i in order])
+            for i, action in zip(order, actions):
+                try:
+                    waiting[i] = loops[i].send(action)
+                except StopIteration as end:
+                    results.append(end.value)
+                    del waiting[i]
+                    start(i)
+    finally:
+        for env in envs:
+            env.close()
+    results.sort(key=lambda r: r.seed)
+    return summarize(env_id, results, observability, seed, "policy", backend or "rule", time.perf_counter() - start_t)
 
 
 def summarize(
@@ -211,13 +268,23 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         print("lgrl-trainer eval: --episodes must be at least 1", file=sys.stderr)
         return 2
+    if args.batch < 1 or (args.batch > 1 and not args.checkpoint):
+        print("lgrl-trainer eval: --batch must be at least 1, and above 1 only with --checkpoint", file=sys.stderr)
+        return 2
     planner = make_planner(args.planner_url)
     summaries = []
     try:
         for env_id in env_ids:
-            agent = make_agent(args, args.observability)
-            summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
-                                   backend=args.backend, agent_name="policy" if args.checkpoint else args.agent)
+            if args.batch > 1:
+                from lgrl_trainer.policy_agent import BatchedPolicy
+
+                policy = BatchedPolicy(args.checkpoint, min(args.batch, args.episodes), greedy=args.greedy, seed=args.seed)
+                summary = evaluate_env_batched(env_id, args.episodes, args.seed, args.observability, policy, planner,
+                                               backend=args.backend, slots=args.batch)
+            else:
+                agent = make_agent(args, args.observability)
+                summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
+                                       backend=args.backend, agent_name="policy" if args.checkpoint else args.agent)
             log.info("%s %s: success %.3f, avg steps %.2f", env_id, args.observability, summary.success_rate, summary.avg_steps)
             summaries.append(summary)
     finally:

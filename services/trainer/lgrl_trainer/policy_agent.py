@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from lgrl_shared.schemas import Subgoal
@@ -67,3 +68,65 @@ class PolicyAgent:
         probs = torch.softmax(logits, dim=1)
         return int(torch.multinomial(probs, 1, generator=self._gen))
 
+
+
+def episode_generator(seed: int, episode_seed: int) -> torch.Generator:
+    """The sampling generator of one evaluation episode: a function of the two seeds only, so an
+    episode samples the same actions whichever episodes share its batch."""
+    return torch.Generator().manual_seed((seed * 1_000_003 + episode_seed) % (1 << 63))
+
+
+class BatchedPolicy:
+    """The checkpointed policy acting for `slots` episodes at once: one forward per step for
+    every slot that needs an action, each slot with its own memory, text and generator."""
+
+    def __init__(self, run_dir: str | Path, slots: int, greedy: bool = False, seed: int = 0) -> None:
+        self._one = PolicyAgent(run_dir, greedy=greedy, seed=seed)  # loads and checks the run
+        self.model, self.greedy, self.seed = self._one.model, greedy, seed
+        self.needs_planner, self.method = self._one.needs_planner, self._one.method
+        self._memory = torch.zeros(slots, self.model.memory_size)
+        self._text_key: list[tuple[str, str] | None] = [None] * slots
+        self._text: list[torch.Tensor | None] = [None] * slots
+        self._text_feat: list[torch.Tensor | None] = [None] * slots
+        self._gen: list[torch.Generator | None] = [None] * slots
+
+    def reset_slot(self, slot: int, episode_seed: int) -> None:
+        self._memory[slot] = 0.0
+        self._gen[slot] = episode_generator(self.seed, episode_seed)
+
+    @torch.no_grad()
+    def act(self, requests: Sequence[tuple[int, dict, Subgoal | None]]) -> list[int]:
+        """Actions for (slot, obs, subgoal) requests, in their order."""
+        slots = [slot for slot, _, _ in requests]
+        for slot, obs, subgoal in requests:
+            text = (obs["mission"], subgoal.text if (subgoal is not None and self._one._show_subgoal) else "")
+            if text != self._text_key[slot]:  # the text GRU runs only when a slot's text changes
+                self._text_key[slot] = text
+                self._text[slot] = torch.from_numpy(self.model.layout.encode(*text)).unsqueeze(0)
+                self._text_feat[slot] = self.model.text_features(self._text[slot])
+        image = torch.from_numpy(np.stack([obs["image"] for _, obs, _ in requests]))
+        text = torch.cat([self._text[s] for s in slots])
+        feat = torch.cat([self._text_feat[s] for s in slots])
+        idx = torch.tensor(slots)
+        logits, _, memory = self.model(Obs(image, text), self._memory[idx], feat)
+        self._memory[idx] = memory
+        if self.greedy:
+            return [int(a) for a in logits.argmax(1)]
+        probs = torch.softmax(logits, dim=1)
+        return [int(torch.multinomial(probs[j], 1, generator=self._gen[s])) for j, s in enumerate(slots)]
+
+    def slot_agent(self, slot: int) -> _SlotAgent:
+        return _SlotAgent(self, slot)
+
+
+class _SlotAgent:
+    """What an episode loop needs of its agent (reset, stuck) for one slot of a BatchedPolicy."""
+
+    stuck = False
+
+    def __init__(self, policy: BatchedPolicy, slot: int) -> None:
+        self.policy, self.slot = policy, slot
+        self.episode_seed = 0
+
+    def reset(self, env, obs) -> None:
+        self.policy.reset_slot(self.slot, self.episode_seed)
