@@ -100,7 +100,7 @@ def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixt
     assert len(evals) == 2 * 3 and all("--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 " in c for c in evals)
     assert out.index(next(c for c in evals if "mixed/lgrl/seed2" in c)) == out.index(mixed_train := next(
         c for c in cmds if "mixed/lgrl/seed2" in c)) + 1  # queued right after its training run
-    assert "--backend rule" in evals[0] and mixed_train
+    assert "--backend rule" in evals[0] and evals[0].endswith("--batch 32") and mixed_train
     mixed = [c for c in cmds if f"{tmp_path}/convergence/mixed/lgrl/seed2" in c]
     assert len(mixed) == 1
     assert "--env MiniGrid-UnlockPickup-v0,MiniGrid-GoToObject-6x6-N2-v0 --env-weights 1,3" in mixed[0]

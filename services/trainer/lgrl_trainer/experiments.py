@@ -232,6 +232,8 @@ class EvalBatch:
     seed: int = 0
     after: TrainRun | None = None
     """the training run that makes the checkpoint, when it is part of the same experiment."""
+    batch: int = 1
+    """episodes in lockstep (`eval --batch`); 1 for the Table 2 evaluations, made one at a time."""
 
     @property
     def ready(self) -> bool:
@@ -264,7 +266,7 @@ class EvalBatch:
         envs = ",".join(self.pending.values())
         return _trainer_cmd("eval", "--checkpoint", str(self.checkpoint), "--env", envs, "--episodes", str(self.episodes),
                             "--seed", str(self.seed), "--planner-url", planner_url, "--backend", self.backend,
-                            "--json", str(self._tmp))
+                            "--json", str(self._tmp), *(["--batch", str(self.batch)] if self.batch > 1 else []))
 
     def finished(self, returncode: int, wall_s: float) -> None:
         if returncode != 0:
@@ -708,6 +710,9 @@ def convergence_runs(s: Settings) -> list[TrainRun]:
 # The mixed task's envs, each evaluated on its own once a run is trained: the log's rolling
 # success is over the episodes of both, most of them GoToObject's (3 envs in 4, shorter episodes).
 MIXED_EVAL_ENVS: dict[str, str] = {"UnlockPickup": resolve_env_id("UnlockPickup"), "GoToObject": resolve_env_id("GoToObject")}
+# They are new with the fifth session, so they use the batched evaluator from the start (its
+# figures do not depend on the batch; the Table 2 ones were made one episode at a time).
+MIXED_EVAL_BATCH = 32
 
 
 def convergence_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
@@ -720,8 +725,8 @@ def convergence_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
         out = s.results / "convergence" / task / "eval"
         envs = {str(out / f"{method}_{seed}_{short}.json"): env for short, env in MIXED_EVAL_ENVS.items()}
         batches.append(EvalBatch(f"eval/{task}/{method}/{seed}", run.run_dir, envs, "rule", s.episodes,
-                                 {"method": method, "experiment": "convergence", "task": task, "train_seed": seed},
-                                 after=run))
+                                 {"method": method, "experiment": "convergence", "task": task, "train_seed": seed,
+                                  "batch": MIXED_EVAL_BATCH}, after=run, batch=MIXED_EVAL_BATCH))
     return batches
 
 
