@@ -129,6 +129,18 @@ def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.C
         assert "--curriculum-threshold 0.95 --curriculum-stage-frames 2000000" in c and "--frames 10000000" in c
 
 
+def test_eval_batch_reaches_every_evaluation(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    args = ["--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]
+    assert experiments.main(["keycorridor", *args]) == 0
+    evals = [c for c in capsys.readouterr().out.splitlines() if " eval " in c]
+    assert len(evals) == 4 * 3 and not any("--batch" in c for c in evals)  # Table 2's: one episode at a time
+    assert experiments.main(["keycorridor", *args, "--eval-batch", "16"]) == 0
+    evals = [c for c in capsys.readouterr().out.splitlines() if " eval " in c]
+    assert len(evals) == 4 * 3 and all(c.endswith("--batch 16") for c in evals)
+    assert experiments.main(["keycorridor", *args, "--eval-batch", "0"]) == 2
+    assert "--eval-batch must be at least 1" in capsys.readouterr().err
+
+
 def _eval_json(path: Path, env: str, success: float, steps: float, rate: float | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {"env": env, "episodes": 1000, "success_rate": success, "avg_steps": steps, "ci95": [0.0, 1.0], "frames_trained": 10}

@@ -376,6 +376,8 @@ class Settings:
     noisy_error_rate: float
     error_rates: list[float]
     tasks: list[str]
+    eval_batch: int | None = None
+    """`eval --batch` for every evaluation; None: 1 for Table 2 and robustness, MIXED_EVAL_BATCH for mixed."""
 
     @property
     def train_extra(self) -> list[str]:
@@ -394,6 +396,8 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ExperimentError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+    if args.eval_batch is not None and args.eval_batch < 1:
+        raise ExperimentError(f"--eval-batch must be at least 1, got {args.eval_batch}")
     if args.seeds and args.experiment != "convergence":
         raise ExperimentError(f"--seeds is for convergence; {args.experiment} uses the seed-{KEYCORRIDOR_SEED} keycorridor runs "
                               "(one agent per method, as the paper's Table 2)")
@@ -417,6 +421,7 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
         noisy_error_rate=args.noisy_error_rate,
         error_rates=args.error_rates or list(ROBUSTNESS_RATES),
         tasks=tasks,
+        eval_batch=args.eval_batch,
     )
 
 
@@ -436,18 +441,21 @@ def keycorridor_runs(s: Settings, seed: int = KEYCORRIDOR_SEED) -> list[TrainRun
 
 def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
     out = s.results / "keycorridor" / "eval"
+    batch = s.eval_batch or 1
     batches = []
     for run in runs:
         method = run.run_dir.name
         for backend in BACKENDS:
-            extra = {"method": method, "experiment": "keycorridor"}
+            extra = {"method": method, "experiment": "keycorridor", "batch": batch}
             if backend == "noisy-rule":
                 extra["noisy_error_rate"] = s.noisy_error_rate
             envs = {str(out / f"{method}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
-            batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra, after=run))
+            batches.append(EvalBatch(f"eval/{method}/{backend}", run.run_dir, envs, backend, s.episodes, extra,
+                                     after=run, batch=batch))
         kept = {str(out / f"{method}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
         batches.append(EvalBatch(f"eval/{method}/retention", run.run_dir, kept, "rule", s.episodes,
-                                 {"method": method, "experiment": "keycorridor", "retention": True}, after=run))
+                                 {"method": method, "experiment": "keycorridor", "retention": True, "batch": batch},
+                                 after=run, batch=batch))
     return batches
 
 
@@ -724,9 +732,10 @@ def convergence_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
             continue
         out = s.results / "convergence" / task / "eval"
         envs = {str(out / f"{method}_{seed}_{short}.json"): env for short, env in MIXED_EVAL_ENVS.items()}
+        batch = s.eval_batch or MIXED_EVAL_BATCH
         batches.append(EvalBatch(f"eval/{task}/{method}/{seed}", run.run_dir, envs, "rule", s.episodes,
                                  {"method": method, "experiment": "convergence", "task": task, "train_seed": seed,
-                                  "batch": MIXED_EVAL_BATCH}, after=run, batch=MIXED_EVAL_BATCH))
+                                  "batch": batch}, after=run, batch=batch))
     return batches
 
 
@@ -861,7 +870,8 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
     for rate in s.error_rates:
         out = results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
         batch = EvalBatch(f"robustness/{env}/{rate:g}", checkpoint, {str(out): env_id}, "noisy-rule", s.episodes,
-                          {"method": method, "experiment": "robustness", "noisy_error_rate": rate, "checkpoint_dir": str(checkpoint)})
+                          {"method": method, "experiment": "robustness", "noisy_error_rate": rate,
+                           "checkpoint_dir": str(checkpoint), "batch": s.eval_batch or 1}, batch=s.eval_batch or 1)
         if batch.done:
             log.info("%s: done, skipped", batch.label)
             continue
@@ -931,6 +941,10 @@ def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
                    help=f"keycorridor: error rate of the noisy-rule evaluation row (default {NOISY_ERROR_RATE})")
     p.add_argument("--error-rates", type=_floats, default=None,
                    help=f"robustness: noisy-rule error rates (default {','.join(f'{r:g}' for r in ROBUSTNESS_RATES)})")
+    p.add_argument("--eval-batch", type=int, default=None, metavar="N",
+                   help="episodes in lockstep per evaluation (eval --batch: much faster, other draws, same statistics); "
+                        f"default 1 for keycorridor and robustness, as their committed results, {MIXED_EVAL_BATCH} for "
+                        "mixed convergence. An existing evaluation JSON is kept: delete it to redo it")
     p.add_argument("--results-dir", type=Path, default=None, help="default results/ (--small: runs/small/results)")
     p.add_argument("--runs-dir", type=Path, default=None, help="default runs/ (--small: runs/small/runs)")
     p.add_argument("--small", action="store_true", help="tiny budgets to test the plumbing (never a result)")
