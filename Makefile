@@ -58,9 +58,9 @@ clean:
 # The paper's experiments (issue 6). Resumable: rerun to continue. Budgets: results/<exp>/README.md.
 EXP := $(BIN)/python -m lgrl_trainer.experiments
 .PHONY: exp-keycorridor exp-convergence exp-robustness exp-robustness-unlockpickup exp-table experiments unlockpickup-frames
-exp-keycorridor: install   # <= 4 x 10M frames + 24,000 eval episodes
+exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 and retention)
 	$(EXP) keycorridor
-exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames
+exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
 	$(EXP) robustness
