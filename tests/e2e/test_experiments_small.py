@@ -73,6 +73,12 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
     assert "planner at" not in again.stderr and "done, skipped" in again.stderr
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert time.monotonic() - t0 < 60
+    assert "all runs and evaluations done" in again.stderr
+
+    # An evaluation missing: publishing says so, and does not claim the experiment is done.
+    (res / "keycorridor" / "eval" / "lgrl_GoToDoor_rule.json").unlink()
+    published = _drive(tmp_path, "keycorridor", "--publish-only", "--methods", "lgrl", "--frames", "512", "--episodes", "2")
+    assert "evaluations not done: eval/lgrl/retention" in published.stderr and "all runs" not in published.stderr
 
     # Robustness evaluates that lgrl agent with noisy-rule; at error rate 0 it is the rule planner.
     _drive(tmp_path, "robustness", "--error-rates", "0,0.4", "--episodes", "2")

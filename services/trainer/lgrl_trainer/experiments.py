@@ -479,7 +479,7 @@ def run_keycorridor(s: Settings) -> int:
     for run, status in zip(runs, budget["runs"]):
         status["stages"] = stage_summary(_log_rows(run.run_dir), s.curriculum_threshold)
     write_keycorridor_table(results, s.noisy_error_rate, budget=budget)
-    return _finish("keycorridor", failed, runs, results, s.publish_only)
+    return _finish("keycorridor", failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
 
 
 def _budget(s: Settings, runs: list[TrainRun]) -> dict:
@@ -564,8 +564,9 @@ def _method_order(name: str) -> int:
     return METHODS.index(name) if name in METHODS else len(METHODS)
 
 
-def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path, published_only: bool = False) -> int:
-    """Write status.json; 0 once every run is done (or when only publishing), else 1."""
+def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path, published_only: bool = False,
+            evals: Sequence[EvalBatch] = ()) -> int:
+    """Write status.json; 0 once every run and evaluation is done (or when only publishing), else 1."""
     _write_json(results / "status.json", {"experiment": name, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
                                           "runs": [r.status() for r in runs], "failed": failed})
     if failed:
@@ -574,6 +575,10 @@ def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path, p
     pending = [r.label for r in runs if not r.done]
     if pending:
         log.warning("%s: runs not finished: %s", name, ", ".join(pending))
+        return 0 if published_only else 1
+    unevaluated = [e.label for e in evals if not e.done]
+    if unevaluated:
+        log.warning("%s: evaluations not done: %s", name, ", ".join(unevaluated))
         return 0 if published_only else 1
     log.info("%s: all runs and evaluations done; outputs in %s", name, results)
     return 0
@@ -762,7 +767,7 @@ def run_convergence(s: Settings) -> int:
         summary = _convergence_summary(mine, s)
         _write_json(results / task / "summary.json", summary)
         (results / task / "summary.md").write_text(_convergence_markdown(task, summary))
-    return _finish("convergence", failed, runs, results, s.publish_only)
+    return _finish("convergence", failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
 
 
 # Rolling success levels whose first crossing the convergence summary reports.
