@@ -117,6 +117,14 @@ def make_planner(planner_url: str | None) -> Planner:
     return HttpPlanner(planner_url)
 
 
+def _episode_env(env_id: str, observability: str) -> tuple[gym.Env, SubgoalTracker]:
+    """An env for evaluation episodes and its subgoal tracker (Minigrid's reward)."""
+    env = gym.make(env_id)
+    # The trainer's observation, bit for bit Minigrid's: a third of a policy's eval step was gen_obs.
+    install_fast_obs(env.unwrapped)
+    return env, SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id)
+
+
 def evaluate_env(
     env_id: str,
     episodes: int,
@@ -127,10 +135,7 @@ def evaluate_env(
     backend: str | None = None,
     agent_name: str = "scripted",
 ) -> EvalSummary:
-    env = gym.make(env_id)
-    # The trainer's observation, bit for bit Minigrid's: a third of a policy's eval step was gen_obs.
-    install_fast_obs(env.unwrapped)
-    tracker = SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id)
+    env, tracker = _episode_env(env_id, observability)
     start = time.perf_counter()
     try:
         results = [
@@ -158,10 +163,7 @@ def evaluate_env_batched(
     with its own generator (policy_agent.episode_generator), so results do not depend on `slots`."""
     n = min(slots, episodes)
     seeds = iter(range(seed, seed + episodes))
-    envs = [gym.make(env_id) for _ in range(n)]
-    for env in envs:
-        install_fast_obs(env.unwrapped)
-    trackers = [SubgoalTracker(reward_mode="minigrid", observability=observability, env_id=env_id) for _ in range(n)]
+    envs, trackers = map(list, zip(*(_episode_env(env_id, observability) for _ in range(n))))
     agents = [policy.slot_agent(i) for i in range(n)]
     loops: dict[int, Generator] = {}
     waiting: dict[int, tuple] = {}  # slot -> (obs, subgoal, plan) its episode acts on next

@@ -54,20 +54,27 @@ class PolicyAgent:
     def reset(self, env, obs) -> None:
         self._memory = torch.zeros(1, self.model.memory_size)
 
+    def text_key(self, obs, subgoal: Subgoal | None) -> tuple[str, str]:
+        """What the policy reads: the mission, and the subgoal for the methods that show it."""
+        return obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else ""
+
+    def encode_text(self, key: tuple[str, str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens (1, L) and text GRU features (1, F) of a text key."""
+        tokens = torch.from_numpy(self.model.layout.encode(*key)).unsqueeze(0)
+        return tokens, self.model.text_features(tokens)
+
     @torch.no_grad()
     def act(self, env, obs, subgoal: Subgoal | None, plan: Sequence[Subgoal]) -> int:
-        text = (obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else "")
+        text = self.text_key(obs, subgoal)
         if text != self._text_key:  # tokenise and run the text GRU only when the text changes
             self._text_key = text
-            self._text = torch.from_numpy(self.model.layout.encode(*text)).unsqueeze(0)
-            self._text_feat = self.model.text_features(self._text)
+            self._text, self._text_feat = self.encode_text(text)
         image = torch.from_numpy(obs["image"]).unsqueeze(0)
         logits, _, self._memory = self.model(Obs(image, self._text), self._memory, self._text_feat)
         if self.greedy:
             return int(logits.argmax(1))
         probs = torch.softmax(logits, dim=1)
         return int(torch.multinomial(probs, 1, generator=self._gen))
-
 
 
 def episode_generator(seed: int, episode_seed: int) -> torch.Generator:
@@ -99,11 +106,10 @@ class BatchedPolicy:
         """Actions for (slot, obs, subgoal) requests, in their order."""
         slots = [slot for slot, _, _ in requests]
         for slot, obs, subgoal in requests:
-            text = (obs["mission"], subgoal.text if (subgoal is not None and self._one._show_subgoal) else "")
+            text = self._one.text_key(obs, subgoal)
             if text != self._text_key[slot]:  # the text GRU runs only when a slot's text changes
                 self._text_key[slot] = text
-                self._text[slot] = torch.from_numpy(self.model.layout.encode(*text)).unsqueeze(0)
-                self._text_feat[slot] = self.model.text_features(self._text[slot])
+                self._text[slot], self._text_feat[slot] = self._one.encode_text(text)
         image = torch.from_numpy(np.stack([obs["image"] for _, obs, _ in requests]))
         text = torch.cat([self._text[s] for s in slots])
         feat = torch.cat([self._text_feat[s] for s in slots])
