@@ -207,8 +207,9 @@ class TrainRun:
                 "wall_s": round(training_seconds(rows), 1),
             })
 
-    def status(self) -> dict:
-        rows = _log_rows(self.run_dir)
+    def status(self, rows: list[dict[str, str]] | None = None) -> dict:
+        """`rows`: the run's log rows, when the caller has read them already."""
+        rows = _log_rows(self.run_dir) if rows is None else rows
         row = rows[-1] if rows else {}
         return {"run": self.label, "run_dir": str(self.run_dir), "frames_budget": self.frames,
                 "frames_trained": int(row.get("frames", 0)), "done": self.done,
@@ -475,16 +476,17 @@ def run_keycorridor(s: Settings) -> int:
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
     if csvs:
         _plot_curves(results, {Path(c).stem: [Path(c)] for c in csvs}, "KeyCorridor curriculum", s.plot_min_episodes)
-    budget = _budget(s, runs) | {"stage_frames": s.curriculum_stage_frames}
-    for run, status in zip(runs, budget["runs"]):
-        status["stages"] = stage_summary(_log_rows(run.run_dir), s.curriculum_threshold)
+    logs = [_log_rows(r.run_dir) for r in runs]
+    budget = _budget(s, runs, logs) | {"stage_frames": s.curriculum_stage_frames}
+    for rows, status in zip(logs, budget["runs"]):
+        status["stages"] = stage_summary(rows, s.curriculum_threshold)
     write_keycorridor_table(results, s.noisy_error_rate, budget=budget)
     return _finish("keycorridor", failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
 
 
-def _budget(s: Settings, runs: list[TrainRun]) -> dict:
+def _budget(s: Settings, runs: list[TrainRun], logs: list[list[dict[str, str]]]) -> dict:
     return {"frames_per_run": s.frames, "episodes": s.episodes, "small": s.small,
-            "runs": [r.status() for r in runs]}
+            "runs": [r.status(rows) for r, rows in zip(runs, logs)]}
 
 
 def stage_summary(rows: list[dict[str, str]], threshold: float, window: int = ROLLING_WINDOW) -> list[dict]:
@@ -802,7 +804,7 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
         reached = {f"frames_to_{lv:g}": frames_to_success(rows, lv) for lv in CONVERGENCE_LEVELS}
         best = max((float(x["charts/success_rate"]) for x in rows if int(x["charts/episodes"]) >= ROLLING_WINDOW), default=None)
         evals = {"eval": e} if (e := _run_evals(s, r)) else {}
-        by_method.setdefault(r.run_dir.parent.name, []).append(r.status() | {"best_rolling_success_rate": best} | reached | evals)
+        by_method.setdefault(r.run_dir.parent.name, []).append(r.status(rows) | {"best_rolling_success_rate": best} | reached | evals)
     methods = {}
     for m, st in by_method.items():
         finals = [x["rolling_success_rate"] for x in st if x["frames_trained"]]
