@@ -1,29 +1,30 @@
 """The trace viewer's routes: the page and its two files, their headers, and nothing else.
 
 What the page shows is tested in a real browser (tests/e2e/test_ui_browser.py); here, what
-the server hands out and the rule that keeps trace text out of markup.
+a real `lgrl-planner serve` on loopback hands out, and the rule that keeps trace text out of
+markup.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import httpx
 import pytest
-from fastapi import FastAPI
-from fastapi.testclient import TestClient
 
 from lgrl_planner import ui
 
 
 @pytest.fixture(scope="module")
-def client() -> TestClient:
-    app = FastAPI()
-    app.include_router(ui.router)
-    return TestClient(app)
+def client(planner: Any) -> Iterator[httpx.Client]:
+    with planner.client() as c:
+        yield c
 
 
-def test_page_links_only_files_the_router_serves(client: TestClient) -> None:
+def test_page_links_only_files_the_router_serves(client: httpx.Client) -> None:
     response = client.get("/ui")
     assert response.status_code == 200
     assert response.headers["content-type"] == "text/html; charset=utf-8"
@@ -37,7 +38,7 @@ def test_page_links_only_files_the_router_serves(client: TestClient) -> None:
     ("name", "media_type"),
     [("app.js", "text/javascript; charset=utf-8"), ("style.css", "text/css; charset=utf-8")],
 )
-def test_static_files_and_their_types(client: TestClient, name: str, media_type: str) -> None:
+def test_static_files_and_their_types(client: httpx.Client, name: str, media_type: str) -> None:
     response = client.get(f"/ui/static/{name}")
     assert response.status_code == 200
     assert response.headers["content-type"] == media_type
@@ -45,7 +46,7 @@ def test_static_files_and_their_types(client: TestClient, name: str, media_type:
 
 
 @pytest.mark.parametrize("path", ["/ui", "/ui/static/app.js"])
-def test_security_headers(client: TestClient, path: str) -> None:
+def test_security_headers(client: httpx.Client, path: str) -> None:
     headers = client.get(path).headers
     csp = headers["content-security-policy"]
     # no inline script can run, even if markup got into the page
@@ -57,13 +58,13 @@ def test_security_headers(client: TestClient, path: str) -> None:
     "name",
     ["index.html", "../ui.py", "..%2Fui.py", "%2e%2e%2fsettings.py", "app.js.map", "", "APP.JS"],
 )
-def test_nothing_outside_the_file_table(client: TestClient, name: str) -> None:
+def test_nothing_outside_the_file_table(client: httpx.Client, name: str) -> None:
     response = client.get(f"/ui/static/{name}")
     assert response.status_code == 404
     assert "from __future__" not in response.text  # no file content leaks into the error
 
 
-def test_trailing_slash_redirects_to_the_page(client: TestClient) -> None:
+def test_trailing_slash_redirects_to_the_page(client: httpx.Client) -> None:
     response = client.get("/ui/", follow_redirects=False)
     assert response.status_code == 308
     assert response.headers["location"] == "/ui"
@@ -83,24 +84,11 @@ def test_package_data_ships_the_static_files() -> None:
     assert {p.name for p in ui.STATIC_DIR.iterdir()} >= {"index.html", *ui.STATIC_FILES}
 
 
-def test_planner_app_serves_the_viewer(tmp_path: Path) -> None:
-    from lgrl_planner.app import create_app
-    from lgrl_planner.settings import Settings
-
-    app = create_app(Settings(data_dir=tmp_path))
-    with TestClient(app) as c:
-        assert c.get("/ui").status_code == 200
-        assert c.get("/ui/static/app.js").status_code == 200
-
-
-def test_viewer_page_open_but_data_guarded_with_tokens(tmp_path: Path) -> None:
+def test_viewer_page_open_but_data_guarded_with_tokens(start_planner: Any) -> None:
     # The page and its files hold no trace data, so they load without a token (the user pastes
     # one into the page); every /v1 call the page makes still needs it.
-    from lgrl_planner.app import create_app
-    from lgrl_planner.settings import Settings
-
-    app = create_app(Settings(data_dir=tmp_path, auth_tokens=["s3cret-token"]))
-    with TestClient(app) as c:
+    server = start_planner(env={"LGRL_PLANNER_AUTH_TOKENS": "s3cret-token"})
+    with server.client() as c:
         assert c.get("/ui").status_code == 200
         assert c.get("/ui/static/app.js").status_code == 200
         assert c.get("/ui/static/nope.js").status_code == 401  # only the viewer's own files are open
