@@ -122,8 +122,21 @@ def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) 
             env_id, 2, "rule", "mixed", "seed1", 256)
     run = _json(res / "summary.json")["methods"]["lgrl"]["runs"][0]
     assert set(run["eval"]) == {"UnlockPickup", "GoToObject"} and run["eval"]["GoToObject"]["episodes"] == 2
+    assert _json(res / "summary.json")["methods"]["lgrl"]["mean_eval"]["GoToObject"]["seeds"] == 1
     md = (res / "summary.md").read_text()
     assert "| UnlockPickup eval | GoToObject eval |" in md and "| lgrl | 1 | 256 |" in md
+    assert "| UnlockPickup eval, mean (seeds) | GoToObject eval, mean (seeds) |" in md
+
+
+def test_mean_evals_average_each_env_over_the_seeds_evaluated_on_it() -> None:
+    runs = [{"eval": {"UnlockPickup": {"success_rate": 0.25, "avg_steps": 200.0},
+                      "GoToObject": {"success_rate": 0.5, "avg_steps": 10.0}}},
+            {"eval": {"GoToObject": {"success_rate": 1.0, "avg_steps": 4.0}}},
+            {}]  # not evaluated yet
+    assert experiments.mean_evals(runs) == {
+        "UnlockPickup": {"seeds": 1, "success_rate": 0.25, "avg_steps": 200.0},
+        "GoToObject": {"seeds": 2, "success_rate": 0.75, "avg_steps": 7.0}}
+    assert experiments.mean_evals([{}]) == {}
 
 
 def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

@@ -813,13 +813,32 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
             hits = [x[f"frames_to_{lv:g}"] for x in st if x[f"frames_to_{lv:g}"] is not None]
             methods[m][f"seeds_reaching_{lv:g}"] = len(hits)
             methods[m][f"mean_frames_to_{lv:g}"] = round(sum(hits) / len(hits)) if hits else None
+        if evals := mean_evals(st):
+            methods[m]["mean_eval"] = evals
         methods[m]["runs"] = st
     return {"frames_per_run": s.frames, "seeds": s.seeds, "rolling_window": ROLLING_WINDOW, "methods": methods}
+
+
+def mean_evals(runs: list[dict]) -> dict[str, dict]:
+    """Per env, the mean success and steps over the runs evaluated on it (mixed task); the
+    seeds' spread stays in the per-run rows."""
+    out = {}
+    for short in MIXED_EVAL_ENVS:
+        cells = [r["eval"][short] for r in runs if short in r.get("eval", {})]
+        if cells:
+            out[short] = {"seeds": len(cells),
+                          "success_rate": sum(c["success_rate"] for c in cells) / len(cells),
+                          "avg_steps": sum(c["avg_steps"] for c in cells) / len(cells)}
+    return out
 
 
 def _cell(run: dict, short: str) -> tuple[float, float] | None:
     e = run.get("eval", {}).get(short)
     return (e["success_rate"], e["avg_steps"]) if e else None
+
+
+def _mean_cell(e: dict | None) -> str:
+    return "-" if e is None else f"{_fmt((e['success_rate'], e['avg_steps']))} ({e['seeds']})"
 
 
 def _convergence_markdown(task: str, summary: dict) -> str:
@@ -843,15 +862,17 @@ def _convergence_markdown(task: str, summary: dict) -> str:
             cells = "".join(f" {_fmt(_cell(r, short))} |" for short in MIXED_EVAL_ENVS) if evals else ""
             lines.append(f"| {m} | {r['run'].rsplit('seed', 1)[1]} | {r['frames_trained']:,}{done} | "
                          f"{r['rolling_success_rate']:.3f} | {best} | {to} |{cells}")
-    lines += ["", f"| method | seeds | mean final | seeds reaching {levels} | mean frames to {levels} (of those) |",
-              "|---|---|---|---|---|"]
+    mean_head = "".join(f" {short} eval, mean (seeds) |" for short in MIXED_EVAL_ENVS) if evals else ""
+    lines += ["", f"| method | seeds | mean final | seeds reaching {levels} | mean frames to {levels} (of those) |{mean_head}",
+              "|---|---|---|---|---|" + "---|" * (len(MIXED_EVAL_ENVS) if evals else 0)]
     for m in sorted(summary["methods"], key=_method_order):
         d = summary["methods"][m]
         final = "-" if d["mean_final_rolling_success"] is None else f"{d['mean_final_rolling_success']:.3f}"
         reach = " / ".join(str(d[f"seeds_reaching_{lv:g}"]) for lv in CONVERGENCE_LEVELS)
         means = " / ".join(f"{d[f'mean_frames_to_{lv:g}']:,}" if d[f"mean_frames_to_{lv:g}"] is not None else "-"
                            for lv in CONVERGENCE_LEVELS)
-        lines.append(f"| {m} | {d['seeds']} | {final} | {reach} | {means} |")
+        cells = "".join(f" {_mean_cell(d.get('mean_eval', {}).get(short))} |" for short in MIXED_EVAL_ENVS) if evals else ""
+        lines.append(f"| {m} | {d['seeds']} | {final} | {reach} | {means} |{cells}")
     return "\n".join(lines) + "\n"
 
 
