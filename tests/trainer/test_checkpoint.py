@@ -52,6 +52,19 @@ def test_save_is_atomic_and_round_trips(tmp_path: Path) -> None:
         assert torch.equal(ckpt["model"][k], v)
 
 
+def test_per_env_episode_counts_round_trip_and_old_checkpoints_load_without_them(tmp_path: Path) -> None:
+    cfg = TrainConfig()
+    model = build_model(cfg)
+    state = TrainState(frames=512, update=2, episodes=9, env_episodes={"MiniGrid-UnlockPickup-v0": 2, "MiniGrid-GoToObject-6x6-N2-v0": 7})
+    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, state)
+    assert load_checkpoint(tmp_path)["state"] == state
+    # a checkpoint written before the field: its state dict has no such key
+    payload = torch.load(tmp_path / CHECKPOINT_NAME, weights_only=False)
+    del payload["state"]["env_episodes"]
+    torch.save(payload, tmp_path / CHECKPOINT_NAME)
+    assert load_checkpoint(tmp_path)["state"] == TrainState(frames=512, update=2, episodes=9)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_stopped_run_resumes_from_its_last_checkpoint(tmp_path: Path, sig: signal.Signals) -> None:
     run_dir = tmp_path / "run"

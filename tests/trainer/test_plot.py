@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from lgrl_trainer.cli import main
-from lgrl_trainer.plot import Curve, PlotError, aggregate, parse_run_spec, read_curve, smooth
-from lgrl_trainer.run_log import COLUMNS
+from lgrl_trainer.plot import Curve, PlotError, aggregate, metric_label, parse_run_spec, read_curve, smooth
+from lgrl_trainer.run_log import COLUMNS, per_env_columns
 
 
 def write_log(run_dir: Path, frames: list[int], returns: list[float], success: list[float] | None = None,
@@ -80,6 +80,22 @@ def test_read_curve_can_wait_for_a_full_window(tmp_path: Path) -> None:
     np.testing.assert_allclose(read_curve(run, "charts/return", min_episodes=0).values, [1.0, 0.2, 0.3])
     with pytest.raises(PlotError, match="no rows yet with 201 episodes ended"):
         read_curve(run, "charts/return", min_episodes=201)
+
+
+def test_a_per_env_curve_waits_for_that_envs_window(tmp_path: Path) -> None:
+    env = "MiniGrid-UnlockPickup-v0"
+    path = tmp_path / "log.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*COLUMNS, *per_env_columns([env])], restval=0)
+        writer.writeheader()
+        for i, (all_eps, env_eps, s) in enumerate([(150, 50, 0.1), (300, 199, 0.2), (450, 200, 0.3)], start=1):
+            writer.writerow({"update": i, "frames": 256 * i, "charts/episodes": all_eps,
+                             f"env/{env}/episodes": env_eps, f"env/{env}/success_rate": s})
+    curve = read_curve(path, f"env/{env}/success_rate", min_episodes=200)
+    np.testing.assert_allclose(curve.frames, [768])
+    np.testing.assert_allclose(curve.values, [0.3])
+    assert metric_label(f"env/{env}/success_rate") == f"success rate, {env}"
+    assert metric_label("charts/return") == "average return"
 
 
 def test_parse_run_spec() -> None:

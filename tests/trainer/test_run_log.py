@@ -37,3 +37,29 @@ def test_resume_drops_a_half_written_last_row(tmp_path) -> None:
     rows = read_rows(tmp_path / "log.csv")
     assert [r["update"] for r in rows] == ["1", "2"]
     assert (tmp_path / "log.csv").read_text().endswith("\n")
+
+
+def test_a_new_log_has_the_extra_columns_and_a_resumed_one_keeps_its_own_header(tmp_path) -> None:
+    from lgrl_trainer.run_log import COLUMNS, RunLog, per_env_columns, read_rows
+
+    extra = per_env_columns(["A", "B"])
+    assert extra == ("env/A/episodes", "env/A/success_rate", "env/A/return", "env/A/episode_length",
+                     "env/B/episodes", "env/B/success_rate", "env/B/return", "env/B/episode_length")
+    row = {c: 0 for c in COLUMNS} | {"update": 1, "frames": 256, "charts/env": "A,B"} | {c: 0.5 for c in extra}
+    new, old = tmp_path / "new", tmp_path / "old"
+    for d in (new, old):
+        d.mkdir()
+    RunLog(new, tensorboard=False, extra_columns=extra).close()
+    assert RunLog(new, tensorboard=False, extra_columns=extra).columns == (*COLUMNS, *extra)
+
+    # A log begun by a trainer without per-env columns: resumed, it keeps its header and its
+    # rows line up; the per-env values of the row are left out rather than shifting columns.
+    log = RunLog(old, tensorboard=False)
+    log.write(row, 512)
+    log.close()
+    resumed = RunLog(old, tensorboard=False, resume_update=1, extra_columns=extra)
+    resumed.write(row | {"update": 2, "frames": 512}, 512)
+    resumed.close()
+    rows = read_rows(old / "log.csv")
+    assert [(r["update"], r["frames"], r["charts/env"]) for r in rows] == [("1", "256", "A,B"), ("2", "512", "A,B")]
+    assert set(rows[1]) == set(COLUMNS)

@@ -52,6 +52,19 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
     # one batch per vector step that has boundaries, almost never a second round
     assert all(float(r["planner/requests_per_vector_step"]) <= 1.1 for r in rows)
     assert float(rows[-1]["charts/subgoals_per_episode"]) > 0
+    # Each env is logged on its own too. Episodes add up; while the overall window is not full
+    # (200 episodes), no env's is either, and the overall figures are the episode-weighted mean
+    # of the per-env ones.
+    envs = ("MiniGrid-UnlockPickup-v0", "MiniGrid-GoToObject-6x6-N2-v0")
+    counts = [{e: int(r[f"env/{e}/episodes"]) for e in envs} for r in rows]
+    assert [sum(n.values()) for n in counts] == [int(r["charts/episodes"]) for r in rows]
+    early = [(r, n) for r, n in zip(rows, counts) if int(r["charts/episodes"]) <= 200]
+    assert early
+    for r, n in early:
+        for metric in ("success_rate", "return", "episode_length"):
+            weighted = sum(n[e] * float(r[f"env/{e}/{metric}"]) for e in envs) / max(sum(n.values()), 1)
+            assert weighted == pytest.approx(float(r[f"charts/{metric}"]))
+    assert int(rows[-1][f"env/{envs[1]}/episodes"]) > 0
 
     # The trained policy evaluates through `lgrl-trainer eval --checkpoint`, subgoals from the planner.
     out_json = tmp_path / "eval.json"

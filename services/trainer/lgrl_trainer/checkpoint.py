@@ -12,7 +12,7 @@ import json
 import os
 import random
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,9 @@ class TrainState:
     """curriculum stage index."""
     stage_start_frames: int = 0
     """frames when the current stage began (checkpoints from before this field: 0)."""
+    env_episodes: dict[str, int] = field(default_factory=dict)
+    """episodes ended per env, in a run that logs each env on its own (checkpoints from before
+    this field: counted from the resume)."""
 
 
 def new_run_id() -> str:

@@ -78,6 +78,19 @@ def log_path(run: Path) -> Path:
     return run / "log.csv" if run.is_dir() else run
 
 
+def episodes_column(metric: str) -> str:
+    """The episode count that --min-episodes reads for `metric`: a per-env metric
+    (`env/<env id>/...`) counts that env's episodes only."""
+    return f"{metric.rsplit('/', 1)[0]}/episodes" if metric.startswith("env/") else "charts/episodes"
+
+
+def metric_label(metric: str) -> str:
+    if metric.startswith("env/"):
+        env_id, name = metric.removeprefix("env/").rsplit("/", 1)
+        return f"{METRIC_LABELS.get('charts/' + name, name)}, {env_id}"
+    return METRIC_LABELS.get(metric, metric)
+
+
 def read_curve(run: Path, metric: str, min_episodes: int = 0) -> Curve:
     """`metric` against frames; with `min_episodes`, only rows logged once that many episodes
     had ended (a rolling mean over a window that is not full yet swings: one lucky episode is 1.0)."""
@@ -87,10 +100,11 @@ def read_curve(run: Path, metric: str, min_episodes: int = 0) -> Curve:
     reader = csv.DictReader(io.StringIO(complete_text(path)))  # a run may still be writing its last row
     if reader.fieldnames is None or "frames" not in reader.fieldnames or metric not in reader.fieldnames:
         raise PlotError(f"{path} has no 'frames' or {metric!r} column (columns: {reader.fieldnames})")
-    if min_episodes and "charts/episodes" not in reader.fieldnames:
-        raise PlotError(f"{path} has no 'charts/episodes' column, which --min-episodes needs")
+    count = episodes_column(metric)
+    if min_episodes and count not in reader.fieldnames:
+        raise PlotError(f"{path} has no {count!r} column, which --min-episodes needs")
     rows = [(float(r["frames"]), float(r[metric])) for r in reader
-            if not min_episodes or int(r["charts/episodes"]) >= min_episodes]
+            if not min_episodes or int(r[count]) >= min_episodes]
     if not rows:
         raise PlotError(f"{path} has no rows yet" + (f" with {min_episodes} episodes ended" if min_episodes else ""))
     # Later rows win on equal frames (a resumed run rewrites updates after its checkpoint).
@@ -154,7 +168,7 @@ def draw(aggregates: list[Aggregate], out: Path, metric: str, title: str | None,
         low, high = a.band(band)
         ax.fill_between(a.frames, low, high, color=colour, alpha=0.2, linewidth=0)
     ax.set_xlabel("frames")
-    ax.set_ylabel(METRIC_LABELS.get(metric, metric))
+    ax.set_ylabel(metric_label(metric))
     ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=9)
@@ -195,7 +209,8 @@ def plot(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", action="append", required=True, metavar="NAME=DIR[,DIR...]",
                         help="one method: its name and its seeds' run dirs (or log CSVs); repeat per method")
-    parser.add_argument("--metric", default="charts/return", help="log.csv column to plot (default charts/return)")
+    parser.add_argument("--metric", default="charts/return",
+                        help="log.csv column to plot (default charts/return; a run over several envs also has env/<env id>/success_rate, ...)")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write; the aggregated CSV goes beside it")
     parser.add_argument("--csv", type=Path, default=None, help="aggregated CSV (default: --out with .csv)")
     parser.add_argument("--title", default=None)

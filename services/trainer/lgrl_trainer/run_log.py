@@ -70,17 +70,35 @@ COLUMNS: tuple[str, ...] = (
     "planner/no_plan",  # last: a log.csv written before this column still lines up on resume
 )
 
+PER_ENV_METRICS: tuple[str, ...] = ("episodes", "success_rate", "return", "episode_length")
+"""What a run over several envs logs for each one, as `env/<env id>/<metric>`: episodes ended
+so far, and the others over that env's own rolling window."""
+
+
+def per_env_columns(env_ids: list[str]) -> tuple[str, ...]:
+    """The columns, after COLUMNS, of a run that logs each of `env_ids` on its own."""
+    return tuple(f"env/{e}/{m}" for e in env_ids for m in PER_ENV_METRICS)
+
+
+def _header(path: Path) -> list[str] | None:
+    with open(path, newline="") as f:
+        return next(csv.reader(f), None)
+
 
 class RunLog:
-    def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None, resume_update: int | None = None) -> None:
+    def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None, resume_update: int | None = None,
+                 extra_columns: tuple[str, ...] = ()) -> None:
         """`resume_update`: the checkpoint's update when resuming; rows logged after it (by a run
-        killed before its next checkpoint) are dropped, since those updates will run again."""
+        killed before its next checkpoint) are dropped, since those updates will run again.
+        `extra_columns` follow COLUMNS in a new log; a log being resumed keeps its own header, so
+        its rows line up whichever version of the trainer began it."""
         self.path = run_dir / "log.csv"
-        if resume_update is not None and self.path.exists():
-            self._truncate(resume_update)
         new = not self.path.exists() or self.path.stat().st_size == 0
+        self.columns = (*COLUMNS, *extra_columns) if new else tuple(_header(self.path) or COLUMNS)
+        if resume_update is not None and not new:
+            self._truncate(resume_update)
         self._file = open(self.path, "a", newline="")
-        self._csv = csv.DictWriter(self._file, fieldnames=COLUMNS, extrasaction="ignore")
+        self._csv = csv.DictWriter(self._file, fieldnames=self.columns, extrasaction="ignore")
         if new:
             self._csv.writeheader()
         self._tb = None
@@ -96,7 +114,7 @@ class RunLog:
         rows = [r for r in read_rows(self.path) if int(r["update"]) <= last_update]
         tmp = self.path.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
             writer.writeheader()
             writer.writerows(rows)
         tmp.replace(self.path)

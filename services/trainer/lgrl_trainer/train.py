@@ -43,7 +43,7 @@ from lgrl_trainer.curriculum import Curriculum
 from lgrl_trainer.model import ACModel
 from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
-from lgrl_trainer.run_log import RunLog
+from lgrl_trainer.run_log import RunLog, per_env_columns
 from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
@@ -192,8 +192,14 @@ class Trainer:
             else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
+        # A mixed run's overall window is mostly its shortest env's episodes: each env gets its
+        # own window too, so the log says what the agent does on each.
+        envs = list(dict.fromkeys(cfg.envs))
+        per_env = envs if not cfg.curriculum and len(envs) > 1 else []
+        self.recent_by_env: dict[str, deque[Episode]] = {e: deque(maxlen=cfg.curriculum_window) for e in per_env}
         # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
-        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None)
+        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None,
+                             extra_columns=per_env_columns(per_env))
 
     def slot_env_ids(self) -> list[str]:
         if self.curriculum is not None:
@@ -264,6 +270,10 @@ class Trainer:
             state.frames += stats.frames
             state.episodes += len(stats.episodes)
             self.recent.extend(stats.episodes)
+            for e in stats.episodes:
+                if e.env_id in self.recent_by_env:
+                    self.recent_by_env[e.env_id].append(e)
+                    state.env_episodes[e.env_id] = state.env_episodes.get(e.env_id, 0) + 1
             if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
                 state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
                 env_ids = self.slot_env_ids()
@@ -328,7 +338,17 @@ class Trainer:
             "time/collect_s": stats.collect_s,
             "time/update_s": update_s,
             "time/elapsed_s": elapsed_s,
-        }
+        } | self._per_env_row()
+
+    def _per_env_row(self) -> dict[str, float]:
+        row = {}
+        for env_id, eps in self.recent_by_env.items():
+            n = len(eps) or 1
+            row[f"env/{env_id}/episodes"] = self.state.env_episodes.get(env_id, 0)
+            row[f"env/{env_id}/success_rate"] = sum(e.success for e in eps) / n
+            row[f"env/{env_id}/return"] = sum(e.ret for e in eps) / n
+            row[f"env/{env_id}/episode_length"] = sum(e.length for e in eps) / n
+        return row
 
 
 def run(args: argparse.Namespace) -> int:
