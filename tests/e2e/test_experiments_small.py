@@ -126,6 +126,13 @@ def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) 
     md = (res / "summary.md").read_text()
     assert "| UnlockPickup eval | GoToObject eval |" in md and "| lgrl | 1 | 256 |" in md
     assert "| UnlockPickup eval, mean (seeds) | GoToObject eval, mean (seeds) |" in md
+    assert "Rolling success at 0.5M / 1M / 1.5M / 2M frames" in md and "Wall time, all runs:" in md
+
+
+def test_success_at_reads_the_last_update_at_or_before_the_frames() -> None:
+    rows = [{"frames": str(f), "charts/success_rate": str(v)} for f, v in [(2048, 0.1), (4096, 0.4), (6144, 0.7)]]
+    assert [experiments.success_at(rows, f) for f in (2047, 2048, 5000, 6144, 6145)] == [None, 0.1, 0.4, 0.7, None]
+    assert experiments.success_at([], 1) is None
 
 
 def test_mean_evals_average_each_env_over_the_seeds_evaluated_on_it() -> None:

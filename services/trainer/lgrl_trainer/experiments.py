@@ -774,6 +774,8 @@ def run_convergence(s: Settings) -> int:
 
 # Rolling success levels whose first crossing the convergence summary reports.
 CONVERGENCE_LEVELS = (0.5, 0.9)
+CURVE_POINTS = (500_000, 1_000_000, 1_500_000, 2_000_000)
+"""Frames at which the summary reads each run's rolling success off its curve."""
 
 
 def frames_to_success(rows: list[dict[str, str]], level: float, window: int = ROLLING_WINDOW) -> int | None:
@@ -783,6 +785,15 @@ def frames_to_success(rows: list[dict[str, str]], level: float, window: int = RO
         if int(row["charts/episodes"]) >= window and float(row["charts/success_rate"]) >= level:
             return int(row["frames"])
     return None
+
+
+def success_at(rows: list[dict[str, str]], frames: int) -> float | None:
+    """Rolling success of the last logged update at or before `frames`; None if the run has not
+    got there."""
+    if not rows or int(rows[-1]["frames"]) < frames:
+        return None
+    before = [r for r in rows if int(r["frames"]) <= frames]
+    return float(before[-1]["charts/success_rate"]) if before else None
 
 
 def _run_evals(s: Settings, run: TrainRun) -> dict:
@@ -804,7 +815,9 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
         reached = {f"frames_to_{lv:g}": frames_to_success(rows, lv) for lv in CONVERGENCE_LEVELS}
         best = max((float(x["charts/success_rate"]) for x in rows if int(x["charts/episodes"]) >= ROLLING_WINDOW), default=None)
         evals = {"eval": e} if (e := _run_evals(s, r)) else {}
-        by_method.setdefault(r.run_dir.parent.name, []).append(r.status(rows) | {"best_rolling_success_rate": best} | reached | evals)
+        curve = {"rolling_success_at": {str(f): success_at(rows, f) for f in CURVE_POINTS}}
+        by_method.setdefault(r.run_dir.parent.name, []).append(
+            r.status(rows) | {"best_rolling_success_rate": best} | reached | curve | evals)
     methods = {}
     for m, st in by_method.items():
         finals = [x["rolling_success_rate"] for x in st if x["frames_trained"]]
@@ -816,7 +829,9 @@ def _convergence_summary(runs: list[TrainRun], s: Settings) -> dict:
         if evals := mean_evals(st):
             methods[m]["mean_eval"] = evals
         methods[m]["runs"] = st
-    return {"frames_per_run": s.frames, "seeds": s.seeds, "rolling_window": ROLLING_WINDOW, "methods": methods}
+    wall = sum(x["wall_s"] or 0.0 for st in by_method.values() for x in st)
+    return {"frames_per_run": s.frames, "seeds": s.seeds, "rolling_window": ROLLING_WINDOW,
+            "wall_s_all_runs": round(wall, 1), "methods": methods}
 
 
 def mean_evals(runs: list[dict]) -> dict[str, dict]:
@@ -873,6 +888,16 @@ def _convergence_markdown(task: str, summary: dict) -> str:
                            for lv in CONVERGENCE_LEVELS)
         cells = "".join(f" {_mean_cell(d.get('mean_eval', {}).get(short))} |" for short in MIXED_EVAL_ENVS) if evals else ""
         lines.append(f"| {m} | {d['seeds']} | {final} | {reach} | {means} |{cells}")
+    points = " / ".join(f"{f / 1e6:g}M" for f in CURVE_POINTS)
+    lines += ["", f"Rolling success at {points} frames, seeds in order:", "",
+              "| method | " + " | ".join(f"{f / 1e6:g}M" for f in CURVE_POINTS) + " |",
+              "|---|" + "---|" * len(CURVE_POINTS)]
+    for m in sorted(summary["methods"], key=_method_order):
+        runs = summary["methods"][m]["runs"]
+        cols = [" / ".join("-" if (v := r["rolling_success_at"][str(f)]) is None else f"{v:.3f}" for r in runs)
+                for f in CURVE_POINTS]
+        lines.append(f"| {m} | " + " | ".join(cols) + " |")
+    lines += ["", f"Wall time, all runs: {summary['wall_s_all_runs'] / 3600:.1f} h (each run's `wall_s`, summed)."]
     return "\n".join(lines) + "\n"
 
 
