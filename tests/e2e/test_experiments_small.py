@@ -118,8 +118,8 @@ def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) 
     _drive(tmp_path, "convergence", "--tasks", "mixed", "--methods", "lgrl", "--seeds", "1", "--frames", "256", "--episodes", "2")
     for short, env_id in experiments.MIXED_EVAL_ENVS.items():
         e = _json(res / "eval" / f"lgrl_seed1_{short}.json")
-        assert (e["env"], e["episodes"], e["backend"], e["task"], e["train_seed"], e["frames_trained"]) == (
-            env_id, 2, "rule", "mixed", "seed1", 256)
+        assert (e["env"], e["episodes"], e["backend"], e["task"], e["train_seed"], e["frames_trained"], e["batch"]) == (
+            env_id, 2, "rule", "mixed", "seed1", 256, experiments.MIXED_EVAL_BATCH)
     run = _json(res / "summary.json")["methods"]["lgrl"]["runs"][0]
     assert set(run["eval"]) == {"UnlockPickup", "GoToObject"} and run["eval"]["GoToObject"]["episodes"] == 2
     assert _json(res / "summary.json")["methods"]["lgrl"]["mean_eval"]["GoToObject"]["seeds"] == 1

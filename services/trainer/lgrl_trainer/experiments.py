@@ -234,7 +234,8 @@ class EvalBatch:
     after: TrainRun | None = None
     """the training run that makes the checkpoint, when it is part of the same experiment."""
     batch: int = 1
-    """episodes in lockstep (`eval --batch`); 1 for the Table 2 evaluations, made one at a time."""
+    """episodes in lockstep (`eval --batch`), also written into each JSON; 1 for the Table 2
+    evaluations, made one at a time."""
 
     @property
     def ready(self) -> bool:
@@ -276,7 +277,7 @@ class EvalBatch:
         by_env = {r["env"]: r for r in data.get("results", [data])}
         trained = _read_json(self.checkpoint / DONE_FILE) or {}
         for out, env in self.pending.items():
-            _write_json(Path(out), {**by_env[env], **self.extra, "checkpoint": str(self.checkpoint),
+            _write_json(Path(out), {**by_env[env], **self.extra, "batch": self.batch, "checkpoint": str(self.checkpoint),
                                     "frames_trained": trained.get("frames_trained")})
         self._tmp.unlink()
 
@@ -447,7 +448,7 @@ def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
     for run in runs:
         method = run.run_dir.name
         for backend in BACKENDS:
-            extra = {"method": method, "experiment": "keycorridor", "batch": batch}
+            extra = {"method": method, "experiment": "keycorridor"}
             if backend == "noisy-rule":
                 extra["noisy_error_rate"] = s.noisy_error_rate
             envs = {str(out / f"{method}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
@@ -455,8 +456,7 @@ def keycorridor_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
                                      after=run, batch=batch))
         kept = {str(out / f"{method}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
         batches.append(EvalBatch(f"eval/{method}/retention", run.run_dir, kept, "rule", s.episodes,
-                                 {"method": method, "experiment": "keycorridor", "retention": True, "batch": batch},
-                                 after=run, batch=batch))
+                                 {"method": method, "experiment": "keycorridor", "retention": True}, after=run, batch=batch))
     return batches
 
 
@@ -741,8 +741,8 @@ def convergence_evals(s: Settings, runs: list[TrainRun]) -> list[EvalBatch]:
         envs = {str(out / f"{method}_{seed}_{short}.json"): env for short, env in MIXED_EVAL_ENVS.items()}
         batch = s.eval_batch or MIXED_EVAL_BATCH
         batches.append(EvalBatch(f"eval/{task}/{method}/{seed}", run.run_dir, envs, "rule", s.episodes,
-                                 {"method": method, "experiment": "convergence", "task": task, "train_seed": seed,
-                                  "batch": batch}, after=run, batch=batch))
+                                 {"method": method, "experiment": "convergence", "task": task, "train_seed": seed},
+                                 after=run, batch=batch))
     return batches
 
 
@@ -924,7 +924,7 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
         out = results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
         batch = EvalBatch(f"robustness/{env}/{rate:g}", checkpoint, {str(out): env_id}, "noisy-rule", s.episodes,
                           {"method": method, "experiment": "robustness", "noisy_error_rate": rate,
-                           "checkpoint_dir": str(checkpoint), "batch": s.eval_batch or 1}, batch=s.eval_batch or 1)
+                           "checkpoint_dir": str(checkpoint)}, batch=s.eval_batch or 1)
         if batch.done:
             log.info("%s: done, skipped", batch.label)
             continue
