@@ -43,7 +43,7 @@ from lgrl_trainer.curriculum import Curriculum
 from lgrl_trainer.model import ACModel
 from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
-from lgrl_trainer.run_log import RunLog, per_env_columns
+from lgrl_trainer.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
@@ -309,8 +309,6 @@ class Trainer:
         return t is not None and len(self.recent) == self.recent.maxlen and self._success() >= t
 
     def _row(self, stats: RolloutStats, upd, update_s: float, wall_s: float, elapsed_s: float) -> dict:
-        eps = self.recent
-        mean = (lambda f: sum(f(e) for e in eps) / len(eps)) if eps else (lambda f: 0.0)
         ps = stats.planner
         return {
             "update": self.state.update,
@@ -318,10 +316,7 @@ class Trainer:
             "charts/stage": self.state.stage,
             "charts/env": self.curriculum.env_id if self.curriculum else ",".join(self.cfg.envs),
             "charts/episodes": self.state.episodes,
-            "charts/return": mean(lambda e: e.ret),
-            "charts/success_rate": mean(lambda e: float(e.success)),
-            "charts/episode_length": mean(lambda e: e.length),
-            "charts/subgoals_per_episode": mean(lambda e: e.subgoals),
+            **{f"charts/{k}": v for k, v in window_means(self.recent).items()},
             "planner/calls": ps.calls,
             "planner/requests": ps.requests,
             "planner/errors": ps.errors,
@@ -343,12 +338,19 @@ class Trainer:
     def _per_env_row(self) -> dict[str, float]:
         row = {}
         for env_id, eps in self.recent_by_env.items():
-            n = len(eps) or 1
-            row[f"env/{env_id}/episodes"] = self.state.env_episodes.get(env_id, 0)
-            row[f"env/{env_id}/success_rate"] = sum(e.success for e in eps) / n
-            row[f"env/{env_id}/return"] = sum(e.ret for e in eps) / n
-            row[f"env/{env_id}/episode_length"] = sum(e.length for e in eps) / n
+            means = window_means(eps) | {"episodes": self.state.env_episodes.get(env_id, 0)}
+            row |= {f"env/{env_id}/{m}": means[m] for m in PER_ENV_METRICS}
         return row
+
+
+def window_means(eps: deque[Episode]) -> dict[str, float]:
+    """Return, success rate, length and subgoals, averaged over a rolling window of episodes
+    (0.0 for an empty one)."""
+    n = len(eps) or 1
+    return {"return": sum(e.ret for e in eps) / n,
+            "success_rate": sum(float(e.success) for e in eps) / n,
+            "episode_length": sum(e.length for e in eps) / n,
+            "subgoals_per_episode": sum(e.subgoals for e in eps) / n}
 
 
 def run(args: argparse.Namespace) -> int:
