@@ -88,3 +88,30 @@ def test_no_stage_budget_by_default() -> None:
     assert not cur.record(_eps(cur.env_id, [False] * 4), frames=10**9)
     with pytest.raises(ValueError, match="stage frames"):
         Curriculum(["GoToDoor"], stage_frames=-1)
+
+
+def test_rehearsal_spreads_its_share_over_the_stages_already_left() -> None:
+    stages = ["GoToDoor", "GoToObject", "KeyCorridorS3R1"]
+    cur = Curriculum(stages, threshold=1.0, window=2)
+    assert cur.slot_env_ids(64, rehearsal=0.25) == [cur.env_id] * 64  # nothing left yet
+    cur.record(_eps(cur.env_id, [True, True]))
+    assert Counter(cur.slot_env_ids(64, 0.25)) == {resolve_env_id("GoToDoor"): 16, resolve_env_id("GoToObject"): 48}
+    cur.record(_eps(cur.env_id, [True, True]))
+    counts = Counter(cur.slot_env_ids(64, 0.25))
+    assert counts == {resolve_env_id("GoToDoor"): 8, resolve_env_id("GoToObject"): 8, resolve_env_id("KeyCorridorS3R1"): 48}
+    assert cur.slot_env_ids(64, 0.0) == [resolve_env_id("KeyCorridorS3R1")] * 64
+
+
+def test_rehearsal_episodes_never_promote_a_stage() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject", "KeyCorridorS3R1"], threshold=0.5, window=2)
+    cur.record(_eps(cur.env_id, [True, True]))
+    assert cur.stage == 1
+    assert not cur.record(_eps(resolve_env_id("GoToDoor"), [True] * 10))  # a rehearsal slot's successes
+    assert cur.stage == 1 and cur.success_rate == 0.0
+
+
+@pytest.mark.parametrize("share", [-0.1, 1.0, 1.5])
+def test_bad_rehearsal_shares_are_rejected(share: float) -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject"])
+    with pytest.raises(ValueError, match="rehearsal share"):
+        cur.slot_env_ids(8, share)

@@ -78,6 +78,37 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
     assert b"success" in ev.stdout
 
 
+def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Path) -> None:
+    # The stage budget promotes GoToDoor after the first update; from then on half of the 8
+    # slots keep playing it, and each stage is logged on its own window.
+    run_dir = tmp_path / "rehearsal"
+    common = ["--curriculum", "GoToDoor,GoToObject", "--curriculum-stage-frames", "512", "--curriculum-rehearsal", "0.5",
+              "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--no-concurrent", "--save-every", "1",
+              "--run-dir", str(run_dir)]
+    _train([*common, "--frames", "2048"], timeout=300)
+    settings = json.loads((run_dir / "run.json").read_text())["settings"]
+    assert settings["curriculum_rehearsal"] == 0.5
+    import torch
+
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["extra"]["curriculum_rehearsal"] == 0.5
+    door, obj = "env/MiniGrid-GoToDoor-5x5-v0/episodes", "env/MiniGrid-GoToObject-6x6-N2-v0/episodes"
+    rows = _rows(run_dir)
+    assert [int(r["charts/stage"]) for r in rows] == [1, 1, 1, 1]
+    assert int(rows[-1][obj]) > 0
+    # GoToDoor episodes go on ending long after the promotion: the rehearsal slots.
+    assert int(rows[-1][door]) > int(rows[1][door]) > 0
+    _train(["--resume", "--frames", "3072", "--run-dir", str(run_dir), "--no-concurrent"], timeout=300)
+    rows = _rows(run_dir)
+    assert len(rows) == 6 and int(rows[-1][door]) > int(rows[3][door])
+
+
+def test_rehearsal_without_a_curriculum_is_refused_in_one_line(tmp_path: Path) -> None:
+    out = subprocess.run(TRAINER + ["--env", "GoToDoor", "--curriculum-rehearsal", "0.3", "--run-dir", str(tmp_path / "r")],
+                         capture_output=True, timeout=120)
+    assert out.returncode == 2
+    assert b"--curriculum-rehearsal needs a --curriculum" in out.stderr and b"Traceback" not in out.stderr
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -77,6 +77,14 @@ def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -
         raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
 
 
+def check_rehearsal(share: float, stages: int) -> None:
+    """The rehearsal share needs a curriculum, and leaves the current stage at least some slots."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"curriculum rehearsal share must be in [0, 1), got {share}")
+    if share > 0 and stages < 2:
+        raise ValueError("--curriculum-rehearsal needs a --curriculum of at least two stages")
+
+
 @dataclass
 class ModelConfig:
     """Sizes of the actor-critic (rl-starter-files' defaults, which the paper builds on)."""
@@ -134,6 +142,10 @@ class TrainConfig:
     curriculum_stage_frames: int = 0
     """frames after which a stage is promoted even below the threshold (0: never; the last
     stage is never left)."""
+    curriculum_rehearsal: float = 0.0
+    """share of the vector slots that keep playing the earlier stages after a promotion, spread
+    evenly over them (0: every slot plays the current stage). Without it the agent forgets a
+    stage once it leaves it: the GoTo stages end on `done`, which no KeyCorridor stage uses."""
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
     frames: int = 300_000
@@ -173,6 +185,7 @@ class TrainConfig:
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
+        check_rehearsal(self.curriculum_rehearsal, len(self.curriculum))
         from lgrl_trainer.text_layout import TextLayout
 
         TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length

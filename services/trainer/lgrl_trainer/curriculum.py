@@ -14,8 +14,8 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable
 
-from lgrl_trainer.config import check_curriculum_numbers, resolve_env_id
-from lgrl_trainer.vec_env import Episode
+from lgrl_trainer.config import check_curriculum_numbers, check_rehearsal, resolve_env_id
+from lgrl_trainer.vec_env import Episode, assign_env_ids
 
 
 class Curriculum:
@@ -42,6 +42,20 @@ class Curriculum:
     @property
     def env_id(self) -> str:
         return self.stages[self.stage]
+
+    def slot_env_ids(self, num_envs: int, rehearsal: float = 0.0) -> list[str]:
+        """Env id of every vector slot: the current stage, and with `rehearsal` that share of the
+        slots spread evenly over the stages already left (each of them at least one slot).
+
+        Only the current stage's episodes count towards promotion (`record`), so rehearsal never
+        promotes or holds back a stage; it keeps the earlier stages' skills in the gradient.
+        """
+        check_rehearsal(rehearsal, len(self.stages))
+        if rehearsal == 0.0 or self.stage == 0:
+            return [self.env_id] * num_envs
+        earlier = self.stages[: self.stage]
+        weights = [rehearsal / len(earlier)] * len(earlier) + [1.0 - rehearsal]
+        return assign_env_ids(earlier + [self.env_id], weights, num_envs)
 
     @property
     def success_rate(self) -> float:

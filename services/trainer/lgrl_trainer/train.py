@@ -70,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-stage-frames", type=int, default=None,
                    help="promote a stage after this many frames on it even below the threshold (default 0: never; "
                         "on --resume, the run's own unless given)")
+    p.add_argument("--curriculum-rehearsal", type=float, default=d.curriculum_rehearsal, metavar="SHARE",
+                   help="share of the vector slots that keep playing the earlier stages after a promotion (default 0)")
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
@@ -111,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_threshold=args.curriculum_threshold,
         curriculum_window=args.curriculum_window,
         curriculum_stage_frames=args.curriculum_stage_frames or 0,
+        curriculum_rehearsal=args.curriculum_rehearsal,
         method=args.method,
         subgoals=args.subgoals,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
@@ -192,10 +195,11 @@ class Trainer:
             else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
-        # A mixed run's overall window is mostly its shortest env's episodes: each env gets its
-        # own window too, so the log says what the agent does on each.
-        envs = list(dict.fromkeys(cfg.envs))
-        per_env = envs if not cfg.curriculum and len(envs) > 1 else []
+        # A mixed run's overall window is mostly its shortest env's episodes, and a curriculum's
+        # holds the previous stage's (and rehearsal's) episodes: each env gets its own window too,
+        # so the log says what the agent does on each.
+        envs = list(dict.fromkeys(cfg.curriculum or cfg.envs))
+        per_env = envs if len(envs) > 1 else []
         self.recent_by_env: dict[str, deque[Episode]] = {e: deque(maxlen=cfg.curriculum_window) for e in per_env}
         # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
         self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None,
@@ -203,7 +207,7 @@ class Trainer:
 
     def slot_env_ids(self) -> list[str]:
         if self.curriculum is not None:
-            return [self.curriculum.env_id] * self.cfg.num_envs
+            return self.curriculum.slot_env_ids(self.cfg.num_envs, self.cfg.curriculum_rehearsal)
         return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
 
     def _collector(self):
@@ -229,7 +233,8 @@ class Trainer:
     def save(self) -> None:
         if self.curriculum is not None:
             self.state.stage = self.curriculum.stage
-        save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id})
+        save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
+                         "curriculum_rehearsal": self.cfg.curriculum_rehearsal})
 
     def run(self) -> int:
         cfg = self.cfg
