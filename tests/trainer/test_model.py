@@ -17,9 +17,9 @@ from lgrl_trainer.text_layout import TextLayout, encode_text
 LAYOUTS = ["split", "joint"]
 
 
-def _model(layout: str = "split", seed: int = 0) -> ACModel:
+def _model(layout: str = "split", seed: int = 0, fusion: str = "concat") -> ACModel:
     torch.manual_seed(seed)
-    return ACModel(ModelConfig(vocab_size=len(VOCAB), max_text_tokens=8, text_layout=layout))
+    return ACModel(ModelConfig(vocab_size=len(VOCAB), max_text_tokens=8, text_layout=layout, text_fusion=fusion))
 
 
 def _obs(batch: int, seed: int, texts: int = 3) -> Obs:
@@ -48,10 +48,11 @@ def test_forward_shapes_and_memory_size(layout: str) -> None:
     assert logits.shape == (5, 7) and value.shape == (5,) and memory.shape == (5, 128)
 
 
+@pytest.mark.parametrize("fusion", ["concat", "film"])
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("reset_at", [[], [(0, 2)], [(1, 1), (1, 3), (2, 0)]])
-def test_sequence_path_equals_stepping(layout: str, reset_at: list[tuple[int, int]]) -> None:
-    m = _model(layout)
+def test_sequence_path_equals_stepping(layout: str, reset_at: list[tuple[int, int]], fusion: str) -> None:
+    m = _model(layout, fusion=fusion)
     n, t = 3, 4
     obs = _obs(n * t, 1)
     memory = torch.randn(n, m.memory_size, generator=torch.Generator().manual_seed(2))
@@ -127,3 +128,20 @@ def test_layout_rows_are_exact() -> None:
 def test_layout_rejects_bad_settings(kind: str, tokens: int, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         TextLayout(kind, tokens)
+
+
+def test_film_makes_the_image_features_depend_on_the_text() -> None:
+    # Same images, two texts: with FiLM the LSTM's input differs; with concat it does not.
+    obs = _obs(4, 3)
+    other = Obs(obs.image, obs.text.flip(0))
+    for fusion, differs in (("concat", False), ("film", True)):
+        m = _model(fusion=fusion)
+        with torch.no_grad():
+            a = m._image_features(obs.image, m.text_features(obs.text))
+            b = m._image_features(other.image, m.text_features(other.text))
+        assert (not torch.allclose(a, b)) == differs, fusion
+
+
+def test_unknown_text_fusion_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown text fusion"):
+        _model(fusion="gated")

@@ -104,6 +104,8 @@ class ModelConfig:
     text_layout: str = "split"
     """`split`: mission and subgoal each read by the GRU, states concatenated; `joint`: one
     sentence, one state (runs made before `split`). See lgrl_trainer.text_layout."""
+    text_fusion: str = "concat"
+    """`concat` (the paper's) or `film`: see lgrl_trainer.model.TEXT_FUSIONS."""
     vocab_size: int = 0
     """set from lgrl_shared.vocab at build time."""
     num_actions: int = 7
@@ -189,6 +191,8 @@ class TrainConfig:
         from lgrl_trainer.text_layout import TextLayout
 
         TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length
+        if self.parallel_branches and self.model.text_fusion == "film":
+            raise ValueError("--parallel-branches needs independent text and image branches; --text-fusion film joins them")
         if self.rollout_len % self.ppo.recurrence:
             raise ValueError(f"rollout_len {self.rollout_len} is not a multiple of recurrence {self.ppo.recurrence}")
         if self.ppo.batch_size % self.ppo.recurrence:

@@ -51,25 +51,29 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Learning rate: the paper's 1e-4 against rl-starter-files' 1e-3, on the first stage.
     _d("gotodoor-base-lr1e-4", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-4"),
     _d("gotodoor-base-lr1e-3", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-3"),
+    # Text fusion: the paper's concatenation at the heads against FiLM in the ConvNet. GoToDoor
+    # and GoToObject ask "which of the objects in view", a product of text and image.
+    _d("gotodoor-base-lr1e-3-film", "fusion", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-3",
+       "--text-fusion", "film"),
+    _d("gotoobject-lgrl-lr1e-3", "fusion", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
+       evals=("GoToObject", "GoToObj")),
+    _d("gotoobject-lgrl-lr1e-3-film", "fusion", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
+       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
+    # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
+    _d("gotoobject-base-lr1e-3-film", "text", 500_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
+       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
+    # Forgetting: three stages with and without rehearsal, then the first two evaluated again.
+    _d("curr3-lgrl-film-reh0", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000",
+       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+    _d("curr3-lgrl-film-reh0.25", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.25",
+       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+    # Lower priority: the paper's lr on GoToObject, and a smaller entropy bonus.
     _d("gotoobject-lgrl-lr1e-4", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-4",
        evals=("GoToObject", "GoToObj")),
-    _d("gotoobject-lgrl-lr1e-3", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
-       evals=("GoToObject", "GoToObj")),
-    # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
-    _d("gotoobject-base-lr1e-3", "text", 500_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
-       evals=("GoToObject", "GoToObj")),
-    _d("gotoobject-reasoning-lr1e-3", "text", 500_000, "--env", "GoToObject", "--method", "reasoning-only",
-       "--lr", "1e-3", evals=("GoToObject", "GoToObj")),
-    # Entropy bonus on the stage that needs exploration of two targets.
-    _d("gotoobject-lgrl-lr1e-3-ent0.001", "entropy", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--entropy-coef", "0.001", evals=("GoToObject", "GoToObj")),
-    # Forgetting: three stages with and without rehearsal, then the first two evaluated again.
-    _d("curr3-lgrl-lr1e-3-reh0", "rehearsal", 1_500_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
-       "--lr", "1e-3", "--curriculum-stage-frames", "500000",
-       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
-    _d("curr3-lgrl-lr1e-3-reh0.25", "rehearsal", 1_500_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
-       "--lr", "1e-3", "--curriculum-stage-frames", "500000", "--curriculum-rehearsal", "0.25",
-       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+    _d("gotoobject-lgrl-film-ent0.001", "entropy", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", evals=("GoToObject", "GoToObj")),
 )
 
 
@@ -143,7 +147,9 @@ def run_all(jobs: list[Job], parallel: int) -> None:
 
 
 def all_jobs(only: set[str] | None = None) -> list[Job]:
-    return [Job(d, s) for d in DIAGNOSTICS if not only or d.name in only for s in d.seeds]
+    """Every question's first seed before any second seed: a partial pass still answers each."""
+    jobs = [Job(d, s) for d in DIAGNOSTICS if not only or d.name in only for s in d.seeds]
+    return sorted(jobs, key=lambda j: j.diag.seeds.index(j.seed))
 
 
 def job_summary(job: Job) -> dict:

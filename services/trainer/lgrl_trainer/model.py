@@ -24,6 +24,19 @@ from lgrl_trainer.config import ModelConfig
 from lgrl_trainer.text_layout import TextLayout
 
 
+TEXT_FUSIONS: tuple[str, ...] = ("concat", "film")
+"""`concat`: the paper's model, text features meet the image features only at the heads.
+`film`: the text also scales and shifts the channels of the first two conv layers (FiLM, Perez
+et al. 2018), so "which object" is computed where the objects are seen, not left to the heads'
+one hidden layer."""
+
+
+def _film(h: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+    """ReLU((1 + gamma) * h + beta), gamma and beta per channel from `params` (B, 2C)."""
+    gamma, beta = params.unsqueeze(-1).unsqueeze(-1).chunk(2, dim=1)
+    return torch.relu((1 + gamma) * h + beta)
+
+
 class Obs(NamedTuple):
     """A batch of observations: the egocentric image and the token ids the policy reads."""
 
@@ -65,6 +78,12 @@ class ACModel(nn.Module):
         self.memory_rnn = nn.LSTM(cfg.image_embedding, cfg.memory_hidden, batch_first=True)
         self.word_embedding = nn.Embedding(cfg.vocab_size, cfg.word_embedding, padding_idx=0)
         self.text_rnn = nn.GRU(cfg.word_embedding, cfg.text_hidden, batch_first=True)
+        if cfg.text_fusion not in TEXT_FUSIONS:
+            raise ValueError(f"unknown text fusion {cfg.text_fusion!r}; use one of {', '.join(TEXT_FUSIONS)}")
+        self.film = cfg.text_fusion == "film"
+        if self.film:
+            # Per-channel scale and shift of the first two conv layers' outputs, from the text.
+            self.film_layers = nn.ModuleList([nn.Linear(self.text_dim, 2 * 16), nn.Linear(self.text_dim, 2 * 32)])
         embedding = cfg.memory_hidden + self.text_dim
         self.actor = nn.Sequential(nn.Linear(embedding, cfg.head_hidden), nn.Tanh(), nn.Linear(cfg.head_hidden, cfg.num_actions))
         self.critic = nn.Sequential(nn.Linear(embedding, cfg.head_hidden), nn.Tanh(), nn.Linear(cfg.head_hidden, 1))
@@ -76,10 +95,14 @@ class ACModel(nn.Module):
 
     # -- parts ---------------------------------------------------------------------------
 
-    def _image_features(self, image: torch.Tensor) -> torch.Tensor:
+    def _image_features(self, image: torch.Tensor, text_feat: torch.Tensor | None = None) -> torch.Tensor:
         x = image.permute(0, 3, 1, 2).float()
         conv = self.image_conv
-        h = conv[:5](x)  # (B, 32, 2, 2) on a 7x7 view
+        if self.film:
+            h = conv[2](_film(conv[0](x), self.film_layers[0](text_feat)))
+            h = _film(conv[3](h), self.film_layers[1](text_feat))  # (B, 32, 2, 2) on a 7x7 view
+        else:
+            h = conv[:5](x)  # (B, 32, 2, 2) on a 7x7 view
         last = conv[5]
         if h.shape[2:] != last.kernel_size:
             return conv[5:](h).flatten(1)
@@ -141,10 +164,10 @@ class ACModel(nn.Module):
         given, stands for `text_features(obs.text)` (rollouts cache it per distinct text).
         """
         h, c = memory.chunk(2, dim=1)
-        x = self._image_features(obs.image).unsqueeze(1)
-        out, (h, c) = self.memory_rnn(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
         if text_features is None:
-            text_features = self._text_or_zeros(obs, out.shape[0])
+            text_features = self._text_or_zeros(obs, obs.image.shape[0])
+        x = self._image_features(obs.image, text_features).unsqueeze(1)
+        out, (h, c) = self.memory_rnn(x, (h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()))
         logits, value = self.heads(out[:, 0], text_features)
         return logits, value, torch.cat([h[0], c[0]], dim=1)
 
@@ -159,13 +182,17 @@ class ACModel(nn.Module):
         memory (N, memory_size) is the memory before each chunk's first step; masks (N, T) are 0
         where an episode starts at that step (memory reset before it) and 1 elsewhere.
         """
-        memory_out = self.memory_features(obs, memory, masks)
-        return self.heads(memory_out, self._text_or_zeros(obs, memory_out.shape[0]))
+        text_feat = self._text_or_zeros(obs, obs.image.shape[0])
+        memory_out = self.memory_features(obs, memory, masks, text_feat)
+        return self.heads(memory_out, text_feat)
 
-    def memory_features(self, obs: Obs, memory: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-        """The image branch of `forward_sequence`: ConvNet then LSTM -> (N*T, memory_hidden)."""
+    def memory_features(
+        self, obs: Obs, memory: torch.Tensor, masks: torch.Tensor, text_feat: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The image branch of `forward_sequence`: ConvNet then LSTM -> (N*T, memory_hidden).
+        With FiLM fusion the ConvNet reads `text_feat` too."""
         n, t = masks.shape
-        feats = self._image_features(obs.image)  # (N*T, F)
+        feats = self._image_features(obs.image, text_feat)  # (N*T, F)
         return self._lstm_segments(feats, memory, masks, n, t)
 
     def _lstm_segments(self, feats: torch.Tensor, memory: torch.Tensor, masks: torch.Tensor, n: int, t: int) -> torch.Tensor:

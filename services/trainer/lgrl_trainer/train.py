@@ -40,7 +40,7 @@ from lgrl_trainer.checkpoint import (
 )
 from lgrl_trainer.config import METHODS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
 from lgrl_trainer.curriculum import Curriculum
-from lgrl_trainer.model import ACModel
+from lgrl_trainer.model import TEXT_FUSIONS, ACModel
 from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
 from lgrl_trainer.run_log import PER_ENV_METRICS, RunLog, per_env_columns
@@ -99,6 +99,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model sizes")
     for name in ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden", "max_text_tokens"):
         g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dm, name))
+    g.add_argument("--text-fusion", choices=TEXT_FUSIONS, default=dm.text_fusion,
+                   help=f"how text and image meet (default {dm.text_fusion}, the paper's; see lgrl_trainer.model)")
     g.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=dm.text_layout,
                    help=f"how the GRU reads mission and subgoal (default {dm.text_layout}; see lgrl_trainer.text_layout)")
 
