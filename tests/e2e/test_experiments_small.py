@@ -318,3 +318,19 @@ def test_publish_only_is_refused_where_there_is_nothing_to_publish(tmp_path: Pat
     cmd = [*DRIVER, "robustness", "--publish-only", "--results-dir", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "x")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--publish-only is an option of keycorridor and convergence" in out.stderr
+
+
+def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    args = ["transfer", "--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]
+    assert experiments.main(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    trains = [c for c in out if " train " in c]
+    agents = tmp_path / "r" / "agents" / "keycorridor-tuned"
+    assert [c.split("--run-dir ")[1].split()[0] for c in trains] == [
+        str(agents / n) for n in ("lgrl-s1", "lgrl-s2", "lgrl-s3", "base-s1", "reasoning-only-s1", "no-guidance-s1")]
+    for c in trains:
+        assert "--curriculum GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3,KeyCorridorS4R3,KeyCorridorS5R3" in c
+        assert "--lr 1e-3 --text-fusion film --curriculum-rehearsal 0.25" in c
+        assert "UnlockPickup" not in c and "GoToObj " not in c
+    evals = [c for c in out if " eval " in c]
+    assert len(evals) == 6 * 3 and all(c.endswith("--batch 32") for c in evals)

@@ -55,12 +55,9 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # and GoToObject ask "which of the objects in view", a product of text and image.
     _d("gotodoor-base-lr1e-3-film", "fusion", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-3",
        "--text-fusion", "film"),
-    _d("gotoobject-lgrl-lr1e-3", "fusion", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
+    _d("gotoobject-lgrl-lr1e-3", "fusion", 300_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
        evals=("GoToObject", "GoToObj")),
-    _d("gotoobject-lgrl-lr1e-3-film", "fusion", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
-       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
-    # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
-    _d("gotoobject-base-lr1e-3-film", "text", 500_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
+    _d("gotoobject-lgrl-lr1e-3-film", "fusion", 300_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
        "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
     # Forgetting: three stages with and without rehearsal, then the first two evaluated again.
     _d("curr3-lgrl-film-reh0", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
@@ -69,6 +66,9 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr3-lgrl-film-reh0.25", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.25",
        evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+    # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
+    _d("gotoobject-base-lr1e-3-film", "text", 300_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
+       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
     # Lower priority: the paper's lr on GoToObject, and a smaller entropy bonus.
     _d("gotoobject-lgrl-lr1e-4", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-4",
        evals=("GoToObject", "GoToObj")),
@@ -179,7 +179,8 @@ def write_table(jobs: list[Job]) -> None:
     for r in rows:
         ev = "; ".join(f"{k} {v['success_rate']:.3f} / {v['avg_steps']:.1f}" for k, v in r["evals"].items()) or "-"
         reach = f"{r['frames_to_0.5'] or '-'} / {r['frames_to_0.9'] or '-'}"
-        frames = f"{r['frames']:,}" + ("" if r["done"] else " (running)")
+        state = "" if r["done"] else " (training)" if r["frames"] else " (not started)"
+        frames = f"{r['frames']:,}{state}"
         lines.append(f"| {r['name']} | {r['seed']} | {frames} | {r['final_rolling_success']:.3f} | {reach} | {ev} |")
     (RESULTS / "diagnosis_table.md").write_text("\n".join(lines) + "\n")
 

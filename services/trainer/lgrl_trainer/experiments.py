@@ -711,6 +711,78 @@ def _keycorridor_markdown(ours: dict, targets: list[dict], episodes: list[int], 
     return "\n".join(lines) + "\n"
 
 
+# --- transfer: keycorridor under the tuned protocol (lgrl_trainer.transfer) ---------------------
+
+
+def transfer_runs(s: Settings) -> list[TrainRun]:
+    from lgrl_trainer import transfer
+
+    transfer.check_zero_shot()
+    agents_dir = s.results / "agents" / transfer.EXPERIMENT
+    return [
+        TrainRun(f"{transfer.EXPERIMENT}/{a.name}", agents_dir / a.name,
+                 ["--curriculum", ",".join(transfer.STAGES), "--curriculum-threshold", str(s.curriculum_threshold),
+                  "--method", a.method, "--seed", str(a.seed), "--threads", "1", *transfer.TRAIN_ARGS,
+                  *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
+        for a in transfer.agents(s.methods)
+    ]
+
+
+def transfer_evals(s: Settings, run: TrainRun) -> list[EvalBatch]:
+    from lgrl_trainer import transfer
+
+    out = s.results / "keycorridor" / "tuned" / "eval"
+    name = run.run_dir.name
+    extra = {"method": name.rsplit("-s", 1)[0], "experiment": transfer.EXPERIMENT, "protocol": transfer.PROTOCOL}
+    batch = s.eval_batch or transfer.EVAL_BATCH
+    batches = []
+    for backend in BACKENDS:
+        envs = {str(out / f"{name}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
+        noisy = {"noisy_error_rate": s.noisy_error_rate} if backend == "noisy-rule" else {}
+        batches.append(EvalBatch(f"eval/{name}/{backend}", run.run_dir, envs, backend, s.episodes, extra | noisy,
+                                 after=run, batch=batch))
+    kept = {str(out / f"{name}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
+    batches.append(EvalBatch(f"eval/{name}/retention", run.run_dir, kept, "rule", s.episodes, extra | {"retention": True},
+                             after=run, batch=batch))
+    return batches
+
+
+def run_transfer(s: Settings, check: bool = False) -> int:
+    from lgrl_trainer import transfer
+
+    runs = transfer_runs(s)
+    results = s.results / "keycorridor" / "tuned"
+    if check:
+        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate) as url:
+            problems = transfer.check_published(results / "eval", _trainer_cmd(), url)
+        for p in problems:
+            log.error("%s", p)
+        log.info("re-evaluated the published agents: %s", "every figure re-made" if not problems else f"{len(problems)} differences")
+        return 1 if problems else 0
+    tasks = [t for run in runs for t in (run, *transfer_evals(s, run))]
+    failed: list[str] = []
+    if not s.publish_only:
+        needed = any(not t.done for t in tasks)
+        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate, needed) as url:
+            failed = TaskPool(s.jobs, s.dry_run).run(tasks, url)
+    if s.dry_run:
+        return 0
+    for run in runs:
+        if run.done and transfer.slim_checkpoint(run.run_dir):
+            log.info("%s: published without its optimizer state", run.run_dir)
+    logs = {r.run_dir.name: r.run_dir / "log.csv" for r in runs if (r.run_dir / "log.csv").exists()}
+    curves: dict[str, list[Path]] = {}
+    for name, path in logs.items():
+        curves.setdefault(name.rsplit("-s", 1)[0], []).append(path)
+    if curves:
+        _plot_curves(results, curves, f"KeyCorridor curriculum, {transfer.PROTOCOL}", s.plot_min_episodes)
+    paper_rows = keycorridor_rows(s.results / "keycorridor") + keycorridor_rows(s.results / "keycorridor", tuple(RETENTION_ENVS), ("rule",))
+    table = transfer.tuned_table(results / "eval", paper_rows) | {"runs": [r.status() for r in runs]}
+    _write_json(results / "table.json", table)
+    (results / "table.md").write_text(transfer.tuned_markdown(table, PAPER_TABLE2))
+    return _finish(transfer.EXPERIMENT, failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
+
+
 # --- convergence (paper 4.5) --------------------------------------------------------------------
 
 
@@ -1015,24 +1087,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name, frames, text in (
         ("keycorridor", KEYCORRIDOR_FRAMES, "paper 4.4: curriculum to KeyCorridorS3R3, four methods, Table 2 evaluations"),
         ("convergence", CONVERGENCE_FRAMES, "paper 4.5: UnlockPickup alone and mixed 1:3 with GoToObject, learning curves"),
+        ("transfer", KEYCORRIDOR_FRAMES, "keycorridor under the tuned protocol (lgrl_trainer.transfer): published agents"),
         ("robustness", None, "the keycorridor lgrl agent with noisy-rule subgoals at several error rates"),
         ("table", None, "re-render results/keycorridor/table.md and table.json from the eval JSONs"),
     ):
         _common(sub.add_parser(name, help=text, description=text), frames)
+    sub.choices["transfer"].add_argument("--check", action="store_true",
+                                         help="re-evaluate the published agents and compare with the committed JSONs")
 
 
 def run(args: argparse.Namespace) -> int:
-    default_frames = {"keycorridor": KEYCORRIDOR_FRAMES, "convergence": CONVERGENCE_FRAMES}.get(args.experiment, 0)
+    default_frames = {"keycorridor": KEYCORRIDOR_FRAMES, "transfer": KEYCORRIDOR_FRAMES,
+                      "convergence": CONVERGENCE_FRAMES}.get(args.experiment, 0)
     try:
         if args.experiment != "robustness" and (args.checkpoint or args.env):
             raise ExperimentError("--checkpoint and --env are options of robustness")
-        if args.publish_only and args.experiment not in ("keycorridor", "convergence"):
-            raise ExperimentError("--publish-only is an option of keycorridor and convergence")
+        if args.publish_only and args.experiment not in ("keycorridor", "convergence", "transfer"):
+            raise ExperimentError("--publish-only is an option of keycorridor, convergence and transfer")
         s = settings_from_args(args, default_frames)
         if args.experiment == "keycorridor":
             return run_keycorridor(s)
         if args.experiment == "convergence":
             return run_convergence(s)
+        if args.experiment == "transfer":
+            return run_transfer(s, check=args.check)
         if args.experiment == "robustness":
             return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV)
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)

@@ -183,6 +183,9 @@ class Trainer:
         elif resume:
             ckpt = load_checkpoint(self.run_dir)
             check_vocab(ckpt, self.run_dir)
+            if "optimizer" not in ckpt:
+                raise ValueError(f"{self.run_dir} holds a published agent (no optimizer state): it can be evaluated, "
+                                 "not resumed; train a new run instead")
             self.model.load_state_dict(ckpt["model"])
             self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
             self.state = ckpt["state"]
@@ -385,4 +388,9 @@ def run(args: argparse.Namespace) -> int:
         write_run_file(run_dir, run_id, cfg.to_dict())
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
              run_id, run_dir, cfg.method, cfg.curriculum or cfg.envs, cfg.frames, cfg.num_envs, cfg.rollout_len)
-    return Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard).run()
+    try:
+        trainer = Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard)
+    except ValueError as exc:  # a checkpoint that cannot be resumed: say why, no traceback
+        log.error("lgrl-trainer train: %s", exc)
+        return 2
+    return trainer.run()

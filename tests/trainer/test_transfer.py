@@ -1,0 +1,78 @@
+"""The tuned KeyCorridor protocol (lgrl_trainer.transfer): zero-shot guard, seed summaries,
+the published agents' slim checkpoints."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lgrl_trainer import transfer
+from lgrl_trainer.evaluate import wilson_interval
+from lgrl_trainer.experiments import PAPER_TABLE2
+
+TRAINER = [sys.executable, "-m", "lgrl_trainer.cli"]
+
+
+def test_the_curriculum_plays_no_zero_shot_family() -> None:
+    transfer.check_zero_shot()
+    for stage in ("UnlockPickup", "GoToObj", "MiniGrid-BlockedUnlockPickup-v0"):
+        with pytest.raises(ValueError, match="zero-shot"):
+            transfer.check_zero_shot((*transfer.STAGES, stage))
+
+
+def test_lgrl_seeds_train_first() -> None:
+    names = [a.name for a in transfer.agents(["base", "lgrl", "no-guidance"])]
+    assert names == ["lgrl-s1", "lgrl-s2", "lgrl-s3", "base-s1", "no-guidance-s1"]
+    with pytest.raises(ValueError, match="unknown method"):
+        transfer.agents(["lgrll"])
+
+
+def test_seed_summary_is_exact() -> None:
+    cells = [{"seed": 1, "success_rate": 0.9, "avg_steps": 70.0, "episodes": 1000},
+             {"seed": 2, "success_rate": 1.0, "avg_steps": 60.0, "episodes": 1000}]
+    s = transfer.summarize_seeds(cells)
+    assert s["success_mean"] == pytest.approx(0.95) and (s["success_min"], s["success_max"]) == (0.9, 1.0)
+    assert s["steps_mean"] == 65.0 and (s["steps_min"], s["steps_max"]) == (60.0, 70.0)
+    lo, hi = wilson_interval(1900, 2000)
+    assert s["pooled_ci95"] == [round(lo, 4), round(hi, 4)] and s["episodes"] == 2000
+
+
+def _eval_json(path: Path, success: float, steps: float) -> None:
+    path.write_text(json.dumps({"success_rate": success, "avg_steps": steps, "episodes": 1000, "ci95": [0, 1]}))
+
+
+def test_table_meets_a_target_on_the_seed_mean_only(tmp_path: Path) -> None:
+    for seed, (succ, steps) in enumerate([(1.0, 5.0), (0.99, 5.5), (0.99, 6.4)], start=1):
+        _eval_json(tmp_path / f"lgrl-s{seed}_GoToObj_rule.json", succ, steps)
+    _eval_json(tmp_path / "lgrl-s1_UnlockPickup_rule.json", 0.95, 36.0)
+    table = transfer.tuned_table(tmp_path, paper_rows=[])
+    met = {t["env"]: t["met"] for t in table["targets"]}
+    # GoToObj: mean 0.9933 / 5.63 meets >= 0.99 / <= 6 though seed 3 alone misses the steps.
+    assert met["GoToObj"] is True and met["UnlockPickup"] is False and met["KeyCorridorS3R3"] is None
+    md = transfer.tuned_markdown(table, PAPER_TABLE2)
+    assert "| lgrl | ours (tuned) | - | 0.993 / 5.63 (0.990-1.000" in md
+
+
+def test_a_published_agent_evaluates_and_refuses_to_resume(tmp_path: Path) -> None:
+    run_dir = tmp_path / "agent"
+    train = subprocess.run([*TRAINER, "train", "--no-tensorboard", "--env", "GoToDoor", "--method", "lgrl", "--text-fusion", "film",
+                            "--num-envs", "8", "--rollout-len", "64", "--frames", "512", "--no-concurrent", "--run-dir", str(run_dir)],
+                           capture_output=True, timeout=300)
+    assert train.returncode == 0, train.stderr.decode()[-2000:]
+    before = (run_dir / "checkpoint.pt").stat().st_size
+    assert transfer.slim_checkpoint(run_dir) and not transfer.slim_checkpoint(run_dir)
+    assert (run_dir / "checkpoint.pt").stat().st_size < before / 2
+    assert "optimizer" not in torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    ev = subprocess.run([*TRAINER, "eval", "--checkpoint", str(run_dir), "--env", "GoToDoor", "--episodes", "4", "--batch", "2"],
+                        capture_output=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr.decode()[-2000:]
+    again = subprocess.run([*TRAINER, "train", "--resume", "--frames", "1024", "--run-dir", str(run_dir)],
+                           capture_output=True, timeout=300)
+    assert again.returncode == 2
+    err = again.stderr.decode()
+    assert "published agent" in err and "Traceback" not in err
