@@ -4,19 +4,25 @@ A real planner (`lgrl-planner serve`, bearer tokens on) serves a short run: one 
 KeyCorridor episode over HTTP, and one episode whose mission carries a <script>. The browser
 opens /ui, is refused data until the token is pasted, follows the run to each episode, and
 checks the decisions are shown in the order the trainer made them and that the script stays
-text. A screenshot is written under the test's temporary folder.
+text. Each decision draws its world state: the SVG's cells, objects, agent and outlined target
+are held against the trace's WorldState, and pixels of a screenshot against Minigrid's colours,
+on the real episode (partial view, so with unseen cells) and on a hand-made world that holds
+every cell code and door state. Screenshots are written under the test's temporary folder.
 """
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import subprocess
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import httpx
 import pytest
+from PIL import Image
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in requirements-dev.txt: run `make install`")
 
@@ -79,8 +85,10 @@ def scripted_episode(url: str) -> list[str]:
 
     planner = RecordingPlanner(HttpPlanner(url, run_id=RUN_ID, token=TOKEN, outage_deadline_s=10.0))
     env = gym.make(ENV_ID)
+    # a partial view, so the drawings hold unseen cells as well as walls, doors and objects
+    tracker = SubgoalTracker(reward_mode="minigrid", observability="partial")
     try:
-        result = run_episode(env, SEED, ScriptedExecutor(), SubgoalTracker(reward_mode="minigrid"), planner, run_id=RUN_ID)
+        result = run_episode(env, SEED, ScriptedExecutor(observability="partial"), tracker, planner, run_id=RUN_ID)
     finally:
         planner.close()
         env.close()
@@ -111,11 +119,51 @@ def injected_episode(url: str) -> list[str]:
     return ids
 
 
+# A hand-made partial world with every cell code and door state: walls around; the agent at
+# (1, 1) facing south; a yellow key, the three doors (open red, closed green, locked yellow), the
+# blue ball the mission names, a purple box, goal and lava; the column x=5 not seen yet.
+LEGEND_CELLS = [
+    "#######",
+    "#.KDA?#",
+    "#..DB?#",
+    "#GVD.?#",
+    "#######",
+]  # fmt: skip
+LEGEND_WORLD = {
+    "env_id": "MiniGrid-Legend-v0", "mission": "pick up the blue ball", "step": 0, "max_steps": 100,
+    "observability": "partial", "width": 7, "height": 5, "cells": LEGEND_CELLS,
+    "agent": {"pos": [1, 1], "dir": "south", "carrying": None},
+    "objects": [{"type": "key", "color": "yellow", "pos": [2, 1]},
+                {"type": "door", "color": "red", "pos": [3, 1], "state": "open"},
+                {"type": "ball", "color": "blue", "pos": [4, 1]},
+                {"type": "door", "color": "green", "pos": [3, 2], "state": "closed"},
+                {"type": "box", "color": "purple", "pos": [4, 2]},
+                {"type": "goal", "pos": [1, 3]},
+                {"type": "lava", "pos": [2, 3]},
+                {"type": "door", "color": "yellow", "pos": [3, 3], "state": "locked"}],
+}  # fmt: skip
+
+
+def legend_episode(url: str) -> str:
+    """One decision on LEGEND_WORLD; its trace id."""
+    body = {"run_id": RUN_ID, "episode_id": "legend", "world": LEGEND_WORLD, "history": []}
+    r = httpx.post(f"{url}/v1/plan", json=body, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
+    assert r.status_code == 200, r.text
+    return r.json()["trace_id"]
+
+
+class ServedRun(NamedTuple):
+    planner: PlannerProcess
+    scripted_ids: list[str]
+    injected_ids: list[str]
+    legend_id: str
+
+
 @pytest.fixture(scope="module")
-def served_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[PlannerProcess, list[str], list[str]]]:
+def served_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServedRun]:
     tmp = tmp_path_factory.mktemp("planner")
     with running_planner(tmp, env={"LGRL_PLANNER_AUTH_TOKENS": TOKEN}) as planner:
-        yield planner, scripted_episode(planner.url), injected_episode(planner.url)
+        yield ServedRun(planner, scripted_episode(planner.url), injected_episode(planner.url), legend_episode(planner.url))
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +187,7 @@ def wait_ready(page) -> None:
 
 
 def test_viewer_follows_a_run_to_its_decisions(served_run, browser_context, tmp_path: Path) -> None:
-    planner, scripted_ids, injected_ids = served_run
+    planner, scripted_ids, injected_ids, _ = served_run
     page = browser_context.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -160,7 +208,7 @@ def test_viewer_follows_a_run_to_its_decisions(served_run, browser_context, tmp_
     page.click(f"a.run-link:text-is('{RUN_ID}')")
     page.wait_for_selector("#episodes")
     wait_ready(page)
-    assert sorted(page.locator("a.episode-link").all_inner_texts()) == sorted([f"seed-{SEED}", "injected"])
+    assert sorted(page.locator("a.episode-link").all_inner_texts()) == sorted([f"seed-{SEED}", "injected", "legend"])
 
     # the scripted episode: every decision, in the order the trainer asked for them
     page.click(f"a.episode-link:text-is('seed-{SEED}')")
@@ -193,7 +241,7 @@ def test_viewer_follows_a_run_to_its_decisions(served_run, browser_context, tmp_
 
 
 def test_links_carry_the_view_and_its_filters(served_run, browser_context) -> None:
-    planner, scripted_ids, _ = served_run
+    planner, scripted_ids, _, _ = served_run
     page = browser_context.new_page()
     page.goto(f"{planner.url}/ui")
     page.evaluate(f"sessionStorage.setItem('lgrl.planner.token', '{TOKEN}')")
@@ -242,3 +290,163 @@ def test_links_carry_the_view_and_its_filters(served_run, browser_context) -> No
     assert other.locator("li.decision").count() == len(scripted_ids)
     assert other.input_value("#f-backend") == "rule"
     assert other.input_value("#f-cached") == "false"
+
+
+# --- the world drawing ----------------------------------------------------------------------
+# What world.js promises, in pixels: Minigrid's colours, and a point of each drawing that shows
+# its colour (the drawing's own shapes, handles and keyholes elsewhere in the cell).
+
+MINIGRID_RGB = {
+    "red": (255, 0, 0), "green": (0, 255, 0), "blue": (0, 0, 255),
+    "purple": (112, 39, 195), "yellow": (255, 255, 0), "grey": (100, 100, 100),
+}  # fmt: skip
+FLOOR, WALL, GOAL, LAVA = (0, 0, 0), (100, 100, 100), (0, 255, 0), (255, 128, 0)
+UNSEEN, AGENT, TARGET = (196, 200, 208), (255, 0, 0), (0, 229, 255)
+CODE_RGB = {"?": UNSEEN, ".": FLOOR, "#": WALL, "G": GOAL, "V": LAVA}
+TOLERANCE = 30  # per channel: the sample points lie inside shapes, away from their smoothed edges
+
+Sample = tuple[str, int, int, float, float, tuple[int, int, int]]  # what, x, y, where in the cell, colour
+
+
+def object_samples(obj: dict[str, Any], outlined: bool) -> list[Sample]:
+    x, y = obj["pos"]
+    color = MINIGRID_RGB.get(obj.get("color") or "grey")
+    what = " ".join(filter(None, (obj.get("state"), obj.get("color"), obj["type"])))
+    points: dict[str, list[tuple[float, float, tuple[int, int, int]]]] = {
+        "key": [(0.5, 0.55, color)],  # the shaft
+        "ball": [(0.5, 0.5, color)],
+        "box": [(0.5, 0.6, color)],
+        "goal": [(0.5, 0.5, GOAL)],
+        "lava": [(0.5, 0.5, LAVA)],
+        "wall": [(0.5, 0.5, WALL)],
+    }
+    if obj["type"] == "door":
+        dark = tuple(round(c * 0.45) for c in color)
+        frame = [] if outlined else [(0.5, 0.07, color)]  # the target's outline covers the frame
+        points["door"] = {
+            "open": [(0.5, 0.5, FLOOR), *frame],
+            "closed": [(0.5, 0.5, color)],
+            "locked": [(0.3, 0.3, dark), *frame],
+        }[obj["state"]]
+    return [(what, x, y, fx, fy, rgb) for fx, fy, rgb in points[obj["type"]]]
+
+
+def fits(obj: dict[str, Any], ref: dict[str, Any] | None) -> bool:
+    return bool(ref) and obj["type"] == ref["type"] and (not ref.get("color") or obj.get("color") == ref["color"])
+
+
+def expected_samples(trace: dict[str, Any]) -> list[Sample]:
+    """Each cell's colour (the agent's red over its cell), then each outlined target's cyan."""
+    world = trace["world"]
+    ref = (trace.get("parsed_subgoal") or {}).get("object")
+    objects = {tuple(o["pos"]): o for o in world["objects"]}
+    agent = tuple(world["agent"]["pos"])
+    out: list[Sample] = []
+    for y, row in enumerate(world["cells"]):
+        for x, code in enumerate(row):
+            if (x, y) == agent:
+                out.append(("agent", x, y, 0.5, 0.5, AGENT))
+            elif (x, y) in objects:
+                out += object_samples(objects[(x, y)], fits(objects[(x, y)], ref))
+            else:
+                out.append((f"code {code!r}", x, y, 0.5, 0.5, CODE_RGB[code]))
+    out += [("target", *o["pos"], 0.07, 0.5, TARGET) for o in world["objects"] if fits(o, ref)]
+    return out
+
+
+DRAWN = """svg => ({
+  px: Number(svg.dataset.cellPx),
+  cells: [...svg.querySelectorAll("g.cells rect")].map(r => [Number(r.dataset.x), Number(r.dataset.y), r.dataset.code]),
+  objects: [...svg.querySelectorAll("g.object")].map(g => [Number(g.dataset.x), Number(g.dataset.y),
+    g.dataset.type, g.dataset.color, g.dataset.state]),
+  agent: [...svg.querySelectorAll("polygon.agent")].map(a => [Number(a.dataset.x), Number(a.dataset.y), a.dataset.dir]),
+  targets: [...svg.querySelectorAll("rect.target")].map(r => [Number(r.dataset.x), Number(r.dataset.y)]),
+})"""
+
+
+def check_elements(card, trace: dict[str, Any]) -> None:
+    """The SVG's elements say what the trace's WorldState says, cell by cell."""
+    world = trace["world"]
+    drawn = card.locator("svg.world-grid").evaluate(DRAWN)
+    rows = [[""] * world["width"] for _ in range(world["height"])]
+    for x, y, code in drawn["cells"]:
+        rows[y][x] = code
+    assert ["".join(r) for r in rows] == world["cells"], f"decision at step {trace['step']}"
+    want = [[*o["pos"], o["type"], o.get("color") or "", o.get("state") or ""] for o in world["objects"]]
+    assert sorted(drawn["objects"]) == sorted(want)
+    assert drawn["agent"] == [[*world["agent"]["pos"], world["agent"]["dir"]]]
+    ref = (trace.get("parsed_subgoal") or {}).get("object")
+    assert sorted(drawn["targets"]) == sorted(o["pos"] for o in world["objects"] if fits(o, ref))
+
+
+def check_pixels(card, trace: dict[str, Any], shot: Path) -> int:
+    """A screenshot of the drawing shows the colour each cell's content has in Minigrid; the
+    number of points checked."""
+    svg = card.locator("svg.world-grid")
+    svg.scroll_into_view_if_needed()
+    png = svg.screenshot(path=str(shot))
+    # the cells' origin inside the screenshot (past the drawing's border), read off cell (0, 0)
+    box = svg.bounding_box()
+    origin = card.locator("g.cells rect[data-x='0'][data-y='0']").bounding_box()
+    ox, oy, px = origin["x"] - box["x"], origin["y"] - box["y"], origin["width"]
+    image = Image.open(io.BytesIO(png)).convert("RGB")
+    wrong = []
+    samples = expected_samples(trace)
+    for what, x, y, fx, fy, rgb in samples:
+        got = image.getpixel((int(ox + (x + fx) * px), int(oy + (y + fy) * px)))
+        if any(abs(a - b) > TOLERANCE for a, b in zip(got, rgb)):
+            wrong.append(f"{what} at ({x}, {y}) + ({fx}, {fy}): {got}, want {rgb}")
+    assert not wrong, f"step {trace['step']}, screenshot {shot}:\n" + "\n".join(wrong)
+    return len(samples)
+
+
+def traces_by_id(url: str, episode_id: str) -> dict[str, dict[str, Any]]:
+    page = httpx.get(f"{url}/v1/traces", params={"run_id": RUN_ID, "episode_id": episode_id},
+                     headers={"Authorization": f"Bearer {TOKEN}"}).json()  # fmt: skip
+    return {t["id"]: t for t in page["traces"]}
+
+
+def open_episode(browser_context, url: str, episode_id: str):
+    page = browser_context.new_page()
+    page.goto(f"{url}/ui")
+    page.evaluate(f"sessionStorage.setItem('lgrl.planner.token', '{TOKEN}')")
+    page.goto(f"{url}/ui#run={RUN_ID}&episode={episode_id}")
+    wait_ready(page)
+    return page
+
+
+def test_each_decision_draws_its_world(served_run, browser_context, tmp_path: Path) -> None:
+    planner, scripted_ids, _, _ = served_run
+    traces = traces_by_id(planner.url, f"seed-{SEED}")
+    page = open_episode(browser_context, planner.url, f"seed-{SEED}")
+    cards = page.locator("li.decision")
+    assert cards.count() == len(scripted_ids)
+    codes = set()
+    for i, trace_id in enumerate(scripted_ids):
+        card, trace = page.locator(f"#d-{trace_id}"), traces[trace_id]
+        check_elements(card, trace)
+        check_pixels(card, trace, tmp_path / f"world-{i}.png")
+        codes |= set("".join(trace["world"]["cells"]))
+        caption = card.locator("figure.world figcaption").inner_text()
+        assert f"facing {trace['world']['agent']['dir']}" in caption
+    assert {"?", "#", "D", "."} <= codes, "the partial episode should show unseen cells, walls and doors"
+
+
+def test_every_cell_code_and_door_state_in_minigrid_colours(served_run, browser_context, tmp_path: Path) -> None:
+    planner, _, injected_ids, legend_id = served_run
+    trace = traces_by_id(planner.url, "legend")[legend_id]
+    assert trace["parsed_subgoal"]["object"] == {"type": "ball", "color": "blue"}, trace["subgoal"]
+    page = open_episode(browser_context, planner.url, "legend")
+    card = page.locator(f"#d-{legend_id}")
+    check_elements(card, trace)
+    assert check_pixels(card, trace, tmp_path / "legend.png") >= 7 * 5 + 1
+    assert "target: the blue ball, outlined" in card.locator("figure.world figcaption").inner_text()
+    page.screenshot(path=str(tmp_path / "legend-page.png"), full_page=True)
+
+    # a world state without cells still draws its objects and the agent, and says what is missing
+    page.goto(f"{planner.url}/ui#run={RUN_ID}&episode=injected")
+    wait_ready(page)
+    first = page.locator(f"#d-{injected_ids[0]}")
+    assert first.locator("svg.world-grid g.object").count() == 3
+    assert first.locator("svg.world-grid polygon.agent").count() == 1
+    assert "no cell map" in first.locator("figure.world figcaption").inner_text()

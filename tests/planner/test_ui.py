@@ -1,4 +1,4 @@
-"""The trace viewer's routes: the page and its two files, their headers, and nothing else.
+"""The trace viewer's routes: the page and its three files, their headers, and nothing else.
 
 What the page shows is tested in a real browser (tests/e2e/test_ui_browser.py); here, what
 a real `lgrl-planner serve` on loopback hands out, and the rule that keeps trace text out of
@@ -36,7 +36,11 @@ def test_page_links_only_files_the_router_serves(client: httpx.Client) -> None:
 
 @pytest.mark.parametrize(
     ("name", "media_type"),
-    [("app.js", "text/javascript; charset=utf-8"), ("style.css", "text/css; charset=utf-8")],
+    [
+        ("app.js", "text/javascript; charset=utf-8"),
+        ("world.js", "text/javascript; charset=utf-8"),
+        ("style.css", "text/css; charset=utf-8"),
+    ],
 )
 def test_static_files_and_their_types(client: httpx.Client, name: str, media_type: str) -> None:
     response = client.get(f"/ui/static/{name}")
@@ -70,12 +74,13 @@ def test_trailing_slash_redirects_to_the_page(client: httpx.Client) -> None:
     assert response.headers["location"] == "/ui"
 
 
-def test_script_never_writes_markup() -> None:
+@pytest.mark.parametrize("script", ["app.js", "world.js"])
+def test_script_never_writes_markup(script: str) -> None:
     # The escaping rule: trace text reaches the page through textContent / text nodes only.
-    source = (ui.STATIC_DIR / "app.js").read_text()
+    source = (ui.STATIC_DIR / script).read_text()
     code = "\n".join(line for line in source.splitlines() if not line.lstrip().startswith("//"))
     for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(", "new Function"):
-        assert sink not in code, f"app.js uses {sink}"
+        assert sink not in code, f"{script} uses {sink}"
 
 
 def test_package_data_ships_the_static_files() -> None:

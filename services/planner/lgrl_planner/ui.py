@@ -19,6 +19,7 @@ STATIC_DIR = Path(__file__).parent / "static"
 # The only files the viewer serves; a fixed table, so no request path reaches the filesystem.
 STATIC_FILES: dict[str, str] = {
     "app.js": "text/javascript; charset=utf-8",
+    "world.js": "text/javascript; charset=utf-8",
     "style.css": "text/css; charset=utf-8",
 }
 

@@ -269,11 +269,7 @@ function decisionCard(t, index, state, open, alone) {
       el("dd", {}, link(Object.assign({trace: t.source_trace_id}, keep), t.source_trace_id))] : null,
     t.prompt_version ? [el("dt", {}, "prompt version"), el("dd", {}, t.prompt_version)] : null);
   const plan = (t.plan || []).map((s) => (s && s.text) || json(s));
-  const card = el("li", {class: "decision" + (open ? " selected" : ""), id: "d-" + t.id, "data-step": t.step},
-    head,
-    alone ? el("p", {class: "mission-line"}, el("span", {class: "muted"}, "mission: "),
-      el("span", {class: "mission"}, (t.world || {}).mission ?? "")) : null,
-    facts,
+  const fields = el("div", {class: "decision-fields"},
     section("description", t.description, {open: true}),
     section("prompt", t.prompt, {open}),
     section("reasoning", t.reasoning, {open}),
@@ -284,7 +280,23 @@ function decisionCard(t, index, state, open, alone) {
     section("fallbacks", (t.fallbacks || []).length ? t.fallbacks.join(" -> ") : null),
     section("attempts", (t.attempts || []).length ? json(t.attempts) : null),
     section("world state", t.world ? json(t.world) : null));
-  return card;
+  return el("li", {class: "decision" + (open ? " selected" : ""), id: "d-" + t.id, "data-step": t.step},
+    head,
+    alone ? el("p", {class: "mission-line"}, el("span", {class: "muted"}, "mission: "),
+      el("span", {class: "mission"}, (t.world || {}).mission ?? "")) : null,
+    facts,
+    el("div", {class: "decision-body"}, drawWorld(t), fields));
+}
+
+// The world as the planner saw it (world.js), beside the fields; a world that cannot be drawn
+// says so in the card and leaves the rest of the view standing.
+function drawWorld(t) {
+  if (!t.world || !t.world.agent) return null;
+  try {
+    return worldFigure(t.world, t.parsed_subgoal);
+  } catch (error) {
+    return el("p", {class: "warn world-error"}, "could not draw this world state: " + (error.message || error));
+  }
 }
 
 async function viewEpisode(view, state) {
