@@ -83,8 +83,10 @@ function doorShapes(color, state) {
       svg("circle", {cx: 0.5, cy: 0.45, r: 0.09, fill: FLOOR}),
       svg("rect", {x: 0.46, y: 0.45, width: 0.08, height: 0.2, fill: FLOOR})];
   }
-  return [svg("rect", {width: 1, height: 1, fill: colorOf(color)}),  // closed: a plain leaf and its handle
-    svg("circle", {cx: 0.78, cy: 0.5, r: 0.07, fill: FLOOR})];
+  // closed: a leaf with a panel and a handle; the black panel line tells a grey door from a wall
+  return [svg("rect", {width: 1, height: 1, fill: colorOf(color)}),
+    svg("rect", {x: 0.16, y: 0.12, width: 0.68, height: 0.76, fill: "none", stroke: FLOOR, "stroke-width": 0.05}),
+    svg("circle", {cx: 0.68, cy: 0.5, r: 0.07, fill: FLOOR})];
 }
 
 function keyShapes(color) {
