@@ -262,8 +262,9 @@ def prose_of(text: str) -> str:
 
 
 def slug(heading: str) -> str:
-    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens."""
-    text = re.sub(r"[`*_]|<[^>]+>", "", heading.strip().lower())
+    """GitHub's anchor of a heading: lower case, markup and punctuation dropped (not `_` or `-`),
+    spaces to hyphens."""
+    text = re.sub(r"[`*]|<[^>]+>", "", heading.strip().lower())
     return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
 
 
