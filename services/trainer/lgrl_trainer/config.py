@@ -147,6 +147,15 @@ class TrainConfig:
     planner_url: str | None = None
     planner_deadline_s: float = 120.0
     """how long the trainer keeps retrying an unreachable planner before it checkpoints and exits."""
+    planner_sync: bool = False
+    """wait for every planner answer before the next step (the path before planning went off the
+    critical path); otherwise lgrl_trainer.slot_planning's rules, with the three settings below."""
+    planner_wait_ms: float = 50.0
+    """how long a vector step waits for its answers while the planner's round trips fit in it."""
+    planner_max_in_flight: int = 8
+    """planner batches in flight at once per collector."""
+    planner_max_lag_s: float = 10.0
+    """a planner request unanswered this long pauses collection until the answers come."""
     save_every: int = 10
     """checkpoint every this many updates."""
     target_success: float | None = None

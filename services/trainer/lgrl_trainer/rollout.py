@@ -27,6 +27,7 @@ import torch.multiprocessing as mp
 from lgrl_trainer.buffer import RolloutBuffer
 from lgrl_trainer.model import ACModel, Obs
 from lgrl_trainer.planning import Planner
+from lgrl_trainer.slot_planning import AsyncPlanning
 from lgrl_trainer.text_layout import TextLayout
 from lgrl_trainer.vec_env import EnvSlots, Episode, PlannerStats
 
@@ -42,6 +43,13 @@ class PlannerSpec:
     url: str | None
     run_id: str
     deadline_s: float = 120.0
+    asynchronous: AsyncPlanning | None = field(default_factory=AsyncPlanning)
+    """plan off the critical path (lgrl_trainer.slot_planning); None: wait for every answer.
+    Only for a planner service: the in-process LocalPlanner answers on this core anyway."""
+
+    @property
+    def plans_async(self) -> bool:
+        return bool(self.url) and self.asynchronous is not None
 
     def build(self) -> Planner:
         if self.url:
@@ -101,7 +109,9 @@ class Collector:
     def __init__(self, model: ACModel, spec: CollectorSpec) -> None:
         self.model = model
         self.spec = spec
-        self.planner = spec.planner.build() if spec.planner is not None else None
+        # Asynchronous planning builds one planner per PlanPipe worker thread, in the threads.
+        sync = spec.planner is not None and not spec.planner.plans_async
+        self.planner = spec.planner.build() if sync else None
         self.slots: EnvSlots | None = None
         self._seed = spec.seed
 
@@ -110,9 +120,12 @@ class Collector:
             return
         if self.slots is not None:
             self.slots.close()
-        run_id = self.spec.planner.run_id if self.spec.planner else "run"
+        planner = self.spec.planner
+        run_id = planner.run_id if planner else "run"
+        asynchronous = planner.asynchronous if planner is not None and planner.plans_async else None
         self.slots = EnvSlots(
-            list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_layout, self.planner, run_id
+            list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_layout, self.planner, run_id,
+            async_planning=asynchronous, planner_factory=planner.build if asynchronous else None,
         )
         self._seed += 1
         self.slots.reset_all()

@@ -67,7 +67,11 @@ COLUMNS: tuple[str, ...] = (
     "time/collect_s",
     "time/update_s",
     "time/elapsed_s",
-    "planner/no_plan",  # last: a log.csv written before this column still lines up on resume
+    "planner/no_plan",  # after the others: a log.csv written before a column still lines up on resume
+    "planner/late",
+    "planner/provisional",
+    "planner/dropped",
+    "planner/standby",
 )
 
 PER_ENV_METRICS: tuple[str, ...] = ("episodes", "success_rate", "return", "episode_length")

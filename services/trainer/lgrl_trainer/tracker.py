@@ -222,6 +222,26 @@ class SubgoalTracker:
         self.needs_plan = False
         return False
 
+    def revise_plan(self, subgoal: Subgoal, plan: Sequence[Subgoal] | None = None) -> bool:
+        """The planner's late answer for the boundary at which the caller went on with a
+        provisional subgoal, the next one of the remaining plan (lgrl_trainer.slot_planning).
+        That subgoal is still in progress: nothing was completed or paid since the boundary, so
+        the answer takes its place exactly as `set_plan` would have installed it then, against the
+        world as it is now (same rules, same return value). Raises RuntimeError with no subgoal
+        in progress."""
+        if self.needs_plan or self._check is None or self._held:
+            raise RuntimeError("revise_plan needs a (provisional) subgoal in progress; use set_plan at a boundary")
+        provisional, plan_before = self._check, self._plan
+        self._check = None
+        self.needs_plan = True
+        self.planner_calls -= 1  # the provisional subgoal was not an answer of the planner
+        try:
+            return self.set_plan(subgoal, plan)
+        except ValueError:  # an unusable answer: keep going with the provisional subgoal
+            self._check, self._plan, self.needs_plan = provisional, plan_before, False
+            self.planner_calls += 1
+            raise
+
     def plan_failed(self) -> int:
         """The planner had no answer for this boundary (e.g. the agent destroyed the target box):
         stop asking and keep the current subgoal, if any, for 4, 8, 16, ... steps of this episode,

@@ -44,6 +44,7 @@ from lgrl_trainer.model import ACModel
 from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
 from lgrl_trainer.run_log import PER_ENV_METRICS, RunLog, per_env_columns
+from lgrl_trainer.slot_planning import AsyncPlanning
 from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
@@ -80,6 +81,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--planner-url", default=None, help="planner service; without it, subgoal methods use the in-process LocalPlanner")
     p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
+    g = p.add_argument_group("planning off the critical path (with --planner-url; see lgrl_trainer.slot_planning)")
+    g.add_argument("--planner-sync", action=argparse.BooleanOptionalAction, default=None,
+                   help="wait for every planner answer before the next step (default: off, envs go on while it answers)")
+    g.add_argument("--planner-wait-ms", type=float, default=None,
+                   help=f"a vector step waits this long for its answers while the planner's round trips fit in it "
+                        f"(default {d.planner_wait_ms:g}: a planner on loopback answers in time, as if synchronous)")
+    g.add_argument("--planner-max-in-flight", type=int, default=None,
+                   help=f"planner batches in flight at once (default {d.planner_max_in_flight})")
+    g.add_argument("--planner-max-lag", type=float, default=None,
+                   help=f"seconds a request may stay unanswered before collection waits for it (default {d.planner_max_lag_s:g})")
     p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every this many updates")
     p.add_argument("--target-success", type=float, default=None, help="stop once the rolling success rate reaches this")
     p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=None,
@@ -120,6 +131,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         run_dir=args.run_dir,
         planner_url=args.planner_url,
         planner_deadline_s=args.planner_deadline,
+        **planner_options(args),
         save_every=args.save_every,
         target_success=args.target_success,
         concurrent=args.concurrent if args.concurrent is not None else TrainConfig.concurrent,
@@ -128,6 +140,15 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         model=model,
         ppo=ppo,
     )
+
+
+PLANNER_OPTIONS = {"planner_sync": "planner_sync", "planner_wait_ms": "planner_wait_ms",
+                   "planner_max_in_flight": "planner_max_in_flight", "planner_max_lag": "planner_max_lag_s"}
+
+
+def planner_options(args: argparse.Namespace) -> dict:
+    """The planning options given on the command line, as TrainConfig fields (absent: not given)."""
+    return {field: getattr(args, arg) for arg, field in PLANNER_OPTIONS.items() if getattr(args, arg, None) is not None}
 
 
 def _config_from_dict(d: dict) -> TrainConfig:
@@ -210,7 +231,9 @@ class Trainer:
         cfg = self.cfg
         planner = None
         if uses_subgoals(cfg.method):
-            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s)
+            asynchronous = None if cfg.planner_sync else AsyncPlanning(
+                cfg.planner_wait_ms, cfg.planner_max_in_flight, cfg.planner_max_lag_s)
+            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous)
             if cfg.planner_url:
                 log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
             else:
@@ -323,6 +346,10 @@ class Trainer:
             "planner/no_plan": ps.no_plan,
             "planner/latency_ms": 1000 * ps.latency_s / ps.calls if ps.calls else 0.0,
             "planner/requests_per_vector_step": ps.calls / ps.vector_steps if ps.vector_steps else 0.0,
+            "planner/late": ps.late,
+            "planner/provisional": ps.provisional,
+            "planner/dropped": ps.dropped,
+            "planner/standby": ps.standby,
             "losses/policy_loss": upd.policy_loss,
             "losses/value_loss": upd.value_loss,
             "losses/entropy": upd.entropy,
@@ -363,7 +390,7 @@ def run(args: argparse.Namespace) -> int:
         given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
                  "concurrent": args.concurrent, "parallel_branches": args.parallel_branches,
                  "curriculum_stage_frames": args.curriculum_stage_frames}
-        cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None})
+        cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None}, **planner_options(args))
         run_id = info["run_id"]
     else:
         if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():

@@ -5,7 +5,9 @@ the only win is to spend nothing around it. This module keeps per-env state in n
 (images, token rows, returns), steps the unwrapped envs directly, resets them in place
 (autoreset without leaking: the final observation of an episode is kept apart for the
 truncation bootstrap), tokenises text only when it changes (episode start, subgoal
-boundary), and asks the planner once per vector step for all envs at a subgoal boundary.
+boundary), and asks the planner once per vector step for all envs at a subgoal boundary:
+synchronously (wait for the answer), or, with `async_planning` and a planner factory, off the
+critical path by the rules of lgrl_trainer.slot_planning.
 """
 
 from __future__ import annotations
@@ -13,17 +15,19 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 import numpy as np
-from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest
+from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanResponse
 
 from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.rewards import reward_mode_for
+from lgrl_trainer.slot_planning import AsyncPlanning, SlotPlanner
 from lgrl_trainer.text_layout import TextLayout
 from lgrl_trainer.tracker import SubgoalTracker
 
@@ -76,6 +80,14 @@ class PlannerStats:
     agent destroyed the box): a legitimate answer, not a failed decision."""
     latency_s: float = 0.0
     vector_steps: int = 0
+    late: int = 0
+    """boundaries whose answer missed its vector step's wait (asynchronous planning only)."""
+    provisional: int = 0
+    """subgoals taken from the remaining plan while an answer was late."""
+    dropped: int = 0
+    """answers that came for an ended episode or a boundary already passed."""
+    standby: int = 0
+    """episodes begun from a standby env whose first subgoal was planned ahead."""
 
     def add(self, other: PlannerStats) -> None:
         self.calls += other.calls
@@ -84,6 +96,10 @@ class PlannerStats:
         self.no_plan += other.no_plan
         self.latency_s += other.latency_s
         self.vector_steps += other.vector_steps
+        self.late += other.late
+        self.provisional += other.provisional
+        self.dropped += other.dropped
+        self.standby += other.standby
 
 
 @dataclass
@@ -108,18 +124,20 @@ class EnvSlots:
     run_id: str = "run"
     episodes: list[Episode] = field(default_factory=list)
     planner_stats: PlannerStats = field(default_factory=PlannerStats)
+    async_planning: AsyncPlanning | None = None
+    """plan off the critical path (lgrl_trainer.slot_planning); needs `planner_factory`."""
+    planner_factory: Callable[[], Planner] | None = None
+    """builds one planner per PlanPipe worker thread (asynchronous planning)."""
 
     def __post_init__(self) -> None:
-        if uses_subgoals(self.method) and self.planner is None:
+        asynchronous = self.async_planning is not None and self.planner_factory is not None
+        if uses_subgoals(self.method) and self.planner is None and not asynchronous:
             raise ValueError(f"method {self.method!r} needs a planner")
         n = len(self.env_ids)
         self.envs = [make_env(env_id) for env_id in self.env_ids]
         self.trackers: list[SubgoalTracker] | None = None
         if uses_subgoals(self.method):
-            self.trackers = [
-                SubgoalTracker(reward_mode=reward_mode_for(self.method), observability=self.observability, env_id=env_id)
-                for env_id in self.env_ids
-            ]
+            self.trackers = [self._new_tracker(i) for i in range(n)]
         self._show_subgoal = policy_sees_subgoal(self.method)
         self.image = np.zeros((n, 7, 7, 3), dtype=np.uint8)
         self.text = np.zeros((n, self.text_layout.tokens), dtype=np.int64)
@@ -130,12 +148,26 @@ class EnvSlots:
         self.text_id = np.zeros(n, dtype=np.int64)
         self._ret = np.zeros(n, dtype=np.float64)
         self._len = np.zeros(n, dtype=np.int64)
-        self._episode_no = [0] * n
+        self._episode_no = [0] * n  # the active episode's number in its slot
+        self._episodes_begun = [0] * n  # episode numbers given out in the slot (standby ones too)
         # Idempotency keys of plan requests: unique within the run across resumes (the prefix is
         # this process's), equal on a retry of the same batch (HttpPlanner resends the same body).
         self._request_prefix = uuid.uuid4().hex[:12]
         self._requests_made = 0
         self._rng = np.random.default_rng(self.seed)
+        self._async: SlotPlanner | None = None
+        if asynchronous and self.trackers is not None:
+            from lgrl_trainer.async_planning import PlanPipe
+
+            pipe = PlanPipe(self.planner_factory, self.async_planning.max_in_flight)
+            self._async = SlotPlanner(self, pipe, self.async_planning)
+
+    def _new_tracker(self, i: int) -> SubgoalTracker:
+        return SubgoalTracker(reward_mode=reward_mode_for(self.method), observability=self.observability, env_id=self.env_ids[i])
+
+    def _new_episode_no(self, i: int) -> int:
+        self._episodes_begun[i] += 1
+        return self._episodes_begun[i]
 
     # -- episodes ---------------------------------------------------------------------------
 
@@ -143,15 +175,23 @@ class EnvSlots:
         for i, env in enumerate(self.envs):
             obs, _ = env.reset(seed=int(self._rng.integers(2**31)))
             self._start_episode(i, obs)
-        self._plan_boundaries()
+        if self._async is not None:
+            self._async.plan(wait_all=True)  # every first subgoal before the first action
+        else:
+            self._plan_boundaries()
 
     def _start_episode(self, i: int, obs: dict) -> None:
+        """Slot i's env was just reset in place: a new episode, its tracker reset."""
+        if self.trackers is not None:
+            self.trackers[i].reset(self.envs[i], obs)
+        self._begin_episode(i, obs, self._new_episode_no(i))
+
+    def _begin_episode(self, i: int, obs: dict, episode_no: int) -> None:
+        """Slot i's observation arrays for the episode its env and tracker have just begun."""
         self.image[i] = obs["image"]
         self._ret[i] = 0.0
         self._len[i] = 0
-        self._episode_no[i] += 1
-        if self.trackers is not None:
-            self.trackers[i].reset(self.envs[i], obs)
+        self._episode_no[i] = episode_no
         self._set_text(i)
 
     def _set_text(self, i: int) -> None:
@@ -193,11 +233,14 @@ class EnvSlots:
                     truncated.append(i)
                     finals.append(obs["image"])
                     final_texts.append(self.text[i].copy())
-                obs, _ = env.reset()
-                self._start_episode(i, obs)
+                if self._async is None or not self._async.episode_ended(i):
+                    obs, _ = env.reset()
+                    self._start_episode(i, obs)
             else:
                 self.image[i] = obs["image"]
-        if trackers is not None:
+        if self._async is not None:
+            self._async.plan()
+        elif trackers is not None:
             self._plan_boundaries()
         idx = np.asarray(truncated, dtype=np.int64)
         final_image = np.stack(finals) if finals else np.zeros((0, 7, 7, 3), dtype=np.uint8)
@@ -239,34 +282,43 @@ class EnvSlots:
             stats.requests += len(requests)
             again = False
             for i, resp in zip(need, responses):
-                if isinstance(resp, PlanError):
-                    no_plan = is_no_plan(resp)
-                    if no_plan:
-                        stats.no_plan += 1
-                    else:
-                        stats.errors += 1
-                    wait = trackers[i].plan_failed()
-                    # A "no plan" is an answer (the agent destroyed the box), counted in the log's
-                    # planner/no_plan column; thousands a run at WARNING would bury real errors.
-                    log.log(
-                        logging.INFO if no_plan else logging.WARNING,
-                        "planner error for env slot %d (%s): %s %s; asking again in %d steps",
-                        i, self.env_ids[i], resp.error, resp.detail, wait,
-                    )
-                    continue
-                try:
-                    again |= trackers[i].set_plan(resp.subgoal, resp.plan)
-                except ValueError as exc:
-                    stats.errors += 1
-                    log.warning("unusable plan for env slot %d: %s", i, exc)
-                    continue
-                changed.add(i)
+                again_i, installed = self._install(i, trackers[i], resp)
+                again |= again_i
+                if installed:
+                    changed.add(i)
             if not again:
                 break
         for i in changed:
             self._set_text(i)
 
+    def _install(self, i: int, tracker: SubgoalTracker, resp: PlanResponse | PlanError) -> tuple[bool, bool]:
+        """One answer at slot i's open boundary: (ask again: the subgoal already held, installed)."""
+        stats = self.planner_stats
+        if isinstance(resp, PlanError):
+            no_plan = is_no_plan(resp)
+            if no_plan:
+                stats.no_plan += 1
+            else:
+                stats.errors += 1
+            wait = tracker.plan_failed()
+            # A "no plan" is an answer (the agent destroyed the box), counted in the log's
+            # planner/no_plan column; thousands a run at WARNING would bury real errors.
+            log.log(
+                logging.INFO if no_plan else logging.WARNING,
+                "planner error for env slot %d (%s): %s %s; asking again in %d steps",
+                i, self.env_ids[i], resp.error, resp.detail, wait,
+            )
+            return False, False
+        try:
+            return tracker.set_plan(resp.subgoal, resp.plan), True
+        except ValueError as exc:
+            stats.errors += 1
+            log.warning("unusable plan for env slot %d: %s", i, exc)
+            return False, False
+
     def close(self) -> None:
+        if self._async is not None:
+            self._async.close()
         for env in self.envs:
             env.close()
 
