@@ -186,6 +186,7 @@ class SlotPlanner:
         again = False
         for batch in finished:
             self.slots.planner_stats.latency_s += batch.rtt_s
+            self.slots.planner_stats.answered += 1
             for ask, resp in zip(batch.tag[1], batch.results):
                 again |= self._answer(ask, resp, changed)
         return again

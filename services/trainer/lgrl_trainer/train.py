@@ -344,7 +344,7 @@ class Trainer:
             "planner/requests": ps.requests,
             "planner/errors": ps.errors,
             "planner/no_plan": ps.no_plan,
-            "planner/latency_ms": 1000 * ps.latency_s / ps.calls if ps.calls else 0.0,
+            "planner/latency_ms": 1000 * ps.latency_s / ps.answered if ps.answered else 0.0,
             "planner/requests_per_vector_step": ps.calls / ps.vector_steps if ps.vector_steps else 0.0,
             "planner/late": ps.late,
             "planner/provisional": ps.provisional,

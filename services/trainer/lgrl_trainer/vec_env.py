@@ -79,6 +79,9 @@ class PlannerStats:
     """PlanError items in which the rule planner says it has no plan for the world (e.g. the
     agent destroyed the box): a legitimate answer, not a failed decision."""
     latency_s: float = 0.0
+    """round trips of the answered calls, summed."""
+    answered: int = 0
+    """plan_batch calls whose answers came back (asynchronous: not always those sent in the same rollout)."""
     vector_steps: int = 0
     late: int = 0
     """boundaries whose answer missed its vector step's wait (asynchronous planning only)."""
@@ -95,6 +98,7 @@ class PlannerStats:
         self.errors += other.errors
         self.no_plan += other.no_plan
         self.latency_s += other.latency_s
+        self.answered += other.answered
         self.vector_steps += other.vector_steps
         self.late += other.late
         self.provisional += other.provisional
@@ -279,6 +283,7 @@ class EnvSlots:
             stats = self.planner_stats
             stats.latency_s += time.perf_counter() - t0
             stats.calls += 1
+            stats.answered += 1
             stats.requests += len(requests)
             again = False
             for i, resp in zip(need, responses):
