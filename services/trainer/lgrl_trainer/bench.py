@@ -20,6 +20,12 @@ What it measures, in this order (warm-up excluded from every timing):
 - planner requests (HTTP calls) and plan items per vector step, from the lgrl runs;
 - `components`: where one update's time goes, base, in this process (env.step, policy,
   the rest of collection; the PPO update's model forward, Adam and the rest);
+- `lgrl_fps_at_latency` / `lgrl_over_loopback_at_latency` (with `--planner-latency-ms 0,50,300`):
+  the lgrl training FPS with every planner request delayed by that many ms (the bench starts
+  `lgrl-trainer latency-proxy` in front of its planner; 0 is the planner itself, on loopback),
+  and each over the loopback FPS of the same bench run; the latencies run in ABBA order too
+  (0 50 300 300 50 0), so a drifting load weighs on all of them alike. `--latency-only` skips
+  the other figures;
 - `peak_rss_mib`: the trainer's peak resident memory: VmHWM (Linux /proc) of this process,
   which is the learner, plus the VmHWM of each of its child processes (the collector and
   multiprocessing's resource tracker) sampled while training runs; the planner service is
@@ -78,6 +84,10 @@ class BenchSettings:
     """how the policy's GRU reads mission and subgoal (the trainer's default; `joint` for comparison)."""
     parallel_branches: bool = TrainConfig.parallel_branches
     """the PPO update's text branch on a second thread (the trainer's default)."""
+    planner_latency_ms: tuple[float, ...] = ()
+    """planner delays (ms per request) to measure lgrl training at; 0 is loopback, the baseline."""
+    latency_only: bool = False
+    """measure only the planner-latency figures."""
 
     @property
     def frames_per_update(self) -> int:
@@ -412,6 +422,47 @@ def machine() -> dict:
     }
 
 
+def latency_order(latencies: tuple[float, ...], repeats: int) -> list[tuple[int, float]]:
+    """(repeat, latency) runs in ABBA order: 0 50 300, then 300 50 0, then again."""
+    return [(k, lat) for k in range(repeats) for lat in (latencies if k % 2 == 0 else latencies[::-1])]
+
+
+def latency_figures(s: BenchSettings, work_dir: Path, planner_url: str) -> dict:
+    """lgrl training FPS with each planner request delayed by each of `s.planner_latency_ms`."""
+    from lgrl_trainer.latency_proxy import LatencyProxy
+
+    latencies = tuple(sorted(set(s.planner_latency_ms) | {0.0}))
+    runs: dict[float, list[TrainFigures]] = {lat: [] for lat in latencies}
+    proxies = {lat: LatencyProxy(planner_url, lat, work_dir / f"proxy-{lat:g}ms.log").start() for lat in latencies if lat > 0}
+    try:
+        for k, lat in latency_order(latencies, s.repeats):
+            url = proxies[lat].url if lat > 0 else planner_url
+            log.info("training lgrl with the planner +%g ms away, run %d of %d", lat, k + 1, s.repeats)
+            runs[lat].append(train_fps(s, "lgrl", work_dir / f"run-lgrl-{lat:g}ms-{k}", url))
+    finally:
+        for proxy in proxies.values():
+            proxy.stop()
+    figures = {lat: combine(rs) for lat, rs in runs.items()}
+    key = lambda lat: f"{lat:g}"
+    loopback = figures[0.0].fps
+    return {
+        "lgrl_fps_at_latency": {key(lat): f.fps for lat, f in figures.items()},
+        "lgrl_over_loopback_at_latency": {key(lat): f.fps / loopback for lat, f in figures.items()},
+        "latency": {key(lat): asdict(f) for lat, f in figures.items()},
+        "latency_runs": {key(lat): [asdict(r) for r in rs] for lat, rs in runs.items()},
+    }
+
+
+def run_latency_only(s: BenchSettings, work_dir: Path) -> dict:
+    torch.set_num_threads(s.threads)
+    load_start, t_start = os.getloadavg(), time.perf_counter()
+    out: dict = {"settings": asdict(s) | {"frames_per_update": s.frames_per_update}, "machine": machine()}
+    with PlannerProcess(work_dir / "planner-data") as planner:
+        out |= latency_figures(s, work_dir, planner.url)
+    return out | {"bench_wall_s": time.perf_counter() - t_start, "load_average_start": list(load_start),
+                  "load_average_end": list(os.getloadavg())}
+
+
 def run_bench(s: BenchSettings, work_dir: Path) -> dict:
     """All figures of one bench run, as the JSON document it writes."""
     torch.set_num_threads(s.threads)
@@ -438,6 +489,8 @@ def run_bench(s: BenchSettings, work_dir: Path) -> dict:
         log.info("rollout only: %d rollouts per method", s.rollouts)
         out["rollout_fps_base"] = rollout_fps(s, "base", None)
         out["rollout_fps_lgrl"] = rollout_fps(s, "lgrl", planner.url)
+        if s.planner_latency_ms:
+            out |= latency_figures(s, work_dir, planner.url)
         out["planner_rss_mib"] = round(planner.peak_rss_mib(), 1)
     log.info("component times (base, in this process)")
     out["components"] = component_times(s)
@@ -464,6 +517,16 @@ def run_bench(s: BenchSettings, work_dir: Path) -> dict:
     return out
 
 
+def _latencies(value: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected milliseconds separated by commas, e.g. 0,50,300; got {value!r}") from None
+    if not out or any(v < 0 for v in out):
+        raise argparse.ArgumentTypeError(f"latencies must be >= 0 ms, got {value!r}")
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = BenchSettings()
     p.add_argument("--env", default=d.env, help=f"env id or short name (default {d.env})")
@@ -480,11 +543,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=d.text_layout,
                    help=f"the policy's text layout (default {d.text_layout}, the trainer's)")
+    p.add_argument("--planner-latency-ms", type=_latencies, default=(), metavar="MS[,MS...]",
+                   help="also measure lgrl training with every planner request delayed by each of these (0: loopback, "
+                        "the baseline of lgrl_over_loopback_at_latency), e.g. 0,50,300")
+    p.add_argument("--latency-only", action="store_true", help="with --planner-latency-ms: measure only those figures")
     p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=d.parallel_branches,
                    help=f"the PPO update's text branch on a second thread (default: the trainer's, {d.parallel_branches})")
 
 
+def format_latency(r: dict) -> list[str]:
+    return [f"lgrl fps +{lat:>4} ms {fps:8.0f}  x{r['lgrl_over_loopback_at_latency'][lat]:.3f} of loopback, "
+            f"{r['latency'][lat]['planner_latency_ms']:.0f} ms per call"
+            for lat, fps in r.get("lgrl_fps_at_latency", {}).items()]
+
+
 def format_summary(r: dict) -> str:
+    if "train_fps_base" not in r:  # --latency-only
+        return "\n".join([*format_latency(r), f"bench wall           {r['bench_wall_s']:8.0f}  s"])
     lines = [
         f"env {r['settings']['env']}: {r['settings']['num_envs']} envs x {r['settings']['rollout_len']} steps, "
         f"recurrence {r['settings']['recurrence']}, {r['machine']['cpus_usable']} cpus, load {r['load_average_start'][0]:.2f}",
@@ -502,6 +577,7 @@ def format_summary(r: dict) -> str:
         "per update, in one process: collect {collect_s:.3f} s (env.step {collect_env_step_s:.3f}, policy "
         "{collect_policy_s:.3f}, rest {collect_rest_s:.3f}); PPO update {update_s:.3f} s (model forward "
         "{update_model_forward_s:.3f}, Adam {update_adam_s:.3f}, rest {update_rest_s:.3f})".format(**r["components"]),
+        *format_latency(r),
         f"bench wall           {r['bench_wall_s']:8.0f}  s",
     ]
     return "\n".join(lines)
@@ -514,14 +590,18 @@ def run(args: argparse.Namespace) -> int:
         env=resolve_env_id(args.env), frames=args.frames, warmup_updates=args.warmup_updates, num_envs=args.num_envs,
         rollout_len=args.rollout_len, recurrence=args.recurrence, raw_steps=args.raw_steps, rollouts=args.rollouts,
         repeats=max(1, args.repeats), threads=args.threads, seed=args.seed, text_layout=args.text_layout,
-        parallel_branches=args.parallel_branches,
+        parallel_branches=args.parallel_branches, planner_latency_ms=args.planner_latency_ms,
+        latency_only=args.latency_only,
     )
+    if s.latency_only and not s.planner_latency_ms:
+        print("lgrl-trainer bench: --latency-only needs --planner-latency-ms", file=sys.stderr)
+        return 2
     if s.rollout_len % s.recurrence or s.frames_per_update % 256:
         print(f"lgrl-trainer bench: rollout-len {s.rollout_len} must be a multiple of recurrence {s.recurrence}, and "
               f"num-envs x rollout-len ({s.frames_per_update}) a multiple of the PPO batch 256", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory(prefix="lgrl-bench-") as tmp:
-        result = run_bench(s, Path(tmp))
+        result = run_latency_only(s, Path(tmp)) if s.latency_only else run_bench(s, Path(tmp))
     if args.json_out:
         path = Path(args.json_out)
         path.parent.mkdir(parents=True, exist_ok=True)
