@@ -258,3 +258,26 @@ def test_with_a_planner_300_ms_away_episodes_start_from_planned_standbys(planner
     stats = slots.planner_stats
     assert stats.standby > 0 and planned_starts == stats.standby
     assert stats.late > 0 and stats.errors == 0
+
+
+def test_a_seeded_training_run_on_loopback_is_the_synchronous_one(planner_url: str, tmp_path: Path) -> None:
+    """`lgrl-trainer train` end to end: the default (asynchronous) path with a budget the loopback
+    planner answers within logs the same returns, subgoals and losses as --planner-sync."""
+    import csv
+    import subprocess
+    import sys
+
+    logs = []
+    for name, extra in (("sync", ["--planner-sync"]), ("async", ["--planner-wait-ms", "20000"])):
+        run_dir = tmp_path / name
+        cmd = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--no-tensorboard", "--env", ENV, "--method", "lgrl",
+               "--num-envs", "8", "--rollout-len", "32", "--frames", "1536", "--seed", "3", "--planner-url", planner_url,
+               "--run-dir", str(run_dir), *extra]
+        out = subprocess.run(cmd, capture_output=True, timeout=300)
+        assert out.returncode == 0, out.stderr.decode()[-3000:]
+        with open(run_dir / "log.csv", newline="") as f:
+            logs.append(list(csv.DictReader(f)))
+    keys = ("frames", "charts/episodes", "charts/return", "charts/subgoals_per_episode", "planner/requests",
+            "losses/policy_loss", "losses/value_loss", "losses/entropy")
+    assert [[r[k] for k in keys] for r in logs[0]] == [[r[k] for k in keys] for r in logs[1]]
+    assert all(int(r["planner/late"]) == 0 for r in logs[1]) and len(logs[1]) == 6
