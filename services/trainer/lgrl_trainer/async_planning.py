@@ -119,6 +119,14 @@ class PlanPipe:
             out.append(self._take(item))
         return out
 
+    def wait_any(self) -> list[Finished]:
+        """Block until at least one batch in flight has finished (none in flight: return at once),
+        then return every finished one."""
+        if not self._in_flight:
+            return []
+        first = self._take(self._done.get())
+        return [first, *self.collect()]
+
     def close(self) -> None:
         for _ in self._threads:
             self._jobs.put(_STOP)

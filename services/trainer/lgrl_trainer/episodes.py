@@ -15,6 +15,12 @@ without a completion check, and the planner is asked again after the step.
 
 A subgoal the agent reports it cannot do (`agent.stuck`, e.g. a search with nothing left to
 explore) is a boundary as well: the planner is asked again, at most once per step.
+
+`episode_steps` is the episode with the planner left out: it yields each PlanRequest too and is
+sent the answer, so a caller can keep many episodes going while a slow planner answers
+(lgrl_trainer.evaluate's lanes); `episode_loop` answers those requests itself, one at a time.
+Either way an episode acts only once it has its answer, so its result does not depend on when
+the answer came.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from lgrl_shared.schemas import PlanError, PlanRequest, Subgoal
+from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse, Subgoal
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.tracker import SubgoalTracker
 
@@ -55,6 +61,8 @@ class EpisodeResult:
 ActionRequest = tuple[dict, "Subgoal | None", list[Subgoal]]
 """What an episode asks its agent for an action with: (obs, subgoal, remaining plan)."""
 
+Answer = PlanResponse | PlanError
+
 
 def episode_loop(
     env,
@@ -67,17 +75,39 @@ def episode_loop(
 ) -> Generator[ActionRequest, int, EpisodeResult]:
     """One episode as a generator: it yields each (obs, subgoal, plan) the agent must act on and
     is sent the action; it returns the EpisodeResult. `agent` gives `reset` and `stuck`; who picks
-    the action is up to the caller, so many episodes can share one batched policy forward."""
+    the action is up to the caller, so many episodes can share one batched policy forward. The
+    planner is asked here, and waited for, at every boundary."""
+    steps = episode_steps(env, seed, agent, tracker, run_id, backend)
+    try:
+        item = next(steps)
+        while True:
+            if isinstance(item, PlanRequest):
+                item = steps.send(planner.plan_batch([item])[0])
+            else:
+                item = steps.send((yield item))
+    except StopIteration as end:
+        return end.value
+
+
+def episode_steps(
+    env,
+    seed: int,
+    agent: Agent,
+    tracker: SubgoalTracker,
+    run_id: str = "eval",
+    backend: str | None = None,
+) -> Generator[ActionRequest | PlanRequest, int | Answer, EpisodeResult]:
+    """`episode_loop` without a planner: it also yields each PlanRequest and is sent its answer."""
     obs, _ = env.reset(seed=seed)
     tracker.reset(env, obs)
     agent.reset(env, obs)
-    asker = _Asker(tracker, planner, run_id, f"seed-{seed}", backend)
+    asker = _Asker(tracker, run_id, f"seed-{seed}", backend)
     current: Subgoal | None = None
     plan: list[Subgoal] = []
     asked_again = False  # this step's subgoal failed and the planner was asked again
     while True:
         if tracker.needs_plan:
-            current, plan = asker.ask(env)
+            current, plan = yield from asker.ask(env)
         action = yield obs, current, plan
         if getattr(agent, "stuck", False) and current is not None and not asked_again and not tracker.held:
             # The agent sees no way to do this subgoal (a search with nothing left to explore,
@@ -133,14 +163,14 @@ class _Asker:
     """Asks the planner at one boundary until an answer is taken up by the tracker."""
 
     tracker: SubgoalTracker
-    planner: Planner
     run_id: str
     episode_id: str
     backend: str | None
     calls: int = 0
     errors: list[str] = field(default_factory=list)
 
-    def ask(self, env) -> tuple[Subgoal | None, list[Subgoal]]:
+    def ask(self, env) -> Generator[PlanRequest, Answer, tuple[Subgoal | None, list[Subgoal]]]:
+        """Yields each request and is sent its answer; returns the subgoal and plan taken up."""
         previous: Subgoal | None = None
         for _ in range(MAX_ASKS_PER_BOUNDARY):
             request = PlanRequest(
@@ -151,7 +181,7 @@ class _Asker:
                 backend=self.backend,
                 request_id=f"{_PROCESS_TOKEN}-{next(_REQUESTS)}",
             )
-            answer = self.planner.plan_batch([request])[0]
+            answer = yield request
             self.calls += 1
             if isinstance(answer, PlanError):
                 self.errors.append(f"{answer.error}: {answer.detail}")

@@ -18,6 +18,15 @@ several envs, {"results": [one such object per env]}.
 
 Agents are built by `make_agent`: the seam where a trained policy (`--checkpoint RUN_DIR`) joins
 the scripted executor; anything with the lgrl_trainer.episodes.Agent interface fits.
+
+A slow planner (another host, an LLM at seconds per decision) sets the pace only through its
+throughput: `--agent scripted --lanes N` (default 16 with --planner-url) and `--batch N` keep N
+episodes going at once (`drive_lanes`). Each episode waits for its own answers, as one at a time
+does, while the others act, and the requests of all waiting episodes go to the planner together
+(one batch per round, several batches in flight). Results do not depend on N or on the planner's
+speed: the scripted agent is deterministic and every batched episode samples with its own
+generator. A policy evaluated one episode at a time (`--checkpoint` without --batch) draws from
+one generator for all episodes, as the committed evaluations were made, so it runs one lane.
 """
 
 from __future__ import annotations
@@ -28,14 +37,17 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
 
-from lgrl_trainer.episodes import Agent, EpisodeResult, episode_loop, run_episode
+from lgrl_shared.schemas import PlanRequest
+
+from lgrl_trainer.async_planning import PlanPipe
+from lgrl_trainer.episodes import ActionRequest, Agent, EpisodeResult, episode_steps, run_episode
 from lgrl_trainer.executor import ScriptedExecutor
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
@@ -44,6 +56,8 @@ from lgrl_trainer.tracker import SubgoalTracker
 log = logging.getLogger(__name__)
 
 AGENTS = ("scripted",)
+EVAL_MAX_IN_FLIGHT = 8  # planner batches out at once for the lanes of one evaluation
+DEFAULT_LANES_REMOTE = 16  # scripted episodes in flight against a planner service
 
 
 @dataclass
@@ -74,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-url", default=None, help="planner service URL (default: rule backend in-process)")
     parser.add_argument("--backend", default=None, help="backend the planner service should use")
     parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
+    parser.add_argument("--lanes", type=int, default=None, metavar="N",
+                        help=f"--agent scripted: N episodes at once, each waiting for its own planner answers while "
+                             f"the others act (same results for any N; default {DEFAULT_LANES_REMOTE} with --planner-url, else 1)")
     parser.add_argument("--batch", type=int, default=1, metavar="N",
                         help="with --checkpoint: N episodes in lockstep, one batched policy forward per step, each "
                              "episode sampling with its own generator (results do not depend on N). Default 1: one "
@@ -117,6 +134,61 @@ def make_planner(planner_url: str | None) -> Planner:
     return HttpPlanner(planner_url)
 
 
+def make_pipe(planner_url: str | None) -> PlanPipe:
+    """Planner batches off the evaluation loop: one client per worker thread."""
+    return PlanPipe(lambda: make_planner(planner_url), EVAL_MAX_IN_FLIGHT if planner_url else 1)
+
+
+def drive_lanes(
+    begin: Callable[[int, int], Generator],
+    seeds: Iterator[int],
+    lanes: int,
+    pipe: PlanPipe,
+    act: Callable[[list[tuple[int, ActionRequest]]], list[int]],
+) -> list[EpisodeResult]:
+    """Episodes in `lanes` at once (`begin(lane, seed)` gives an episode_steps generator; a lane
+    whose episode ends begins the next seed). Every episode that has its answer acts, all of them
+    in one `act` call; the requests of the others go to the planner in one batch per round; the
+    loop waits on the planner only when no episode can act. Results in seed order."""
+    gens: dict[int, Generator] = {}
+    items: dict[int, object] = {}  # lane -> the ActionRequest or PlanRequest its episode waits on
+    unsent: list[int] = []
+    results: list[EpisodeResult] = []
+
+    def put(lane: int, item: object) -> None:
+        items[lane] = item
+        if isinstance(item, PlanRequest):
+            unsent.append(lane)
+
+    def start(lane: int) -> None:
+        items.pop(lane, None)
+        if (seed := next(seeds, None)) is not None:
+            gens[lane] = begin(lane, seed)
+            put(lane, next(gens[lane]))
+
+    def advance(lane: int, value: object) -> None:
+        try:
+            put(lane, gens[lane].send(value))
+        except StopIteration as end:
+            results.append(end.value)
+            start(lane)
+
+    for lane in range(lanes):
+        start(lane)
+    while items:
+        acting = [(lane, item) for lane, item in items.items() if not isinstance(item, PlanRequest)]
+        for (lane, _), action in zip(acting, act(acting) if acting else []):
+            advance(lane, action)
+        if unsent and pipe.can_send():
+            pipe.send([items[lane] for lane in unsent], tag=list(unsent))
+            unsent.clear()
+        ready = any(not isinstance(item, PlanRequest) for item in items.values())
+        for batch in pipe.collect() if ready else pipe.wait_any():
+            for lane, answer in zip(batch.tag, batch.results):
+                advance(lane, answer)
+    return sorted(results, key=lambda r: r.seed)
+
+
 def _episode_env(env_id: str, observability: str) -> tuple[gym.Env, SubgoalTracker]:
     """An env for evaluation episodes and its subgoal tracker (Minigrid's reward)."""
     env = gym.make(env_id)
@@ -134,18 +206,48 @@ def evaluate_env(
     planner: Planner,
     backend: str | None = None,
     agent_name: str = "scripted",
+    lanes: int = 1,
+    agent_factory: Callable[[], Agent] | None = None,
+    pipe: PlanPipe | None = None,
 ) -> EvalSummary:
-    env, tracker = _episode_env(env_id, observability)
+    """Episodes seed .. seed+episodes-1 one at a time, or with `lanes` > 1 that many at once
+    (`agent_factory` gives each lane its agent; `pipe` takes the planner requests)."""
     start = time.perf_counter()
-    try:
-        results = [
-            run_episode(env, s, agent, tracker, planner, run_id=f"eval-{observability}", backend=backend)
-            for s in range(seed, seed + episodes)
-        ]
-    finally:
-        env.close()
+    if lanes > 1:
+        if agent_factory is None or pipe is None:
+            raise ValueError("lanes > 1 needs an agent_factory (one agent per lane) and a PlanPipe")
+        results = _lanes_of_agents(env_id, episodes, seed, observability, agent_factory, pipe, backend, lanes)
+    else:
+        env, tracker = _episode_env(env_id, observability)
+        try:
+            results = [
+                run_episode(env, s, agent, tracker, planner, run_id=f"eval-{observability}", backend=backend)
+                for s in range(seed, seed + episodes)
+            ]
+        finally:
+            env.close()
     wall = time.perf_counter() - start
     return summarize(env_id, results, observability, seed, agent_name, backend or "rule", wall)
+
+
+def _lanes_of_agents(env_id: str, episodes: int, seed: int, observability: str, agent_factory: Callable[[], Agent],
+                     pipe: PlanPipe, backend: str | None, lanes: int) -> list[EpisodeResult]:
+    n = min(lanes, episodes)
+    envs, trackers = map(list, zip(*(_episode_env(env_id, observability) for _ in range(n))))
+    agents = [agent_factory() for _ in range(n)]
+    run_id = f"eval-{observability}"
+
+    def begin(lane: int, s: int) -> Generator:
+        return episode_steps(envs[lane], s, agents[lane], trackers[lane], run_id=run_id, backend=backend)
+
+    def act(acting: list[tuple[int, ActionRequest]]) -> list[int]:
+        return [agents[lane].act(envs[lane], *item) for lane, item in acting]
+
+    try:
+        return drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act)
+    finally:
+        for env in envs:
+            env.close()
 
 
 def evaluate_env_batched(
@@ -154,46 +256,35 @@ def evaluate_env_batched(
     seed: int,
     observability: str,
     policy,
-    planner: Planner,
+    planner: Planner | PlanPipe,
     backend: str | None = None,
     slots: int = 32,
 ) -> EvalSummary:
-    """`evaluate_env` for a BatchedPolicy: `slots` episodes in lockstep, one policy forward per
-    step for all of them; a slot whose episode ends starts the next seed. Each episode samples
-    with its own generator (policy_agent.episode_generator), so results do not depend on `slots`."""
+    """`evaluate_env` for a BatchedPolicy: `slots` episodes at once, one policy forward per
+    round for all that have their subgoals (drive_lanes); a slot whose episode ends starts the
+    next seed. Each episode samples with its own generator (policy_agent.episode_generator), so
+    results depend neither on `slots` nor on when the planner answers. A Planner given in place
+    of a PlanPipe answers on one worker thread."""
     n = min(slots, episodes)
-    seeds = iter(range(seed, seed + episodes))
     envs, trackers = map(list, zip(*(_episode_env(env_id, observability) for _ in range(n))))
     agents = [policy.slot_agent(i) for i in range(n)]
-    loops: dict[int, Generator] = {}
-    waiting: dict[int, tuple] = {}  # slot -> (obs, subgoal, plan) its episode acts on next
-    results: list[EpisodeResult] = []
+    pipe = planner if isinstance(planner, PlanPipe) else PlanPipe(lambda: planner, 1)
 
-    def start(i: int) -> None:
-        if (s := next(seeds, None)) is None:
-            return
-        agents[i].episode_seed = s
-        loops[i] = episode_loop(envs[i], s, agents[i], trackers[i], planner, run_id=f"eval-{observability}", backend=backend)
-        waiting[i] = next(loops[i])  # every episode acts at least once
+    def begin(lane: int, s: int) -> Generator:
+        agents[lane].episode_seed = s
+        return episode_steps(envs[lane], s, agents[lane], trackers[lane], run_id=f"eval-{observability}", backend=backend)
+
+    def act(acting: list[tuple[int, ActionRequest]]) -> list[int]:
+        return policy.act([(lane, item[0], item[1]) for lane, item in acting])
 
     start_t = time.perf_counter()
     try:
-        for i in range(n):
-            start(i)
-        while waiting:
-            order = sorted(waiting)
-            actions = policy.act([(i, waiting[i][0], waiting[i][1]) for i in order])
-            for i, action in zip(order, actions):
-                try:
-                    waiting[i] = loops[i].send(action)
-                except StopIteration as end:
-                    results.append(end.value)
-                    del waiting[i]
-                    start(i)
+        results = drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act)
     finally:
+        if pipe is not planner:
+            pipe.close()
         for env in envs:
             env.close()
-    results.sort(key=lambda r: r.seed)
     return summarize(env_id, results, observability, seed, "policy", backend or "rule", time.perf_counter() - start_t)
 
 
@@ -273,7 +364,13 @@ def run(args: argparse.Namespace) -> int:
     if args.batch < 1 or (args.batch > 1 and not args.checkpoint):
         print("lgrl-trainer eval: --batch must be at least 1, and above 1 only with --checkpoint", file=sys.stderr)
         return 2
+    lanes = args.lanes if args.lanes is not None else (DEFAULT_LANES_REMOTE if args.planner_url and not args.checkpoint else 1)
+    if lanes < 1 or (lanes > 1 and args.checkpoint):
+        print("lgrl-trainer eval: --lanes must be at least 1, and above 1 only with --agent scripted (a policy one "
+              "episode at a time draws from one generator; use --batch N for a policy)", file=sys.stderr)
+        return 2
     planner = make_planner(args.planner_url)
+    pipe = make_pipe(args.planner_url) if (lanes > 1 or args.batch > 1) else None
     summaries = []
     try:
         for env_id in env_ids:
@@ -281,16 +378,19 @@ def run(args: argparse.Namespace) -> int:
                 from lgrl_trainer.policy_agent import BatchedPolicy
 
                 policy = BatchedPolicy(args.checkpoint, min(args.batch, args.episodes), greedy=args.greedy, seed=args.seed)
-                summary = evaluate_env_batched(env_id, args.episodes, args.seed, args.observability, policy, planner,
+                summary = evaluate_env_batched(env_id, args.episodes, args.seed, args.observability, policy, pipe,
                                                backend=args.backend, slots=args.batch)
             else:
                 agent = make_agent(args, args.observability)
                 summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
-                                       backend=args.backend, agent_name="policy" if args.checkpoint else args.agent)
+                                       backend=args.backend, agent_name="policy" if args.checkpoint else args.agent,
+                                       lanes=lanes, agent_factory=lambda: make_agent(args, args.observability), pipe=pipe)
             log.info("%s %s: success %.3f, avg steps %.2f", env_id, args.observability, summary.success_rate, summary.avg_steps)
             summaries.append(summary)
     finally:
         planner.close()
+        if pipe is not None:
+            pipe.close()
     print(format_table(summaries))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
