@@ -111,6 +111,8 @@ class TrainFigures:
     planner_latency_ms: float
     """mean round trip of one planner call (one /v1/plan/batch request), as the collector saw it."""
     success_rate: float
+    planner_late_fraction: float = 0.0
+    """plan items whose answer missed its vector step's wait (the envs went on without it)."""
 
 
 # -- memory -------------------------------------------------------------------------------------
@@ -295,6 +297,7 @@ def train_fps(s: BenchSettings, method: str, run_dir: Path, planner_url: str | N
         planner_calls_per_vector_step=calls / vector_steps, planner_items_per_vector_step=items / vector_steps,
         planner_latency_ms=latency_ms,
         success_rate=float(rows[-1]["charts/success_rate"]),
+        planner_late_fraction=sum(int(r.get("planner/late") or 0) for r in measured) / items if items else 0.0,
     )
 
 
@@ -311,6 +314,8 @@ def combine(runs: list[TrainFigures]) -> TrainFigures:
         update_s=weighted("update_s"), planner_calls_per_vector_step=weighted("planner_calls_per_vector_step"),
         planner_items_per_vector_step=weighted("planner_items_per_vector_step"), planner_latency_ms=latency,
         success_rate=runs[-1].success_rate,
+        planner_late_fraction=sum(r.planner_late_fraction * r.planner_items_per_vector_step * r.updates for r in runs)
+        / max(sum(r.planner_items_per_vector_step * r.updates for r in runs), 1e-12),
     )
 
 
@@ -553,7 +558,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def format_latency(r: dict) -> list[str]:
     return [f"lgrl fps +{lat:>4} ms {fps:8.0f}  x{r['lgrl_over_loopback_at_latency'][lat]:.3f} of loopback, "
-            f"{r['latency'][lat]['planner_latency_ms']:.0f} ms per call"
+            f"{r['latency'][lat]['planner_latency_ms']:.0f} ms per call, "
+            f"{100 * r['latency'][lat].get('planner_late_fraction', 0.0):.0f}% of answers late"
             for lat, fps in r.get("lgrl_fps_at_latency", {}).items()]
 
 

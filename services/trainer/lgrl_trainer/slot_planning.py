@@ -51,7 +51,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
+from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanResponse
 
 from lgrl_trainer.async_planning import Finished, PlanPipe
 from lgrl_trainer.tracker import SubgoalTracker
@@ -62,6 +62,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 ACTIVE, STANDBY = "active", "standby"
+
+# Rounds of planning per vector step: a round re-asks for envs whose new subgoal already held.
+MAX_PLAN_ROUNDS = 4
 
 
 @dataclass(frozen=True)
@@ -135,8 +138,6 @@ class SlotPlanner:
         deadline = time.monotonic() + budget
         changed: set[int] = set()
         unsent: set[int] = set()
-        from lgrl_trainer.vec_env import MAX_PLAN_ROUNDS
-
         for _ in range(MAX_PLAN_ROUNDS):
             unsent = self._send()
             finished = self.pipe.collect(until=deadline, all_of=lambda tag: tag[0] == self._step)
@@ -214,8 +215,10 @@ class SlotPlanner:
         """Rule 2's late answer, a provisional subgoal still in progress."""
         stats = self.slots.planner_stats
         if isinstance(resp, PlanError):  # nothing better than the plan it goes on with
-            stats.no_plan += resp.error == "no_plan"
-            stats.errors += resp.error != "no_plan"
+            if resp.error == NO_PLAN_ERROR:
+                stats.no_plan += 1
+            else:
+                stats.errors += 1
             return False
         try:
             return tracker.revise_plan(resp.subgoal, resp.plan)
@@ -236,8 +239,6 @@ class SlotPlanner:
     def _go_on_provisionally(self, unsent: set[int], changed: set[int]) -> None:
         """Rule 2 for every active env whose answer did not come in time."""
         s = self.slots
-        from lgrl_trainer.vec_env import MAX_PLAN_ROUNDS
-
         for i, tr in enumerate(s.trackers):
             out = self._awaiting.get((ACTIVE, i))
             rid = out[0] if out is not None and self._asked(ACTIVE, i, s._episode_no[i], tr) else None
@@ -302,7 +303,7 @@ class SlotPlanner:
         return True
 
     def _new_standby(self, i: int) -> _Standby:
-        from lgrl_trainer.vec_env import make_env
+        from lgrl_trainer.vec_env import make_env  # vec_env imports this module
 
         s = self.slots
         env = make_env(s.env_ids[i])

@@ -27,14 +27,12 @@ from lgrl_trainer.config import policy_sees_subgoal, uses_subgoals
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.rewards import reward_mode_for
-from lgrl_trainer.slot_planning import AsyncPlanning, SlotPlanner
+from lgrl_trainer.slot_planning import MAX_PLAN_ROUNDS, AsyncPlanning, SlotPlanner
 from lgrl_trainer.text_layout import TextLayout
 from lgrl_trainer.tracker import SubgoalTracker
 
 log = logging.getLogger(__name__)
 
-# Rounds of planning per vector step: a round re-asks for envs whose new subgoal already held.
-MAX_PLAN_ROUNDS = 4
 
 
 def make_env(env_id: str):
