@@ -251,8 +251,8 @@ def test_with_a_planner_300_ms_away_episodes_start_from_planned_standbys(planner
                     for i in np.flatnonzero(res.done):
                         tr = slots.trackers[i]
                         if tr.episode_steps == 0 and not tr.needs_plan:
-                            planned_starts += 1
-                            assert tr.subgoal is not None and tr.history == []
+                            planned_starts += 1  # (a subgoal that held at once is in the history, held)
+                            assert tr.subgoal is not None and slots.envs[i].step_count == 0
         finally:
             slots.close()
     stats = slots.planner_stats
