@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval clean
+.PHONY: install browser demo test bench bench-planner bench-trainer bench-latency latency-learning load-test docs-img scripted-eval clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -35,6 +35,14 @@ bench-planner: install
 
 bench-trainer: install
 	$(BIN)/lgrl-trainer bench --env MiniGrid-UnlockPickup-v0 --json results/bench/unlockpickup.json
+
+# Issue 17: lgrl training with every planner request delayed (a latency proxy the bench starts).
+bench-latency: install
+	$(BIN)/lgrl-trainer bench --env MiniGrid-UnlockPickup-v0 --planner-latency-ms 0,50,300 --latency-only --json results/bench/latency.json
+
+# Issue 17's learning check: UnlockPickup lgrl, seeds 1-3, 2M frames, planner +300 ms (resumable: rerun).
+latency-learning: install
+	scripts/latency_learning.sh
 
 # Issue 8's load test: 4 trainers + a load generator on one planner for 5 min (after a ~1-3 min prefill).
 load-test: install
