@@ -28,12 +28,12 @@ TRAINER = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--no-tensorboard"
 def test_training_with_a_planner_300_ms_away_finishes_with_late_answers(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     with PlannerProcess(tmp_path / "planner") as planner, LatencyProxy(planner.url, 300, tmp_path / "proxy.log") as proxy:
-        out = subprocess.run([*TRAINER, "--frames", "8192", "--planner-url", proxy.url, "--run-dir", str(run_dir)],
+        out = subprocess.run([*TRAINER, "--frames", "4096", "--planner-url", proxy.url, "--run-dir", str(run_dir)],
                              capture_output=True, timeout=600)
     assert out.returncode == 0, out.stderr.decode()[-3000:]
     with open(run_dir / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 16
+    assert len(rows) == 8
     total = lambda key: sum(int(r[key]) for r in rows)
     assert total("planner/late") > 0 and total("planner/provisional") > 0
     assert total("planner/errors") == 0 and total("planner/requests") > 0

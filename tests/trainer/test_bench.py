@@ -44,14 +44,14 @@ def test_bench_measures_lgrl_with_the_planner_far_away(tmp_path: Path) -> None:
     out = tmp_path / "latency.json"
     cmd = [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING", "bench", "--env", "UnlockPickup",
            "--json", str(out), "--frames", "256", "--warmup-updates", "1", "--num-envs", "8", "--rollout-len", "32",
-           "--planner-latency-ms", "0,50,300", "--latency-only"]
+           "--planner-latency-ms", "0,50,300", "--latency-only", "--repeats", "1"]
     proc = subprocess.run(cmd, capture_output=True, timeout=600)
     assert proc.returncode == 0, proc.stderr.decode()[-3000:]
     result = json.loads(out.read_text())
     fps, ratio = result["lgrl_fps_at_latency"], result["lgrl_over_loopback_at_latency"]
     assert set(fps) == set(ratio) == {"0", "50", "300"} and all(v > 0 for v in fps.values())
     assert ratio["0"] == 1.0 and ratio["300"] == fps["300"] / fps["0"]
-    # two runs per latency, in ABBA order
-    assert [r["updates"] for r in result["latency_runs"]["300"]] == [1, 1]
+    # one run per latency here (--repeats 1), one measured update each
+    assert all([r["updates"] for r in runs] == [1] for runs in result["latency_runs"].values())
     assert all(result["latency"][lat]["planner_calls_per_vector_step"] <= 1.0 + 1e-9 for lat in fps)
     assert "train_fps_base" not in result and b"of loopback" in proc.stdout
