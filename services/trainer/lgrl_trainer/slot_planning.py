@@ -119,7 +119,7 @@ class SlotPlanner:
         # (lane, slot) -> the latest request of that env: (request id, episode_no, boundary)
         self._awaiting: dict[tuple[str, int], tuple[str, int, int]] = {}
         self._provisional: dict[int, tuple[int, int]] = {}  # slot -> (episode_no, boundary) gone on provisionally
-        self._late_counted: set[str] = set()
+        self._late_counted: set[str] = set()  # requests out that were counted late (until answered)
         self._standby: list[_Standby | None] = [None] * n
         self._standby_rng = np.random.default_rng([slots.seed, 17])  # apart from the active envs' seeds
         self._step = 0
@@ -194,6 +194,7 @@ class SlotPlanner:
 
     def _answer(self, ask: _Ask, resp: PlanResponse | PlanError, changed: set[int]) -> bool:
         s = self.slots
+        self._late_counted.discard(ask.request_id)
         tracker = self._tracker_for(ask)
         key = (ask.lane, ask.slot)
         latest = self._awaiting.get(key)
