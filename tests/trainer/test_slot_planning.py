@@ -10,6 +10,7 @@ exact, not timing-dependent."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -46,9 +47,16 @@ class Gate:
         for _ in range(batches):
             self._tickets.release()
 
-    def wait_answered(self, n: int, timeout_s: float = 60.0) -> None:
+    def wait_answered(self, n: int, slots: EnvSlots, ready: int = 1, timeout_s: float = 60.0) -> None:
+        """Until n batches have been answered and `ready` of them wait in the slots' pipe, so the
+        next step installs them."""
         with self._cond:
             assert self._cond.wait_for(lambda: self._answered >= n, timeout_s), f"{self._answered} answers, waited for {n}"
+        pipe = slots._async.pipe
+        deadline = time.monotonic() + timeout_s
+        while pipe.ready < ready:  # the worker puts the answer on the pipe's queue just after the gate counts it
+            assert time.monotonic() < deadline, f"{pipe.ready} answers ready, waited for {ready}"
+            time.sleep(0.01)
 
     def planner(self, url: str) -> _GatedPlanner:
         return _GatedPlanner(self, HttpPlanner(url, outage_deadline_s=30))
@@ -170,7 +178,7 @@ def test_a_delayed_answer_changes_no_reward(planner_url: str) -> None:
         for _ in range(3):
             run.step()
         gate.allow(1)
-        gate.wait_answered(2)
+        gate.wait_answered(2, slots)
         gate.allow(50)  # from here on answers come when they come
         run.until(lambda: tracker.subgoals_done >= 2)
         assert stats.dropped == 0
@@ -194,7 +202,7 @@ def test_an_answer_after_its_subgoal_was_reached_is_dropped_and_nothing_pays_twi
         run.until(lambda: tracker.subgoals_done == 1)
         run.until(lambda: tracker.subgoals_done == 2)  # the provisional subgoal done before its answer came
         gate.allow(1)
-        gate.wait_answered(2)
+        gate.wait_answered(2, slots)
         run.step()
         assert slots.planner_stats.dropped == 1  # the answer for boundary 1: that subgoal is done
         gate.allow(50)
@@ -225,7 +233,7 @@ def test_an_answer_after_its_episode_ended_is_dropped(planner_url: str) -> None:
         assert held >= 2 and slots.episodes[-1].success
         assert slots.trackers[0].subgoal is None  # the new episode waits for its first answer
         gate.allow(held + 1)
-        gate.wait_answered(stats.calls)
+        gate.wait_answered(stats.calls, slots, ready=held + 1)
         run.step()
         assert stats.dropped == held
         assert slots.trackers[0].subgoal is not None and slots.trackers[0].planner_calls == 1

@@ -83,6 +83,11 @@ class PlanPipe:
     def in_flight(self) -> int:
         return len(self._in_flight)
 
+    @property
+    def ready(self) -> int:
+        """Batches that have finished and wait to be collected."""
+        return self._done.qsize()
+
     def can_send(self) -> bool:
         return len(self._in_flight) < self.max_in_flight
 
