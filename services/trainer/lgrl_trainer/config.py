@@ -182,6 +182,9 @@ class TrainConfig:
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
+        if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
+            raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "
+                             f"{self.planner_wait_ms:g}, {self.planner_max_in_flight}, {self.planner_max_lag_s:g}")
         from lgrl_trainer.text_layout import TextLayout
 
         TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length
