@@ -202,6 +202,7 @@ class SlotPlanner:
             del self._awaiting[key]
         if tracker is None or latest is None or latest[0] != ask.request_id or tracker.subgoals_done != ask.boundary:
             s.planner_stats.dropped += 1  # rule 4: the episode ended, the boundary passed, or asked again
+            self._count_error(resp)  # still a decision the planner made: the counts match its own
             return False
         if ask.lane == ACTIVE and self._provisional.get(ask.slot) == (ask.episode_no, ask.boundary):
             del self._provisional[ask.slot]
@@ -216,10 +217,7 @@ class SlotPlanner:
         """Rule 2's late answer, a provisional subgoal still in progress."""
         stats = self.slots.planner_stats
         if isinstance(resp, PlanError):  # nothing better than the plan it goes on with
-            if resp.error == NO_PLAN_ERROR:
-                stats.no_plan += 1
-            else:
-                stats.errors += 1
+            self._count_error(resp)
             return False
         try:
             return tracker.revise_plan(resp.subgoal, resp.plan)
@@ -227,6 +225,15 @@ class SlotPlanner:
             stats.errors += 1
             log.warning("unusable plan for env slot %d: %s", i, exc)
             return False
+
+    def _count_error(self, resp: PlanResponse | PlanError) -> None:
+        """A PlanError not installed (dropped, or late for a provisional subgoal): counted as the
+        synchronous path counts it, so planner/errors and planner/no_plan match the planner's."""
+        if isinstance(resp, PlanError):
+            if resp.error == NO_PLAN_ERROR:
+                self.slots.planner_stats.no_plan += 1
+            else:
+                self.slots.planner_stats.errors += 1
 
     def _tracker_for(self, ask: _Ask) -> SubgoalTracker | None:
         s = self.slots
