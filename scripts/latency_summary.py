@@ -16,6 +16,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from frames_to_success import frames_to  # noqa: E402  (the same rule as issue 4's check)
 
+from lgrl_trainer.run_log import training_seconds  # noqa: E402
+
 LOOPBACK = Path("results/convergence/unlockpickup")
 THRESHOLD = 0.9
 
@@ -31,7 +33,7 @@ def run_summary(path: Path) -> dict:
     return {
         "log": str(path), "frames_trained": int(last["frames"]), "frames_to_0.9": frames_to(r, THRESHOLD),
         "final_rolling_success": float(last["charts/success_rate"]),
-        "wall_s": sum(float(x["time/elapsed_s"]) for x in r[-1:]),
+        "training_s": round(training_seconds(r), 1),
         "planner_late": sum(int(x.get("planner/late") or 0) for x in r),
         "planner_requests": sum(int(x["planner/requests"]) for x in r),
         "planner_standby_episodes": sum(int(x.get("planner/standby") or 0) for x in r),
