@@ -161,6 +161,15 @@ class TrainConfig:
     planner_url: str | None = None
     planner_deadline_s: float = 120.0
     """how long the trainer keeps retrying an unreachable planner before it checkpoints and exits."""
+    planner_sync: bool = False
+    """wait for every planner answer before the next step (the path before planning went off the
+    critical path); otherwise lgrl_trainer.slot_planning's rules, with the three settings below."""
+    planner_wait_ms: float = 50.0
+    """how long a vector step waits for its answers while the planner's round trips fit in it."""
+    planner_max_in_flight: int = 8
+    """planner batches in flight at once per collector."""
+    planner_max_lag_s: float = 10.0
+    """a planner request unanswered this long pauses collection until the answers come."""
     save_every: int = 10
     """checkpoint every this many updates."""
     target_success: float | None = None
@@ -188,6 +197,9 @@ class TrainConfig:
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
         check_rehearsal(self.curriculum_rehearsal, len(self.curriculum))
+        if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
+            raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "
+                             f"{self.planner_wait_ms:g}, {self.planner_max_in_flight}, {self.planner_max_lag_s:g}")
         from lgrl_trainer.text_layout import TextLayout
 
         TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length
