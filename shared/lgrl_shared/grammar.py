@@ -1,13 +1,18 @@
-"""The subgoal grammar: canonical text of every subgoal, and the missions the planners understand.
+"""The subgoal grammar: canonical text of every subgoal, and the parser of what an LLM writes.
 
 Canonical forms (the only text the policy is trained on):
-    go_to   -> "go to the {colour} {type}"
-    pick_up -> "pick up the {colour} {type}"
-    drop    -> "drop the {colour} {type}"
-    open    -> "open the {colour} {type}"
-    close   -> "close the {colour} {type}"
-    search  -> "search for the {colour} {type}"
-The colour is left out for types that have none (goal, lava, wall), or when it is unknown.
+    go_to    -> "go to the {colour} {type}"
+    pick_up  -> "pick up the {colour} {type}"
+    drop     -> "drop the {colour} {type}"
+    open     -> "open the {colour} {type}"          (doors; a box is opened to free its content)
+    close    -> "close the {colour} {type}"
+    search   -> "search for the {colour} {type}"
+    put_next -> "put the {colour} {type} next to the {colour} {type}"
+The colour is left out for types that have none (goal, lava, wall), or when it is unknown. An
+object with BabyAI's location qualifier ends with it: "pick up the ball in front of you", "open
+the red door on your left", "go to the key behind you" (see lgrl_shared.locations).
+
+The missions themselves are read by lgrl_shared.missions (parse_mission is re-exported here).
 """
 
 from __future__ import annotations
@@ -15,9 +20,12 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, replace
-from typing import Literal
 
+from lgrl_shared.locations import at_location, start_room
+from lgrl_shared.missions import Mission, UnsupportedMission, location_phrase, parse_mission
 from lgrl_shared.schemas import COLORS, OBJECT_TYPES, ObjectRef, Subgoal, WorldObject, WorldState
+
+__all__ = ["Mission", "UnsupportedMission", "parse_mission"]
 
 VERB_PHRASES: dict[str, str] = {
     "go_to": "go to",
@@ -26,6 +34,7 @@ VERB_PHRASES: dict[str, str] = {
     "open": "open",
     "close": "close",
     "search": "search for",
+    "put_next": "put",
 }
 
 
@@ -39,60 +48,31 @@ class SubgoalParseError(ValueError):
 
 
 def object_phrase(obj: ObjectRef) -> str:
-    return f"the {obj.color} {obj.type}" if obj.color else f"the {obj.type}"
+    base = f"the {obj.color} {obj.type}" if obj.color else f"the {obj.type}"
+    return base + location_phrase(obj.loc)
 
 
-def canonical_text(verb: str, obj: ObjectRef) -> str:
+def canonical_text(verb: str, obj: ObjectRef, target: ObjectRef | None = None) -> str:
     if verb not in VERB_PHRASES:
         raise SubgoalParseError(verb, f"unknown verb; use one of {', '.join(VERB_PHRASES)}")
+    if verb == "put_next":
+        if target is None:
+            raise SubgoalParseError(verb, "put_next needs the object to put the first one next to")
+        return f"put {object_phrase(obj)} next to {object_phrase(target)}"
     return f"{VERB_PHRASES[verb]} {object_phrase(obj)}"
 
 
-def make_subgoal(verb: str, obj_type: str, color: str | None = None) -> Subgoal:
+def make_subgoal(
+    verb: str, obj_type: str, color: str | None = None, loc: str | None = None, target: ObjectRef | None = None
+) -> Subgoal:
     """A Subgoal with its canonical text."""
-    obj = ObjectRef(type=obj_type, color=color)
-    return Subgoal(verb=verb, object=obj, text=canonical_text(verb, obj))
+    obj = ObjectRef(type=obj_type, color=color, loc=loc)
+    return Subgoal(verb=verb, object=obj, target=target, text=canonical_text(verb, obj, target))
 
 
-MissionKind = Literal["go_to", "pick_up", "open", "door_key"]
-
-
-@dataclass(frozen=True)
-class Mission:
-    """What an episode asks for. `door_key` is DoorKey's "use the key to open the door and then
-    get to the goal": target is the goal, reached through the locked door."""
-
-    kind: MissionKind
-    target: ObjectRef
-
-
-_COLOR_RE = "|".join(COLORS)
-_TYPE_RE = "|".join(t for t in OBJECT_TYPES if t != "wall")
-_MISSION_RES: list[tuple[MissionKind, re.Pattern[str]]] = [
-    ("go_to", re.compile(rf"^go to (?:the|a) (?:(?P<color>{_COLOR_RE}) )?(?P<type>{_TYPE_RE})$")),
-    ("pick_up", re.compile(rf"^pick up (?:the|a) (?:(?P<color>{_COLOR_RE}) )?(?P<type>{_TYPE_RE})$")),
-    ("open", re.compile(rf"^open (?:the|a) (?:(?P<color>{_COLOR_RE}) )?(?P<type>door)$")),
-    ("door_key", re.compile(r"^use the key to open the door and then get to the goal$")),
-]
-
-
-def parse_mission(text: str) -> Mission:
-    """The Mission of a Minigrid/BabyAI mission string; SubgoalParseError if it is not one we plan for."""
-    norm = " ".join(text.lower().strip().rstrip(".").split())
-    for kind, pattern in _MISSION_RES:
-        m = pattern.match(norm)
-        if m is None:
-            continue
-        if kind == "door_key":
-            return Mission(kind=kind, target=ObjectRef(type="goal"))
-        obj_type = m.group("type")
-        color = m.group("color") if obj_type in ("key", "ball", "box", "door") else None
-        return Mission(kind=kind, target=ObjectRef(type=obj_type, color=color))
-    raise SubgoalParseError(
-        text,
-        "unknown mission; planned forms are 'go to the [colour] TYPE', 'pick up the [colour] TYPE', "
-        "'open the [colour] door' and 'use the key to open the door and then get to the goal'",
-    )
+def subgoal_of(verb: str, obj: ObjectRef, target: ObjectRef | None = None) -> Subgoal:
+    """make_subgoal for an ObjectRef."""
+    return Subgoal(verb=verb, object=obj, target=target, text=canonical_text(verb, obj, target))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,9 +85,11 @@ def parse_mission(text: str) -> Mission:
 # impossible, with a reason fit to quote back to the model.
 #
 # Decisions:
-# - open/close take doors only. Minigrid's toggle on a box replaces the box by its contents (an
-#   empty box vanishes), which is never a step towards "pick up the box", so "open the box" is
-#   rejected rather than planned.
+# - open takes doors and boxes; close takes doors only. Minigrid's toggle on a box replaces the box
+#   by its contents (an empty box vanishes): that is how a key hidden in a box is freed (KeyInBox,
+#   ObstructedMaze), so "open the box" is a subgoal, done when the box is gone.
+# - "put X next to / near / beside Y" is put_next; a location after an object ("in front of you",
+#   "behind you", "on your left/right") is BabyAI's, relative to the agent's starting pose.
 # - Minigrid holds one object: pick_up is rejected while the agent carries something, drop
 #   needs the carried object, and a locked door opens only while its key is carried.
 # - Under partial observability `search` may name an object not seen yet; the other verbs need
@@ -121,9 +103,10 @@ VERB_OBJECT_TYPES: dict[str, tuple[str, ...]] = {
     "go_to": TARGET_TYPES,
     "pick_up": PICKABLE_TYPES,
     "drop": PICKABLE_TYPES,
-    "open": ("door",),
+    "open": ("door", "box"),
     "close": ("door",),
     "search": TARGET_TYPES,
+    "put_next": PICKABLE_TYPES,
 }
 """The object types each verb can take; any other pair is rejected even without a world."""
 
@@ -204,6 +187,9 @@ class _Phrase:
     carried_key_door: bool = False  # "the door I carry the key for"
     key_for_door: frozenset[str] | None = None  # door states of "the key for the locked door"
     unlock: bool = False  # the verb was "unlock": prefer a locked door
+    loc: str | None = None  # BabyAI location after the noun ("in front of you")
+    end: int = 0  # index of the word after the noun
+    target: _Phrase | None = None  # put_next: the object the first goes next to
 
 
 def _words(text: str) -> list[str]:
@@ -241,6 +227,7 @@ def _object_after(words: list[str], start: int, verb: str) -> _Phrase | None:
             if hint is not None and hint[0] is not None:  # a key opens the door of its own colour
                 color = hint[0]
             door_states = hint[1] if hint is not None and hint[0] is None else None
+            loc, used = _location_at(tail)
             return _Phrase(
                 verb=verb,
                 obj_type=obj_type,
@@ -249,6 +236,8 @@ def _object_after(words: list[str], start: int, verb: str) -> _Phrase | None:
                 nearest=nearest,
                 carried_key_door=obj_type == "door" and any(t in _CARRIED_KEY_WORDS for t in _clause(tail)),
                 key_for_door=door_states,
+                loc=loc,
+                end=j + 1 + used,
             )
         if w in _COLOR_WORDS:
             color = _COLOR_WORDS[w]
@@ -260,6 +249,34 @@ def _object_after(words: list[str], start: int, verb: str) -> _Phrase | None:
             return _Phrase(verb=verb, obj_type=None, color=color)
         elif w in _BARRIERS or (verb == "go_to" and w in _PLACES) or _verb_at(words, j) is not None:
             return None
+    return None
+
+
+_LOCATION_WORDS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("in", "front", "of", "you"), "front"),
+    (("behind", "you"), "behind"),
+    (("on", "your", "left"), "left"),
+    (("to", "your", "left"), "left"),
+    (("on", "your", "right"), "right"),
+    (("to", "your", "right"), "right"),
+)
+_NEXT_TO_WORDS: tuple[tuple[str, ...], ...] = (("next", "to"), ("near",), ("beside",), ("adjacent", "to"), ("close", "to"))
+
+
+def _location_at(tail: list[str]) -> tuple[str | None, int]:
+    """(location, words used) of a location phrase opening `tail`; (None, 0) if there is none."""
+    for phrase, loc in _LOCATION_WORDS:
+        if tuple(tail[: len(phrase)]) == phrase:
+            return loc, len(phrase)
+    return None, 0
+
+
+def _put_target(words: list[str], phrase: _Phrase) -> _Phrase | None:
+    """The second object of "put X next to Y" after the first object's phrase, if there is one."""
+    tail = words[phrase.end :]
+    for rel in _NEXT_TO_WORDS:
+        if tuple(tail[: len(rel)]) == rel:
+            return _object_after(words, phrase.end + len(rel), "go_to")
     return None
 
 
@@ -299,6 +316,10 @@ def _read_phrase(text: str, words: list[str]) -> _Phrase:
         saw_verb = True
         if not negated:
             phrase = _object_after(words, i + n, verb)
+            if phrase is not None and verb == "drop" and phrase.obj_type is not None:
+                target = _put_target(words, phrase)
+                if target is not None:
+                    return replace(phrase, verb="put_next", target=target)
             if phrase is not None:
                 return replace(phrase, unlock=True) if words[i] == "unlock" else phrase
         i += n
@@ -320,11 +341,13 @@ def _check_pair(text: str, phrase: _Phrase) -> None:
     if phrase.obj_type in allowed:
         return
     what = VERB_PHRASES[phrase.verb]
-    if phrase.verb in ("open", "close"):
-        reason = f"only doors can be {'opened' if phrase.verb == 'open' else 'closed'}, not a {phrase.obj_type}"
+    if phrase.verb == "open":
+        reason = f"only doors and boxes can be opened, not a {phrase.obj_type}"
+    elif phrase.verb == "close":
+        reason = f"only doors can be closed, not a {phrase.obj_type}"
         if phrase.obj_type == "box":
             reason += " (toggling a box in Minigrid replaces it with its contents)"
-    elif phrase.verb in ("pick_up", "drop"):
+    elif phrase.verb in ("pick_up", "drop", "put_next"):
         reason = f"a {phrase.obj_type} cannot be picked up or dropped; only {', '.join(PICKABLE_TYPES)} can"
     else:
         reason = f"cannot {what} a {phrase.obj_type}; targets are {', '.join(allowed)}"
@@ -378,6 +401,9 @@ def _candidates(text: str, phrase: _Phrase, world: WorldState, pool: list[WorldO
         objs = [o for o in objs if o.color == color]
     if phrase.states is not None:
         objs = [o for o in objs if o.state in phrase.states]
+    if phrase.loc is not None:
+        room = start_room(world)
+        objs = [o for o in objs if at_location(world, o.pos, phrase.loc, room)]
     return objs
 
 
@@ -436,12 +462,13 @@ def _resolve(text: str, phrase: _Phrase, world: WorldState, now: bool) -> Object
         if carried is not None:  # a later step may drop or pick up again what the agent holds now
             pool.append(WorldObject(type=carried.type, color=carried.color, pos=world.agent.pos))
     named = _candidates(text, phrase, world, pool)
-    if phrase.verb in ("open", "close") and named:
+    if phrase.verb in ("open", "close") and named and phrase.obj_type == "door":
         named = _door_ready(text, phrase, named, world, now)
     wanted = _named(phrase.obj_type, phrase.color)
     if not named:
         if phrase.verb == "search" and world.observability == "partial":
-            return ObjectRef(type=phrase.obj_type, color=phrase.color if phrase.obj_type in COLORED_TYPES else None)
+            color = phrase.color if phrase.obj_type in COLORED_TYPES else None
+            return ObjectRef(type=phrase.obj_type, color=color, loc=phrase.loc)
         known = sorted({_describe_obj(o) for o in world.objects if o.type == phrase.obj_type})
         hint = f"; known: {', '.join(known)}" if known else ""
         if phrase.verb != "search" and world.observability == "partial":
@@ -458,7 +485,24 @@ def _resolve(text: str, phrase: _Phrase, world: WorldState, now: bool) -> Object
         raise SubgoalParseError(
             text, f"ambiguous: {phrase.obj_type}s of {len(colors)} colours fit ({listed}); name the colour"
         )
-    return ObjectRef(type=phrase.obj_type, color=colors[0])
+    return ObjectRef(type=phrase.obj_type, color=colors[0], loc=phrase.loc)
+
+
+def _resolve_put(text: str, phrase: _Phrase, world: WorldState) -> tuple[ObjectRef, ObjectRef]:
+    """(object, target) of a put_next: the object carried or known (the executor fetches it first),
+    the target known."""
+    assert phrase.target is not None
+    carried = world.agent.carrying
+    if carried is not None and _matches_carried(phrase, carried):
+        obj = ObjectRef(type=carried.type, color=carried.color, loc=phrase.loc)
+    else:
+        obj = _resolve(text, replace(phrase, verb="go_to"), world, now=False)
+    return obj, _resolve(text, phrase.target, world, now=False)
+
+
+def _bare_ref(phrase: _Phrase) -> ObjectRef:
+    assert phrase.obj_type is not None
+    return ObjectRef(type=phrase.obj_type, color=phrase.color if phrase.obj_type in COLORED_TYPES else None, loc=phrase.loc)
 
 
 def parse_subgoal(text: str, world: WorldState | None = None, *, now: bool = True) -> Subgoal:
@@ -484,13 +528,19 @@ def parse_subgoal(text: str, world: WorldState | None = None, *, now: bool = Tru
         )
     phrase = _read_phrase(text, _words(text))
     _check_pair(text, phrase)
+    if phrase.target is not None:
+        _check_pair(text, phrase.target)
+    target: ObjectRef | None = None
     if world is None:
         if phrase.obj_type is None:
             raise SubgoalParseError(text, "say which object to drop (without a world the carried object is unknown)")
-        obj = ObjectRef(type=phrase.obj_type, color=phrase.color if phrase.obj_type in COLORED_TYPES else None)
+        obj = _bare_ref(phrase)
+        target = _bare_ref(phrase.target) if phrase.target is not None else None
+    elif phrase.verb == "put_next":
+        obj, target = _resolve_put(text, phrase, world)
     else:
         obj = _resolve(text, phrase, world, now)
-    return Subgoal(verb=phrase.verb, object=obj, text=canonical_text(phrase.verb, obj))
+    return Subgoal(verb=phrase.verb, object=obj, target=target, text=canonical_text(phrase.verb, obj, target))
 
 
 # ---------------------------------------------------------------------------------------------

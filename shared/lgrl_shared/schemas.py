@@ -6,9 +6,9 @@ boundary with a 422 that names the field, instead of deep inside a backend.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, field_validator, model_serializer, model_validator
 
 API_VERSION = "v1"
 
@@ -17,12 +17,14 @@ Color = Literal["red", "green", "blue", "purple", "yellow", "grey"]
 DoorState = Literal["open", "closed", "locked"]
 Direction = Literal["east", "south", "west", "north"]
 Observability = Literal["partial", "full"]
-Verb = Literal["go_to", "pick_up", "drop", "open", "close", "search"]
+Verb = Literal["go_to", "pick_up", "drop", "open", "close", "search", "put_next"]
+Location = Literal["front", "behind", "left", "right"]
 
 OBJECT_TYPES: tuple[str, ...] = ("key", "ball", "box", "door", "goal", "lava", "wall")
 COLORS: tuple[str, ...] = ("red", "green", "blue", "purple", "yellow", "grey")
 DIRECTIONS: tuple[str, ...] = ("east", "south", "west", "north")  # Minigrid agent_dir 0..3
-VERBS: tuple[str, ...] = ("go_to", "pick_up", "drop", "open", "close", "search")
+VERBS: tuple[str, ...] = ("go_to", "pick_up", "drop", "open", "close", "search", "put_next")
+LOCATIONS: tuple[str, ...] = ("front", "behind", "left", "right")
 
 MAX_GRID = 64
 MAX_OBJECTS = 512
@@ -52,11 +54,35 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ObjectRef(_Strict):
-    """An object named by type and colour; colour is null where the type has none (goal, lava, wall)."""
+class _OmitsNewNulls(_Strict):
+    """Leaves the optional fields added after v1's first release (`omitted_when_null`) out of
+    its JSON while they are null, so an answer without them is byte for byte what it was: older
+    clients (extra="forbid") still read it, and cache keys and golden files do not move."""
+
+    omitted_when_null: ClassVar[frozenset[str]] = frozenset()
+
+    @model_serializer(mode="wrap")
+    def _omit_new_nulls(self, handler: SerializerFunctionWrapHandler) -> dict:
+        data = handler(self)
+        for name in self.omitted_when_null:
+            if name in data and data[name] is None:
+                del data[name]
+        return data
+
+
+class ObjectRef(_OmitsNewNulls):
+    """An object named by type and colour; colour is null where the type has none (goal, lava, wall).
+
+    `loc` is BabyAI's location qualifier ("the ball in front of you"): it is relative to the
+    agent's pose at the start of the episode (WorldState.start) and holds only for objects of the
+    room the agent started in, as BabyAI's verifier reads it. Null for everything else.
+    """
+
+    omitted_when_null: ClassVar[frozenset[str]] = frozenset({"loc"})
 
     type: ObjectType
     color: Color | None = None
+    loc: Location | None = None
 
 
 class WorldObject(_Strict):
@@ -84,8 +110,17 @@ class AgentState(_Strict):
     carrying: ObjectRef | None = None
 
 
-class WorldState(_Strict):
+class AgentPose(_Strict):
+    """Where the agent stood and faced at one step (WorldState.start: the episode's first)."""
+
+    pos: Position
+    dir: Direction
+
+
+class WorldState(_OmitsNewNulls):
     """What the trainer knows of one episode at one step."""
+
+    omitted_when_null: ClassVar[frozenset[str]] = frozenset({"start"})
 
     env_id: str = Field(min_length=1, max_length=MAX_ID_CHARS)
     mission: str = Field(min_length=1, max_length=MAX_MISSION_CHARS)
@@ -95,6 +130,11 @@ class WorldState(_Strict):
     width: int = Field(ge=1, le=MAX_GRID)
     height: int = Field(ge=1, le=MAX_GRID)
     agent: AgentState
+    start: AgentPose | None = Field(
+        default=None,
+        description="the agent's pose at the episode's start: what BabyAI's 'in front of you / on your left / "
+        "behind you' are relative to; needed only for missions that use them",
+    )
     objects: list[WorldObject] = Field(default_factory=list, max_length=MAX_OBJECTS)
     cells: list[Annotated[str, Field(max_length=MAX_GRID)]] | None = Field(
         default=None,
@@ -129,12 +169,25 @@ class WorldState(_Strict):
         return [o for o in self.objects if tuple(o.pos) == tuple(pos)]
 
 
-class Subgoal(_Strict):
-    """One step of a plan. `text` is the canonical form (lgrl_shared.grammar.canonical_text)."""
+class Subgoal(_OmitsNewNulls):
+    """One step of a plan. `text` is the canonical form (lgrl_shared.grammar.canonical_text).
+
+    `target` is the second object of `put_next` ("put the red ball next to the blue key": object
+    red ball, target blue key) and null for every other verb.
+    """
+
+    omitted_when_null: ClassVar[frozenset[str]] = frozenset({"target"})
 
     verb: Verb
     object: ObjectRef
+    target: ObjectRef | None = None
     text: str = Field(min_length=1, max_length=MAX_TEXT_CHARS)
+
+    @model_validator(mode="after")
+    def _target_only_for_put_next(self) -> Subgoal:
+        if (self.verb == "put_next") != (self.target is not None):
+            raise ValueError("put_next needs a target object, and only put_next has one")
+        return self
 
 
 class PlanRequest(_Strict):
@@ -194,6 +247,10 @@ class PlanResponse(_Strict):
             raise ValueError("plan must hold at least the returned subgoal")
         return plan
 
+
+UNSUPPORTED_MISSION_ERROR = "unsupported_mission"
+"""PlanError.error (HTTP 422) for a mission the planner's grammar cannot read: its detail names the
+mission, the reason and the forms it knows. Permanent for that mission, so clients never retry it."""
 
 NO_PLAN_ERROR = "no plan"
 """PlanError.error when the planner understood the world and found no plan for it (say, the box

@@ -29,7 +29,8 @@ from pydantic import ValidationError
 
 from lgrl_shared.describe import describe
 from lgrl_shared.grammar import SubgoalParseError, parse_subgoal
-from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanResponse, Subgoal
+from lgrl_shared.missions import UnsupportedMission, parse_mission, unsupported_detail
+from lgrl_shared.schemas import NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse, Subgoal
 
 from lgrl_planner.backends.base import BackendError
 from lgrl_planner.backends.chain import BackendChain, ChainExhausted, build_chain
@@ -162,6 +163,13 @@ class PlannerService:
 
     def _prepare(self, request: PlanRequest) -> _Item | PlanError:
         t0 = time.perf_counter()
+        try:
+            parse_mission(request.world.mission)  # cached per mission text
+        except UnsupportedMission as exc:
+            # Refused before any backend, cache or trace: the same mission always gets the same
+            # answer, so there is nothing to decide, and nothing for a client to retry.
+            log.info("run %s: unsupported mission %r: %s", request.run_id, request.world.mission, exc.reason)
+            return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc), status=422)
         try:
             chain = self.chain_for(request.backend)
         except (ValueError, BackendError) as exc:

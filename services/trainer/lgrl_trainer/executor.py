@@ -13,6 +13,12 @@ What each subgoal asks for:
   drop: stand facing a free cell that blocks nothing still needed, then drop;
   search: under partial, walk until an unseen cell is in front (the view then grows); an object
     already known is looked at as by go_to.
+  put_next: pick the object up first if it is not carried, then stand facing a bare floor cell
+    next to a matching target, and drop.
+Objects with a BabyAI location ("the ball on your left") are those the episode's start put there
+(lgrl_trainer.locations). Before stepping forward the executor checks the cell in front on the
+live env: objects that move by themselves (Dynamic-Obstacles' balls) make it plan again rather
+than walk into them.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from minigrid.core.constants import DIR_TO_VEC
 
 from lgrl_shared.grammar import parse_mission
 from lgrl_shared.schemas import ObjectRef, Subgoal
+from lgrl_trainer.locations import StartLocations, mentions_location
 from lgrl_trainer.world import Observability, SeenMap, base_env
 
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, DONE = range(7)
@@ -88,17 +95,22 @@ class ScriptedExecutor:
     stuck: bool = False  # set when the last act found no way to do the subgoal
     _path: _Path | None = None
     _path_key: tuple | None = None
-    _mission_kind: str | None = None
+    _door_penalty: int = 0
+    locations: StartLocations = field(default_factory=StartLocations)
 
     def reset(self, env, obs: dict) -> None:
         self.seen.reset(env, obs["image"])
         self._path = None
         self._path_key = None
         self.stuck = False
+        mission = base_env(env).mission
         try:
-            self._mission_kind = parse_mission(base_env(env).mission).kind
+            parsed = parse_mission(mission)
+            goes_to_object = parsed.kind == "go_to" and not parsed.reaches_goal
         except ValueError:
-            self._mission_kind = None
+            goes_to_object = False
+        self._door_penalty = GO_TO_DOOR_PENALTY if goes_to_object else 0
+        self.locations.reset(env, needed=mentions_location(mission))
 
     def act(self, env, obs: dict, subgoal: Subgoal | None, plan: Sequence[Subgoal] = ()) -> int:
         """The next action for `subgoal`; `plan` (the remaining plan, first = subgoal) tells a drop
@@ -111,7 +123,10 @@ class ScriptedExecutor:
         state = (int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir))
         carrying = (u.carrying.type, u.carrying.color) if u.carrying is not None else None
         key = (subgoal.text, carrying, int(self.seen.seen.sum()) if self._partial else 0)
-        if self._path is None or key != self._path_key or not self._path.states or self._path.states[0] != state:
+        if (
+            self._path is None or key != self._path_key or not self._path.states or self._path.states[0] != state
+            or (self._path.actions and self._path.actions[0] == FORWARD and not _front_free(u))
+        ):
             self._path = self._plan(env, state, subgoal, plan)
             self._path_key = key
         self.stuck = self._path is None
@@ -131,19 +146,25 @@ class ScriptedExecutor:
         grid = _known_grid(env, self.seen if self._partial else None)
         carried = base_env(env).carrying
         key_color = carried.color if carried is not None and carried.type == "key" else None
-        door_penalty = GO_TO_DOOR_PENALTY if self._mission_kind == "go_to" else 0
+        door_penalty = self._door_penalty
         search = _Search(grid, key_color, door_penalty)
         verb, ref = subgoal.verb, subgoal.object
+        locs = self.locations
 
         if verb == "drop":
-            return search.drop_path(state, _needed_cells(grid, plan[1:] if plan else (), self._partial))
+            return search.drop_path(state, _needed_cells(grid, plan[1:] if plan else (), self._partial, locs))
+        if verb == "put_next":
+            if carried is not None and _fits(carried, ref, locs):
+                spots = _cells_next_to(grid, _matching_cells(grid, subgoal.target, locs=locs))
+                return self._path_to(grid, key_color, state, spots, [DROP])
+            verb = "pick_up"  # fetch it first
         if verb == "search":
-            targets = _matching_cells(grid, ref)
+            targets = _matching_cells(grid, ref, locs=locs)
             if not targets and self._partial:
                 return search.path(state, lambda f: grid.kind[f] == UNSEEN, final=[])
             verb = "go_to"  # known already (or full view): looking at it is searching it
         else:
-            targets = _matching_cells(grid, ref, verb)
+            targets = _matching_cells(grid, ref, verb, locs)
             if verb == "open" and key_color is not None:
                 # Holding a key means its locked door is the one to open; a closed door of the same
                 # colour nearer by is only on the way.
@@ -157,18 +178,41 @@ class ScriptedExecutor:
             "open": [TOGGLE],
             "close": [TOGGLE],
         }[verb]
-        path = search.path(state, targets.__contains__, final=final)
+        return self._path_to(grid, key_color, state, targets, final)
+
+    def _path_to(self, grid: _Grid, key_color: str | None, state: tuple[int, int, int], targets: set[int], final: list[int]) -> _Path | None:
+        """The cheapest way to face one of `targets`, then `final`."""
+        path = _Search(grid, key_color, self._door_penalty).path(state, targets.__contains__, final=final)
         if path is None and self._partial:
             # Seen across an unexplored patch: assume the unseen cells are free, go, and replan as
             # they come into view (a cell is always seen before the agent steps into it).
-            path = _Search(grid, key_color, door_penalty, through_unseen=True).path(state, targets.__contains__, final=final)
+            path = _Search(grid, key_color, self._door_penalty, through_unseen=True).path(state, targets.__contains__, final=final)
         return path
 
 
-def _matching_cells(grid: _Grid, ref: ObjectRef, verb: str = "go_to") -> set[int]:
+def _front_free(env) -> bool:
+    """The live cell in front can be walked into (or is a door, which the plan toggles first)."""
+    ax, ay = env.agent_pos
+    dx, dy = DIR_TO_VEC[env.agent_dir]
+    obj = env.grid.get(ax + dx, ay + dy)
+    return obj is None or obj.type == "door" or obj.can_overlap()
+
+
+def _fits(obj, ref: ObjectRef, locs: StartLocations | None) -> bool:
+    if obj is None or obj.type != ref.type or (ref.color is not None and obj.color != ref.color):
+        return False
+    return ref.loc is None or (locs is not None and locs.fits(obj, ref.loc))
+
+
+def _cells_next_to(grid: _Grid, cells: set[int]) -> set[int]:
+    """Bare floor cells 4-adjacent to any of `cells`: where a put_next can drop."""
+    return {n for c in cells for n in _neighbours(grid, c) if grid.kind[n] == FREE and grid.objs[n] is None}
+
+
+def _matching_cells(grid: _Grid, ref: ObjectRef, verb: str = "go_to", locs: StartLocations | None = None) -> set[int]:
     cells = set()
     for i, obj in enumerate(grid.objs):
-        if obj is None or obj.type != ref.type or (ref.color is not None and obj.color != ref.color):
+        if not _fits(obj, ref, locs):
             continue
         if verb == "open" and obj.type == "door" and obj.is_open:
             continue
@@ -178,12 +222,14 @@ def _matching_cells(grid: _Grid, ref: ObjectRef, verb: str = "go_to") -> set[int
     return cells
 
 
-def _needed_cells(grid: _Grid, later: Sequence[Subgoal], partial: bool) -> set[int]:
+def _needed_cells(grid: _Grid, later: Sequence[Subgoal], partial: bool, locs: StartLocations | None = None) -> set[int]:
     """Cells that must stay reachable after a drop: the objects of the later subgoals (and, when
     exploring is still to come, the unseen cells)."""
     needed: set[int] = set()
     for sg in later:
-        found = _matching_cells(grid, sg.object)
+        found = _matching_cells(grid, sg.object, locs=locs)
+        if sg.target is not None:
+            found |= _matching_cells(grid, sg.target, locs=locs)
         needed |= found
         if not found and partial:
             needed |= {i for i, k in enumerate(grid.kind) if k == UNSEEN}

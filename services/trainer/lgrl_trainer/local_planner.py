@@ -11,8 +11,9 @@ import time
 import uuid
 from collections.abc import Sequence
 
-from lgrl_planner.backends.rule import NoPlanError, rule_plan
-from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
+from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, rule_plan
+from lgrl_shared.missions import unsupported_detail
+from lgrl_shared.schemas import UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
 
 BACKEND = "rule"
 
@@ -38,6 +39,8 @@ class LocalPlanner:
         start = time.perf_counter()
         try:
             plan = rule_plan(req.world, req.history)
+        except UnsupportedMissionPlan as exc:
+            return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc.unsupported), status=422)
         except NoPlanError as exc:
             return PlanError(error="no_plan", detail=exc.reason, status=422)
         latency_ms = (time.perf_counter() - start) * 1000.0

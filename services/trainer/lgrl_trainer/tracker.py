@@ -43,8 +43,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lgrl_shared.schemas import MAX_HISTORY, Subgoal, WorldState
+from lgrl_shared.schemas import DIRECTIONS, MAX_HISTORY, AgentPose, Subgoal, WorldState
 from lgrl_trainer.completion import CompletionCheck
+from lgrl_trainer.locations import StartLocations, mentions_location
+from lgrl_trainer.missions import mission_supported
 from lgrl_trainer.rewards import REWARD_MODES, RewardConfig, RewardMode, mission_reward, subgoal_reward
 from lgrl_trainer.world import Observability, SeenMap, base_env, world_state
 
@@ -122,6 +124,9 @@ class SubgoalTracker:
         self._paid: set[tuple[str, str, str | None]] = set()
         self._mission = ""
         self._deferred: tuple[int, int] | None = None
+        self._start: AgentPose | None = None
+        self.locations = StartLocations()
+        """BabyAI's "in front of you" etc. of this episode, fixed at reset (lgrl_trainer.locations)."""
 
     # -- episode boundaries -------------------------------------------------------------------
 
@@ -152,6 +157,12 @@ class SubgoalTracker:
         self._paid = set()
         self._mission = str(env_u.mission).strip().lower()
         self._deferred: tuple[int, int] | None = None  # (i, n) of the mission-equal subgoal, paid on success
+        # The start pose goes to the planner only for missions that can name locations: in any
+        # other WorldState it would make equal situations of different episodes look different
+        # to the planner's cache.
+        located = self.planning and mentions_location(self._mission)
+        self._start = AgentPose(pos=(int(env_u.agent_pos[0]), int(env_u.agent_pos[1])), dir=DIRECTIONS[env_u.agent_dir]) if located else None
+        self.locations.reset(env_u, needed=located)
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -183,10 +194,10 @@ class SubgoalTracker:
         """What to send the planner now, under the configured observability."""
         env = self._bound(env)
         if self._partial:
-            return world_state(env, "partial", self._seen, env_id=self.env_id)
+            return world_state(env, "partial", self._seen, env_id=self.env_id, start=self._start)
         view = SeenMap()  # full grid; only the current view's `visible` flags come from it
         view.reset(env, self._image)
-        return world_state(env, "full", view, env_id=self.env_id)
+        return world_state(env, "full", view, env_id=self.env_id, start=self._start)
 
     def set_plan(self, subgoal: Subgoal, plan: Sequence[Subgoal] | None = None) -> bool:
         """Install the planner's answer: `subgoal` and the remaining plan starting with it.
@@ -205,7 +216,7 @@ class SubgoalTracker:
         plan = list(plan) if plan else [subgoal]
         if plan[0] != subgoal:
             raise ValueError(f"the plan must start with the subgoal {subgoal.text!r}, starts with {plan[0].text!r}")
-        check = CompletionCheck(subgoal)
+        check = CompletionCheck(subgoal, self._env, self.locations)
         self.planner_calls += 1
         self._plan = plan
         self._check = check
@@ -227,9 +238,14 @@ class SubgoalTracker:
         stop asking and keep the current subgoal, if any, for 4, 8, 16, ... steps of this episode,
         then ask again. Returns the number of steps deferred. Without this a world the planner
         cannot plan for would be sent to it on every single step."""
+        self.needs_plan = False
+        if not mission_supported(self._mission):
+            # The planner refused the mission itself (unsupported_mission): asking again later
+            # cannot help, so this episode goes on without subgoals. Returns 0: no retry.
+            self._retry_at = None
+            return 0
         self._failures += 1
         wait = min(4 * 2 ** (self._failures - 1), 256)
-        self.needs_plan = False
         self._retry_at = self.episode_steps + wait
         return wait
 
@@ -318,7 +334,7 @@ class SubgoalTracker:
     @staticmethod
     def _holds(check: CompletionCheck, env, image: np.ndarray) -> bool:
         # search reads the current view straight off the observation image (no mask to build)
-        return check.seen_in(env, image) if check.needs_view else check(env)
+        return check.seen_in(env, image) if check.needs_view else check.holds(env, image)
 
     def _bound(self, env):
         if env is None:

@@ -14,7 +14,7 @@ from minigrid.core.constants import DIR_TO_VEC, IDX_TO_COLOR, IDX_TO_OBJECT, STA
 from minigrid.core.world_object import WorldObj
 from minigrid.minigrid_env import MiniGridEnv
 
-from lgrl_shared.schemas import DIRECTIONS, AgentState, ObjectRef, WorldObject, WorldState
+from lgrl_shared.schemas import DIRECTIONS, AgentPose, AgentState, ObjectRef, WorldObject, WorldState
 
 Observability = Literal["partial", "full"]
 
@@ -112,11 +112,13 @@ def world_state(
     observability: Observability = "full",
     seen: SeenMap | None = None,
     env_id: str | None = None,
+    start: AgentPose | None = None,
 ) -> WorldState:
     """Snapshot of `env` as the wire's WorldState.
 
     `partial` needs the episode's SeenMap; `full` marks every cell known. `visible` on each object
-    comes from the SeenMap's current view when one is given.
+    comes from the SeenMap's current view when one is given. `start`: the agent's pose at the
+    episode's start (the tracker keeps it), for BabyAI's location qualifiers.
     """
     env_u = base_env(env)
     if observability == "partial" and seen is None:
@@ -147,6 +149,7 @@ def world_state(
         width=env_u.width,
         height=env_u.height,
         agent=AgentState(pos=(ax, ay), dir=DIRECTIONS[env_u.agent_dir], carrying=carried_ref(env)),
+        start=start,
         objects=objects,
         cells=["".join(r) for r in rows],
     )

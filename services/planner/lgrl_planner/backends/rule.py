@@ -9,6 +9,18 @@ object at a time, so whatever it holds is dropped before the next pick-up. Under
 object not seen yet becomes "search for ..." (the executor explores) followed by what would be
 done with it; a closed door that is the only way on to unexplored cells may be opened first.
 
+Missions (lgrl_shared.missions) are phases of tasks. Which tasks are done is read from the
+history of completed subgoals (a task is done by the first completed subgoal after the previous
+phase that carries it out); the plan is the plan for the first task still to do, followed by
+the final subgoal of each task after it. Further rules:
+- A door a pending `open` task names that already stands open is closed and opened again:
+  BabyAI counts only the toggle that opens it.
+- A locked door whose key is nowhere known, with boxes known, gets "open the box" first: keys
+  hide in boxes (KeyInBox, ObstructedMaze). A box a task names is never opened.
+- On the way to a goal square, closed doors are subgoals of their own ("open the red door"),
+  which tells the agent the way through MultiRoom-like mazes; elsewhere the executor opens them.
+- `put_next` picks the object up (after what clears the way to it), then puts it down.
+
 The plan is what the rule set believes remains, so its length is the n of the LGRL reward.
 """
 
@@ -18,7 +30,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from lgrl_shared.grammar import Mission, SubgoalParseError, make_subgoal, parse_mission
+from lgrl_shared.grammar import subgoal_of
+from lgrl_shared.locations import at_location, start_room
+from lgrl_shared.missions import Mission, Task, UnsupportedMission, parse_mission
 from lgrl_shared.schemas import ObjectRef, Subgoal, WorldObject, WorldState
 from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reachable
 
@@ -35,13 +49,41 @@ class NoPlanError(ValueError):
 
 
 def rule_plan(world: WorldState, history: Sequence[Subgoal]) -> list[Subgoal]:
-    """The remaining plan for `world`'s mission; raises NoPlanError."""
+    """The remaining plan for `world`'s mission; raises NoPlanError (UnsupportedMission, a
+    NoPlanError too, for a mission it cannot read)."""
     try:
         mission = parse_mission(world.mission)
-    except SubgoalParseError as exc:
-        raise NoPlanError(exc.reason) from exc
+    except UnsupportedMission as exc:
+        raise UnsupportedMissionPlan(exc) from exc
     _check_not_looping(history)
-    return _Planning.start(world).plan(mission)
+    return _Planning.start(world).plan(mission, pending_tasks(mission, history))
+
+
+class UnsupportedMissionPlan(NoPlanError):
+    """rule_plan's NoPlanError for a mission the grammar cannot read; `unsupported` says why."""
+
+    def __init__(self, unsupported: UnsupportedMission) -> None:
+        super().__init__(unsupported.reason)
+        self.unsupported = unsupported
+
+
+def pending_tasks(mission: Mission, history: Sequence[Subgoal]) -> list[Task]:
+    """The tasks not yet done, in the order they are to be done (current phase first)."""
+    start = 0
+    for p, phase in enumerate(mission.phases):
+        done_at: list[int] = []
+        pending: list[Task] = []
+        for task in phase:
+            at = next((i for i in range(start, len(history)) if task.done_by(history[i])), None)
+            if at is None:
+                pending.append(task)
+            else:
+                done_at.append(at)
+        if pending:
+            later = [t for ph in mission.phases[p + 1 :] for t in ph]
+            return pending + later
+        start = max(done_at) + 1
+    return []
 
 
 def _check_not_looping(history: Sequence[Subgoal]) -> None:
@@ -56,12 +98,17 @@ def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
     return obj.type == ref.type and (ref.color is None or obj.color == ref.color)
 
 
-def _ref(obj: WorldObject | ObjectRef) -> ObjectRef:
-    return ObjectRef(type=obj.type, color=obj.color)
+def _ref(obj: WorldObject | ObjectRef, loc: str | None = None) -> ObjectRef:
+    return ObjectRef(type=obj.type, color=obj.color, loc=loc)
 
 
-def _subgoal(verb: str, obj: WorldObject | ObjectRef) -> Subgoal:
-    return make_subgoal(verb, obj.type, obj.color)
+def _subgoal(verb: str, obj: WorldObject | ObjectRef, loc: str | None = None) -> Subgoal:
+    """The subgoal on `obj`; `loc` keeps a mission's location qualifier in its text."""
+    return subgoal_of(verb, _ref(obj, loc))
+
+
+def _final_subgoal(task: Task) -> Subgoal:
+    return subgoal_of(task.verb, task.object, task.target)
 
 
 @dataclass
@@ -72,8 +119,12 @@ class _Planning:
     pos: Pos
     carrying: ObjectRef | None
     partial: bool
+    world: WorldState
+    room: set[Pos] | None  # the room the agent started in (for BabyAI locations)
     steps: list[Subgoal] = field(default_factory=list)
     dropped: list[ObjectRef] = field(default_factory=list)  # put down by this plan, off the grid copy
+    explicit_doors: bool = False  # closed doors on the way are subgoals (goal missions)
+    keep: list[ObjectRef] = field(default_factory=list)  # descriptions of objects the tasks name
 
     @classmethod
     def start(cls, world: WorldState) -> _Planning:
@@ -82,21 +133,31 @@ class _Planning:
             pos=(int(world.agent.pos[0]), int(world.agent.pos[1])),
             carrying=world.agent.carrying,
             partial=world.observability == "partial",
+            world=world,
+            room=start_room(world),
         )
 
     # -- missions ---------------------------------------------------------------------------
 
-    def plan(self, mission: Mission) -> list[Subgoal]:
-        target = mission.target
-        if mission.kind == "pick_up" and self.carrying is not None and _matches(self.carrying, target):
-            return [_subgoal("pick_up", self.carrying)]  # done already; the tracker sees it complete
-        if mission.kind == "open":
+    def plan(self, mission: Mission, pending: list[Task]) -> list[Subgoal]:
+        """Steps for the first pending task, then the final subgoal of each later one. With
+        nothing pending the last task is planned again (GoToDoor's `done` needs it repeated)."""
+        self.keep = [t.object for t in mission.tasks] + [t.target for t in mission.tasks if t.target is not None]
+        task, later = (pending[0], pending[1:]) if pending else (mission.phases[-1][-1], [])
+        self.explicit_doors = task.object.type == "goal"
+        self._task(task)
+        return self.steps + [_final_subgoal(t) for t in later]
+
+    def _task(self, task: Task) -> None:
+        target = task.object
+        if task.verb == "open":
             self._open_mission(target)
-        elif mission.kind == "door_key":
-            self._reach_mission("go_to", target)
+        elif task.verb == "put_next":
+            self._put_mission(target, task.target)
+        elif task.verb == "pick_up" and self.carrying is not None and self._fits(self.carrying, target):
+            self.steps.append(_subgoal("pick_up", self.carrying, target.loc))  # done; the tracker sees it
         else:
-            self._reach_mission(mission.kind, target)
-        return self.steps
+            self._reach_mission(task.verb, target)
 
     def _reach_mission(self, verb: str, target: ObjectRef) -> None:
         obj = self._locate(target)
@@ -104,30 +165,64 @@ class _Planning:
             self._search_for(target, unlock_first=True)
             if verb == "pick_up":
                 self._hands_free()
-            self.steps.append(_subgoal(verb, target))
+            self.steps.append(subgoal_of(verb, target))
             return
         self._clear_way(obj)
         if verb == "pick_up":
             self._hands_free()
-        self.steps.append(_subgoal(verb, obj))
+        self.steps.append(_subgoal(verb, obj, target.loc))
+
+    def _put_mission(self, moved: ObjectRef, fixed: ObjectRef) -> None:
+        if self.carrying is not None and self._fits(self.carrying, moved):
+            held = self.carrying
+        else:
+            obj = self._locate(moved)
+            if obj is None:
+                self._search_for(moved, unlock_first=True)
+                self._hands_free()
+                self.steps.append(subgoal_of("pick_up", moved))
+                held = moved
+            else:
+                self._fetch(obj, 0)
+                held = _ref(obj, moved.loc)
+        self.carrying = held
+        if not self._known(fixed) and self.partial:
+            self.steps.append(subgoal_of("search", fixed))
+        self.steps.append(subgoal_of("put_next", _ref(held, moved.loc), fixed))
 
     def _open_mission(self, target: ObjectRef) -> None:
-        doors = [o for o in self._known(target) if o.state != "open"] or self._known(target)
+        known = self._known(target)
+        doors = [o for o in known if o.state != "open"]
         door = self._cheapest(doors)
+        if door is None and known:
+            # Already open but the task is not done: BabyAI counts only a toggle that opens it.
+            door = self._cheapest(known)
+            if door is not None:
+                self._clear_way(door)
+                self.steps.append(_subgoal("close", door, target.loc))
+                self.steps.append(_subgoal("open", door, target.loc))
+                return
         if door is None:
             self._search_for(target, unlock_first=False)
-            self.steps.append(_subgoal("open", target))
-            return
-        if door.state == "open":
-            self.steps.append(_subgoal("open", door))
+            self.steps.append(subgoal_of("open", target))
             return
         self._clear_way(door)
-        self._open(door)
+        self._open(door, loc=target.loc)
 
     # -- building blocks --------------------------------------------------------------------
 
+    def _fits(self, obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
+        """`obj` fits the description `ref`, its BabyAI location included."""
+        if not _matches(obj, ref):
+            return False
+        if ref.loc is None:
+            return True
+        if isinstance(obj, ObjectRef):  # carried: the description was resolved when it was picked up
+            return obj.loc == ref.loc or obj.loc is None
+        return at_location(self.world, obj.pos, ref.loc, self.room)
+
     def _known(self, ref: ObjectRef) -> list[WorldObject]:
-        return [o for o in self.grid.objects.values() if _matches(o, ref)]
+        return [o for o in self.grid.objects.values() if self._fits(o, ref)]
 
     def _cheapest(self, objs: list[WorldObject]) -> WorldObject | None:
         best: tuple[int, WorldObject] | None = None
@@ -154,10 +249,16 @@ class _Planning:
             way = cheapest_way(self.grid, self.pos, _pos(target))
             if way is None:
                 raise NoPlanError(f"the {target.color or ''} {target.type} at {list(target.pos)} cannot be reached")
-            if not way.obstacles:
+            closed = self._closed_door_on(way.cells) if self.explicit_doors else None
+            if not way.obstacles and closed is None:
                 if way.cells:
                     self.pos = way.cells[-1]
                 return
+            if closed is not None and (not way.obstacles or way.cells.index(closed) < way.cells.index(way.obstacles[0])):
+                door = self.grid.objects[closed]
+                self._clear_way(door, depth + 1)
+                self._open(door, depth + 1)
+                continue
             blocker = self.grid.objects[way.obstacles[0]]
             if blocker.type == "door":
                 self._clear_way(blocker, depth + 1)
@@ -166,11 +267,20 @@ class _Planning:
                 self._move_aside(blocker, depth + 1)
         raise NoPlanError(f"the way to the {target.color or ''} {target.type} does not clear")
 
-    def _open(self, door: WorldObject, depth: int = 0) -> None:
+    def _closed_door_on(self, cells: list[Pos]) -> Pos | None:
+        for c in cells:
+            obj = self.grid.objects.get(c)
+            if obj is not None and obj.type == "door" and obj.state == "closed":
+                return c
+        return None
+
+    def _open(self, door: WorldObject, depth: int = 0, loc: str | None = None) -> None:
         """Open a door the agent stands next to (fetching its key first if it is locked)."""
         if door.state == "locked" and not (self.carrying == ObjectRef(type="key", color=door.color)):
             key_ref = ObjectRef(type="key", color=door.color)
             key = self._locate(key_ref)
+            if key is None and key_ref not in self.dropped:
+                key = self._key_from_box(key_ref, depth)
             if key is None and key_ref in self.dropped:
                 # Put down earlier in this plan to free the hands (lies where it blocks nothing).
                 self.dropped.remove(key_ref)
@@ -185,8 +295,26 @@ class _Planning:
             else:
                 self._fetch(key, depth + 1)
             self._clear_way(door, depth + 1)
-        self.steps.append(_subgoal("open", door))
+        self.steps.append(_subgoal("open", door, loc))
         self.grid.open_door(_pos(door))
+
+    def _key_from_box(self, key_ref: ObjectRef, depth: int) -> WorldObject | None:
+        """A key that is nowhere known may hide in a box: open the cheapest box no task names, and
+        plan as if the key lay where the box stood. Under partial the reachable world is explored
+        first (the key may simply not be seen yet). None if there is no such box."""
+        if self.partial and frontier(self.grid, reachable(self.grid, self.pos)):
+            return None
+        boxes = [o for o in self.grid.objects.values() if o.type == "box" and not any(_matches(o, k) for k in self.keep)]
+        box = self._cheapest(boxes)
+        if box is None:
+            return None
+        self._clear_way(box, depth + 1)
+        self.steps.append(_subgoal("open", box))
+        key = WorldObject(type="key", color=key_ref.color, pos=box.pos)
+        self.grid.objects[_pos(box)] = key
+        self.grid.codes[box.pos[1]][box.pos[0]] = "K"
+        self.grid._recost(_pos(box))
+        return key
 
     def _fetch(self, obj: WorldObject, depth: int) -> None:
         self._clear_way(obj, depth)
@@ -225,6 +353,7 @@ class _Planning:
                 return
         if not frontier(self.grid, region):
             raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+
         door = self._exploration_door()
         if door is not None:
             self._clear_way(door)
@@ -288,4 +417,4 @@ def _phrase(ref: ObjectRef) -> str:
 
 def backend_identity() -> dict[str, Any]:
     """What identifies this backend's answers (for the planner service's cache key)."""
-    return {"backend": "rule", "version": 1}
+    return {"backend": "rule", "version": 2}
