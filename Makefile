@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval clean
+.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval coverage clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -47,6 +47,12 @@ scripted-eval: install
 	  $(BIN)/lgrl-trainer --log-level WARNING eval --env $(SCRIPTED_ENVS) --episodes 1000 --seed 0 \
 	    --agent scripted --observability $$o --json results/scripted_eval/$$o.json > results/scripted_eval/$$o.txt || exit 1; \
 	done
+
+# Issue 18's coverage table: every MiniGrid-/BabyAI- env, rule planner + scripted executor,
+# 100 episodes partial + 20 full per env, seeds from 10000. Resumable (per-env JSON under
+# results/coverage/envs/); about 40 min on 2 cores.
+coverage: install
+	$(BIN)/lgrl-trainer --log-level WARNING coverage --episodes 100 --full-episodes 20 --jobs 2 --out results/coverage
 
 docs-img: install
 	$(BIN)/python scripts/make_screenshot.py --out docs/img/trace-viewer.png

@@ -68,12 +68,27 @@ def unsupported_detail(exc: UnsupportedMission) -> dict[str, object]:
 
 
 @dataclass(frozen=True)
+class Desc:
+    """An object description of a mission: BabyAI's ObjDesc. A type of None is BabyAI's "object"
+    (any key, ball, box or door), a colour of None any colour; `loc` as in ObjectRef."""
+
+    type: str | None
+    color: str | None = None
+    loc: str | None = None
+
+    def concrete(self, fallback: str = "ball") -> ObjectRef:
+        """An ObjectRef for a subgoal; "object" becomes `fallback` (a search then looks for that
+        type first: any object that fits is as good, and the planner is asked again on the way)."""
+        return ObjectRef(type=self.type or fallback, color=self.color, loc=self.loc)
+
+
+@dataclass(frozen=True)
 class Task:
     """One action of a mission on an object description (a colour of None means any colour)."""
 
     verb: TaskVerb
-    object: ObjectRef
-    target: ObjectRef | None = None  # put_next: what the object goes next to
+    object: Desc
+    target: Desc | None = None  # put_next: what the object goes next to
 
     def done_by(self, subgoal: Subgoal) -> bool:
         """Whether completing `subgoal` carries out this task (the planner reads history with it)."""
@@ -99,7 +114,7 @@ class Mission:
         return "door_key" if self.form == "door_key" else self.phases[-1][-1].verb
 
     @property
-    def target(self) -> ObjectRef:
+    def target(self) -> Desc:
         """The last task's object."""
         return self.phases[-1][-1].object
 
@@ -108,13 +123,17 @@ class Mission:
         return self.target.type == "goal"
 
 
-def describes(desc: ObjectRef, obj: ObjectRef) -> bool:
+ANY_OBJECT_TYPES = ("key", "ball", "box", "door")
+
+
+def describes(desc: Desc, obj: ObjectRef) -> bool:
     """`obj` fits the description `desc` (same type, colour unless `desc` leaves it open, same location)."""
-    return obj.type == desc.type and (desc.color is None or obj.color == desc.color) and obj.loc == desc.loc
+    type_ok = obj.type in ANY_OBJECT_TYPES if desc.type is None else obj.type == desc.type
+    return type_ok and (desc.color is None or obj.color == desc.color) and obj.loc == desc.loc
 
 
 _C = "|".join(COLORS)
-_T = "key|ball|box|door"
+_T = "key|ball|box|door|object"
 _LOC_PHRASES = {"in front of you": "front", "behind you": "behind", "on your left": "left", "on your right": "right"}
 _LOC = "|".join(_LOC_PHRASES)
 _DESC_RE = re.compile(rf"^(?:the|a) (?:(?P<color>{_C}) )?(?P<type>{_T})(?: (?P<loc>{_LOC}))?$")
@@ -143,7 +162,7 @@ def normalize(text: str) -> str:
 
 
 def _goal() -> tuple[tuple[Task, ...], ...]:
-    return ((Task("go_to", ObjectRef(type="goal")),),)
+    return ((Task("go_to", Desc(type="goal")),),)
 
 
 def _fixed(form: str, m: re.Match[str]) -> tuple[tuple[Task, ...], ...]:
@@ -152,24 +171,25 @@ def _fixed(form: str, m: re.Match[str]) -> tuple[tuple[Task, ...], ...]:
     if form == "locked_room":
         key, door = m.group("key"), m.group("door")
         return (
-            (Task("pick_up", ObjectRef(type="key", color=key)),),
-            (Task("open", ObjectRef(type="door", color=door)),),
-            (Task("go_to", ObjectRef(type="goal")),),
+            (Task("pick_up", Desc(type="key", color=key)),),
+            (Task("open", Desc(type="door", color=door)),),
+            (Task("go_to", Desc(type="goal")),),
         )
     if form == "doors_in_order":
-        return tuple((Task("open", ObjectRef(type="door", color=m.group(k))),) for k in ("first", "second"))
+        return tuple((Task("open", Desc(type="door", color=m.group(k))),) for k in ("first", "second"))
     if form == "fetch":
-        return ((Task("pick_up", ObjectRef(type=m.group("type"), color=m.group("color"))),),)
-    obj = ObjectRef(type=m.group("t1"), color=m.group("c1"))
-    return ((Task("put_next", obj, ObjectRef(type=m.group("t2"), color=m.group("c2"))),),)
+        return ((Task("pick_up", Desc(type=m.group("type"), color=m.group("color"))),),)
+    obj = Desc(type=m.group("t1"), color=m.group("c1"))
+    return ((Task("put_next", obj, Desc(type=m.group("t2"), color=m.group("c2"))),),)
 
 
-def _desc(text: str) -> ObjectRef | None:
+def _desc(text: str) -> Desc | None:
     m = _DESC_RE.match(text)
     if m is None:
         return None
     loc = _LOC_PHRASES[m.group("loc")] if m.group("loc") else None
-    return ObjectRef(type=m.group("type"), color=m.group("color"), loc=loc)
+    obj_type = None if m.group("type") == "object" else m.group("type")
+    return Desc(type=obj_type, color=m.group("color"), loc=loc)
 
 
 def _action(text: str, mission: str) -> Task:
@@ -178,7 +198,7 @@ def _action(text: str, mission: str) -> Task:
             obj = _desc(text[len(prefix):])
             if obj is None:
                 break
-            if (verb == "open") != (obj.type == "door"):
+            if (verb == "open" and obj.type not in ("door", None)) or (verb == "pick_up" and obj.type == "door"):
                 raise UnsupportedMission(mission, f"{text!r}: only doors are opened, and doors are not picked up")
             return Task(verb, obj)
     if text.startswith("put ") and " next to " in text:

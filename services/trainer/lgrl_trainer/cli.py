@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("lgrl_trainer.bench", "throughput figures: env, rollout, training, planner"),
     "visualize": ("lgrl_trainer.visualize", "one episode as a GIF, the mission and the current subgoal on each frame"),
     "plot": ("lgrl_trainer.plot", "learning curves (mean and spread over seeds against frames) as PNG + CSV"),
+    "coverage": ("lgrl_trainer.coverage", "rule planner + scripted executor on every MiniGrid-/BabyAI- env: results/coverage/"),
     "soak": ("lgrl_trainer.soak", "load test: one planner, N trainer workers and a load generator; failures, latency, planner RSS"),
 }
 

@@ -32,7 +32,7 @@ from typing import Any
 
 from lgrl_shared.grammar import subgoal_of
 from lgrl_shared.locations import at_location, start_room
-from lgrl_shared.missions import Mission, Task, UnsupportedMission, parse_mission
+from lgrl_shared.missions import ANY_OBJECT_TYPES, Desc, Mission, Task, UnsupportedMission, parse_mission
 from lgrl_shared.schemas import ObjectRef, Subgoal, WorldObject, WorldState
 from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reachable
 
@@ -94,8 +94,13 @@ def _check_not_looping(history: Sequence[Subgoal]) -> None:
             raise NoPlanError(f"{sg.text!r} was completed {counts[sg.text]} times; the plan goes round in circles")
 
 
-def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
-    return obj.type == ref.type and (ref.color is None or obj.color == ref.color)
+_PICKABLE = ("key", "ball", "box")
+
+
+def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef | Desc) -> bool:
+    type_ok = obj.type in ANY_OBJECT_TYPES if ref.type is None else obj.type == ref.type
+    return type_ok and (ref.color is None or obj.color == ref.color)
+
 
 
 def _ref(obj: WorldObject | ObjectRef, loc: str | None = None) -> ObjectRef:
@@ -108,7 +113,8 @@ def _subgoal(verb: str, obj: WorldObject | ObjectRef, loc: str | None = None) ->
 
 
 def _final_subgoal(task: Task) -> Subgoal:
-    return subgoal_of(task.verb, task.object, task.target)
+    fallback = "door" if task.verb == "open" else "ball"
+    return subgoal_of(task.verb, task.object.concrete(fallback), task.target.concrete() if task.target else None)
 
 
 @dataclass
@@ -125,6 +131,7 @@ class _Planning:
     dropped: list[ObjectRef] = field(default_factory=list)  # put down by this plan, off the grid copy
     explicit_doors: bool = False  # closed doors on the way are subgoals (goal missions)
     keep: list[ObjectRef] = field(default_factory=list)  # descriptions of objects the tasks name
+    _opening_way: bool = False  # inside _open_way_to_unseen (it must not call itself)
 
     @classmethod
     def start(cls, world: WorldState) -> _Planning:
@@ -159,38 +166,42 @@ class _Planning:
         else:
             self._reach_mission(task.verb, target)
 
-    def _reach_mission(self, verb: str, target: ObjectRef) -> None:
-        obj = self._locate(target)
+    def _reach_mission(self, verb: str, target: Desc) -> None:
+        obj = self._locate(target, pickable=verb == "pick_up")
         if obj is None:
-            self._search_for(target, unlock_first=True)
+            self._search_for(target.concrete(), unlock_first=True)
             if verb == "pick_up":
                 self._hands_free()
-            self.steps.append(subgoal_of(verb, target))
+            self.steps.append(subgoal_of(verb, target.concrete()))
             return
         self._clear_way(obj)
         if verb == "pick_up":
             self._hands_free()
         self.steps.append(_subgoal(verb, obj, target.loc))
 
-    def _put_mission(self, moved: ObjectRef, fixed: ObjectRef) -> None:
+    def _put_mission(self, moved: Desc, fixed: Desc) -> None:
         if self.carrying is not None and self._fits(self.carrying, moved):
             held = self.carrying
         else:
-            obj = self._locate(moved)
+            obj = self._locate(moved, pickable=True)
             if obj is None:
-                self._search_for(moved, unlock_first=True)
+                self._search_for(moved.concrete(), unlock_first=True)
                 self._hands_free()
-                self.steps.append(subgoal_of("pick_up", moved))
-                held = moved
+                held = moved.concrete()
+                self.steps.append(subgoal_of("pick_up", held))
             else:
                 self._fetch(obj, 0)
                 held = _ref(obj, moved.loc)
         self.carrying = held
-        if not self._known(fixed) and self.partial:
-            self.steps.append(subgoal_of("search", fixed))
-        self.steps.append(subgoal_of("put_next", _ref(held, moved.loc), fixed))
+        known = self._known(fixed)
+        if not known and self.partial:
+            self.steps.append(subgoal_of("search", fixed.concrete()))
+        # A fixed object given as "a door" or "the object" is named by the one the plan would
+        # use when its colour is known; otherwise the description stands.
+        named = _ref(known[0], fixed.loc) if fixed.type is None and known else fixed.concrete("ball")
+        self.steps.append(subgoal_of("put_next", _ref(held, moved.loc), named))
 
-    def _open_mission(self, target: ObjectRef) -> None:
+    def _open_mission(self, target: Desc) -> None:
         known = self._known(target)
         doors = [o for o in known if o.state != "open"]
         door = self._cheapest(doors)
@@ -203,15 +214,15 @@ class _Planning:
                 self.steps.append(_subgoal("open", door, target.loc))
                 return
         if door is None:
-            self._search_for(target, unlock_first=False)
-            self.steps.append(subgoal_of("open", target))
+            self._search_for(target.concrete("door"), unlock_first=False)
+            self.steps.append(subgoal_of("open", target.concrete("door")))
             return
         self._clear_way(door)
         self._open(door, loc=target.loc)
 
     # -- building blocks --------------------------------------------------------------------
 
-    def _fits(self, obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
+    def _fits(self, obj: WorldObject | ObjectRef, ref: ObjectRef | Desc) -> bool:
         """`obj` fits the description `ref`, its BabyAI location included."""
         if not _matches(obj, ref):
             return False
@@ -221,8 +232,8 @@ class _Planning:
             return obj.loc == ref.loc or obj.loc is None
         return at_location(self.world, obj.pos, ref.loc, self.room)
 
-    def _known(self, ref: ObjectRef) -> list[WorldObject]:
-        return [o for o in self.grid.objects.values() if self._fits(o, ref)]
+    def _known(self, ref: ObjectRef | Desc, pickable: bool = False) -> list[WorldObject]:
+        return [o for o in self.grid.objects.values() if self._fits(o, ref) and (not pickable or o.type in _PICKABLE)]
 
     def _cheapest(self, objs: list[WorldObject]) -> WorldObject | None:
         best: tuple[int, WorldObject] | None = None
@@ -232,8 +243,8 @@ class _Planning:
                 best = (way.cost, obj)
         return best[1] if best else None
 
-    def _locate(self, ref: ObjectRef) -> WorldObject | None:
-        found = self._known(ref)
+    def _locate(self, ref: ObjectRef | Desc, pickable: bool = False) -> WorldObject | None:
+        found = self._known(ref, pickable)
         if not found:
             return None
         obj = self._cheapest(found)
@@ -304,17 +315,12 @@ class _Planning:
         first (the key may simply not be seen yet). None if there is no such box."""
         if self.partial and frontier(self.grid, reachable(self.grid, self.pos)):
             return None
-        boxes = [o for o in self.grid.objects.values() if o.type == "box" and not any(_matches(o, k) for k in self.keep)]
+        boxes = [o for o in self.grid.objects.values() if o.type == "box" and not self._kept(o)]
         box = self._cheapest(boxes)
         if box is None:
             return None
         self._clear_way(box, depth + 1)
-        self.steps.append(_subgoal("open", box))
-        key = WorldObject(type="key", color=key_ref.color, pos=box.pos)
-        self.grid.objects[_pos(box)] = key
-        self.grid.codes[box.pos[1]][box.pos[0]] = "K"
-        self.grid._recost(_pos(box))
-        return key
+        return self._open_box(box, key_ref.color)
 
     def _fetch(self, obj: WorldObject, depth: int) -> None:
         self._clear_way(obj, depth)
@@ -327,8 +333,40 @@ class _Planning:
         # Picked up and held until the hands are needed: then it is dropped where it blocks
         # nothing (the executor picks the cell), so on the planning grid it is simply gone. Held,
         # not dropped at once, because it may be just what is needed next (DoorKey's key lies in
-        # front of its door).
+        # front of its door). A box in the way while a locked door's key is missing is opened
+        # instead: it may hold that key (KeyInBox puts it in front of the door).
+        missing = self._missing_key_colors()
+        if obj.type == "box" and missing and not self._kept(obj):
+            self._clear_way(obj, depth)
+            self._open_box(obj, missing[0])
+            return
         self._fetch(obj, depth)
+
+    def _kept(self, obj: WorldObject) -> bool:
+        return any(_matches(obj, k) for k in self.keep)
+
+    def _missing_key_colors(self) -> list[str]:
+        """Colours of locked doors whose key is neither known, carried nor dropped by this plan."""
+        out = []
+        for o in self.grid.objects.values():
+            if o.type != "door" or o.state != "locked" or o.color in out:
+                continue
+            ref = ObjectRef(type="key", color=o.color)
+            if self.carrying == ref or ref in self.dropped or self._known(ref):
+                continue
+            out.append(o.color)
+        return out
+
+    def _open_box(self, box: WorldObject, key_color: str) -> WorldObject:
+        """`open the box` (the agent stands next to it); the plan goes on as if the key of
+        `key_color` lay where the box stood (the planner is asked again once the box is open)."""
+        self.steps.append(_subgoal("open", box))
+        key = WorldObject(type="key", color=key_color, pos=box.pos)
+        pos = _pos(box)
+        self.grid.objects[pos] = key
+        self.grid.codes[pos[1]][pos[0]] = "K"
+        self.grid._recost(pos)
+        return key
 
     def _hands_free(self) -> None:
         if self.carrying is not None:
@@ -352,7 +390,10 @@ class _Planning:
                 self.steps.append(_subgoal("search", ref))
                 return
         if not frontier(self.grid, region):
-            raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+            if not self._open_way_to_unseen():
+                raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+            self.steps.append(_subgoal("search", ref))
+            return
 
         door = self._exploration_door()
         if door is not None:
@@ -360,6 +401,28 @@ class _Planning:
             self.steps.append(_subgoal("open", door))
             self.grid.open_door(_pos(door))
         self.steps.append(_subgoal("search", ref))
+
+    def _open_way_to_unseen(self) -> bool:
+        """Nothing is left to explore without dealing with an obstacle: clear the cheapest way to
+        the nearest unseen cell (unlock a door, move an object aside). False if there is none, or
+        when clearing it would need this very search again (a key behind the door it locks)."""
+        if self._opening_way:
+            return False
+        unseen = [(x, y) for y, row in enumerate(self.grid.codes) for x, c in enumerate(row) if c == "?"]
+        unseen.sort(key=lambda c: abs(c[0] - self.pos[0]) + abs(c[1] - self.pos[1]))
+        for cell in unseen[:8]:
+            way = cheapest_way(self.grid, self.pos, cell)
+            if way is None or not way.obstacles:
+                continue
+            self._opening_way = True
+            try:
+                self._clear_way(WorldObject(type="wall", pos=cell))
+            except NoPlanError:
+                return False
+            finally:
+                self._opening_way = False
+            return True
+        return False
 
     def _leads_to_unseen(self, door: WorldObject) -> bool:
         return any(self.grid.code(n) == "?" for n in self.grid.neighbours(_pos(door)))
