@@ -271,6 +271,11 @@ class _Planning:
                 self._open(door, depth + 1)
                 continue
             blocker = self.grid.objects[way.obstacles[0]]
+            if self.explicit_doors and blocker.type == "ball":
+                # A ball on the way to a goal square is a moving obstacle (Dynamic-Obstacles, whose
+                # agent cannot even pick up): the executor waits for it to move on.
+                self.pos = way.cells[-1] if way.cells else self.pos
+                return
             if blocker.type == "door":
                 self._clear_way(blocker, depth + 1)
                 self._open(blocker, depth + 1)
@@ -383,16 +388,19 @@ class _Planning:
             # A locked door hides part of the world; the target is most likely behind it (as in
             # KeyCorridor and UnlockPickup), so the door is opened before exploring elsewhere.
             locked = [o for o in self.grid.objects.values() if o.type == "door" and o.state == "locked"]
-            door = self._cheapest(locked)
+            # A door whose key is at hand (known, carried, put down) first: UnlockToUnlock hides
+            # the second door's key behind the first door.
+            missing = set(self._missing_key_colors())
+            door = self._cheapest([o for o in locked if o.color not in missing]) or self._cheapest(locked)
             if door is not None and self._leads_to_unseen(door):
                 self._clear_way(door)
                 self._open(door)
-                self.steps.append(_subgoal("search", ref))
+                self.steps.append(subgoal_of("search", ref))
                 return
         if not frontier(self.grid, region):
             if not self._open_way_to_unseen():
                 raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
-            self.steps.append(_subgoal("search", ref))
+            self.steps.append(subgoal_of("search", ref))
             return
 
         door = self._exploration_door()
@@ -400,7 +408,7 @@ class _Planning:
             self._clear_way(door)
             self.steps.append(_subgoal("open", door))
             self.grid.open_door(_pos(door))
-        self.steps.append(_subgoal("search", ref))
+        self.steps.append(subgoal_of("search", ref))
 
     def _open_way_to_unseen(self) -> bool:
         """Nothing is left to explore without dealing with an obstacle: clear the cheapest way to
