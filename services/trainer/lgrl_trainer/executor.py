@@ -44,6 +44,7 @@ FREE, CLOSED, LOCKED, BLOCKED, UNSEEN = range(5)
 GO_TO_DOOR_PENALTY = 50
 DOOR_NEAR_DROP_PENALTY = 4  # a dropped object next to a door narrows the way through it
 CUT_OFF_DROP_PENALTY = 6  # a drop that cuts cells off the agent's region, none of them needed
+AVOID_DROP_PENALTY = 1000  # dropping an object back where it was picked up (it lay in the way there)
 
 
 @dataclass
@@ -96,12 +97,14 @@ class ScriptedExecutor:
     _path: _Path | None = None
     _path_key: tuple | None = None
     _door_penalty: int = 0
+    _picked_from: int | None = None  # the cell the carried object was picked up from
     locations: StartLocations = field(default_factory=StartLocations)
 
     def reset(self, env, obs: dict) -> None:
         self.seen.reset(env, obs["image"])
         self._path = None
         self._path_key = None
+        self._picked_from = None
         self.stuck = False
         mission = base_env(env).mission
         try:
@@ -134,7 +137,11 @@ class ScriptedExecutor:
             self._path = None
             return LEFT
         self._path.states.pop(0)
-        return self._path.actions.pop(0)
+        action = self._path.actions.pop(0)
+        if action == PICKUP:
+            dx, dy = DIR_TO_VEC[state[2]]
+            self._picked_from = (state[1] + int(dy)) * u.width + state[0] + int(dx)
+        return action
 
     # -- planning ---------------------------------------------------------------------------
 
@@ -152,7 +159,9 @@ class ScriptedExecutor:
         locs = self.locations
 
         if verb == "drop":
-            return search.drop_path(state, _needed_cells(grid, plan[1:] if plan else (), self._partial, locs))
+            # Not back where it was picked up from: it was moved because it lay in the way there.
+            avoid = {self._picked_from} if self._picked_from is not None else set()
+            return search.drop_path(state, _needed_cells(grid, plan[1:] if plan else (), self._partial, locs), avoid)
         if verb == "put_next":
             if carried is not None and _fits(carried, ref, locs):
                 spots = _cells_next_to(grid, _matching_cells(grid, subgoal.target, locs=locs))
@@ -165,6 +174,8 @@ class ScriptedExecutor:
             verb = "go_to"  # known already (or full view): looking at it is searching it
         else:
             targets = _matching_cells(grid, ref, verb, locs)
+            if verb == "pick_up" and len(targets) > 1:
+                targets = _nearest_to_later(grid, targets, ref, plan[1:] if plan else (), locs)
             if verb == "open" and key_color is not None:
                 # Holding a key means its locked door is the one to open; a closed door of the same
                 # colour nearer by is only on the way.
@@ -188,6 +199,25 @@ class ScriptedExecutor:
             # they come into view (a cell is always seen before the agent steps into it).
             path = _Search(grid, key_color, self._door_penalty, through_unseen=True).path(state, targets.__contains__, final=final)
         return path
+
+
+def _nearest_to_later(grid: _Grid, targets: set[int], ref: ObjectRef, later: Sequence[Subgoal], locs) -> set[int]:
+    """Of several objects that fit a pick-up, those nearest the objects of the later subgoals.
+
+    The subgoal language names an object by type and colour only; when the planner moves a
+    green ball aside from a door while another green ball lies nearer (ObstructedMaze), the
+    one meant is the one next to what the plan goes on to (the door)."""
+    w = grid.width
+    later_cells = {c for sg in later if (sg.object.type, sg.object.color) != (ref.type, ref.color)
+                   for c in _matching_cells(grid, sg.object, locs=locs)}
+    if not later_cells:
+        return targets
+
+    def dist(c: int) -> int:
+        return min(abs(c % w - o % w) + abs(c // w - o // w) for o in later_cells)
+
+    best = min(dist(c) for c in targets)
+    return {c for c in targets if dist(c) == best}
 
 
 def _front_free(env) -> bool:
@@ -311,8 +341,9 @@ class _Search:
                 return self._way(start, s, final)
         return None
 
-    def drop_path(self, start: tuple[int, int, int], needed: set[int]) -> _Path | None:
-        """The cheapest state facing a free cell where the carried object blocks nothing needed."""
+    def drop_path(self, start: tuple[int, int, int], needed: set[int], avoid: set[int] = frozenset()) -> _Path | None:
+        """The cheapest state facing a free cell where the carried object blocks nothing needed
+        (a cell of `avoid` only when there is no other)."""
         g = self.grid
         region = _region(g, start[1] * g.width + start[0], blocked=None)
         best: tuple[int, tuple[int, int, int]] | None = None
@@ -321,7 +352,7 @@ class _Search:
                 break
             if front is None or g.kind[front] != FREE or g.objs[front] is not None:
                 continue  # only bare floor: not a door, not the goal, not unseen
-            score = cost + self._drop_penalty(s, front, region, needed)
+            score = cost + self._drop_penalty(s, front, region, needed) + (AVOID_DROP_PENALTY if front in avoid else 0)
             if score < (1 << 20) and (best is None or score < best[0]):
                 best = (score, s)
         return self._way(start, best[1], [DROP]) if best is not None else None
