@@ -25,10 +25,17 @@ def _chosen(argv: list[str]) -> str | None:
     return next((a for a in argv if a in SUBCOMMANDS), None)
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse's errors as one line on stderr, exit code 2 (its default prints the usage first)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]  (NoReturn in typeshed)
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; only the chosen subcommand's module is imported (torch is slow to import)."""
     chosen = _chosen(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="lgrl-trainer", description="LGRL trainer worker: train, evaluate, benchmark and replay agents."
     )
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -54,9 +61,19 @@ def configure_logging(level: str | int, process: str = "") -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lgrl_trainer.usage import EXIT_USAGE, UsageError
+
     args = build_parser(argv).parse_args(argv)
-    configure_logging(args.log_level)
-    return int(importlib.import_module(args._module).run(args) or 0)
+    try:
+        configure_logging(args.log_level)
+    except ValueError:
+        print(f"lgrl-trainer: error: unknown --log-level {args.log_level!r}; use DEBUG, INFO, WARNING or ERROR", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except UsageError as exc:  # the user's mistake: one line, no traceback
+        print(f"lgrl-trainer {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ from lgrl_trainer.executor import ScriptedExecutor
 from lgrl_trainer.observation import install_fast_obs
 from lgrl_trainer.planning import Planner
 from lgrl_trainer.tracker import SubgoalTracker
+from lgrl_trainer.usage import UsageError, check_env_ids, check_plannable, check_run_dir
 
 log = logging.getLogger(__name__)
 
@@ -249,30 +250,28 @@ def to_json(summaries: list[EvalSummary]) -> dict:
     return rows[0] if len(rows) == 1 else {"results": rows}
 
 
-def run(args: argparse.Namespace) -> int:
-    from lgrl_trainer.config import resolve_env_id
-
-    try:
-        env_ids = [resolve_env_id(e.strip()) for e in args.env.split(",") if e.strip()]
-    except (KeyError, ValueError) as exc:
-        print(f"lgrl-trainer eval: {exc}", file=sys.stderr)
-        return 2
-    from lgrl_trainer.config import ENV_ALIASES
-
-    unknown = [e for e in env_ids if e not in gym.registry]
-    if unknown:
-        print(f"lgrl-trainer eval: unknown env {', '.join(unknown)}; use a gymnasium id "
-              f"(MiniGrid-..., BabyAI-...) or a short name: {', '.join(sorted(ENV_ALIASES))}", file=sys.stderr)
-        return 2
-    if not env_ids:
-        print("lgrl-trainer eval: --env names no env", file=sys.stderr)
-        return 2
+def check_args(args: argparse.Namespace) -> list[str]:
+    """The env ids to evaluate; UsageError (one line, exit 2) for what the user got wrong,
+    including envs whose missions the planner cannot read when subgoals are needed."""
+    env_ids = check_env_ids(args.env.split(","))
     if args.episodes < 1:
-        print("lgrl-trainer eval: --episodes must be at least 1", file=sys.stderr)
-        return 2
+        raise UsageError("--episodes must be at least 1")
     if args.batch < 1 or (args.batch > 1 and not args.checkpoint):
-        print("lgrl-trainer eval: --batch must be at least 1, and above 1 only with --checkpoint", file=sys.stderr)
-        return 2
+        raise UsageError("--batch must be at least 1, and above 1 only with --checkpoint")
+    if args.checkpoint:
+        from lgrl_trainer.checkpoint import read_run_file
+        from lgrl_trainer.config import uses_subgoals
+
+        method = read_run_file(check_run_dir(args.checkpoint, checkpoint=True))["settings"].get("method", "base")
+        if uses_subgoals(method):
+            check_plannable(env_ids)
+    else:  # the scripted agent follows the planner's subgoals
+        check_plannable(env_ids)
+    return env_ids
+
+
+def run(args: argparse.Namespace) -> int:
+    env_ids = check_args(args)
     planner = make_planner(args.planner_url)
     summaries = []
     try:

@@ -45,6 +45,7 @@ from lgrl_trainer.ppo import PPO
 from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
 from lgrl_trainer.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
+from lgrl_trainer.usage import UsageError, check_env_ids, check_plannable
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
 log = logging.getLogger(__name__)
@@ -135,6 +136,15 @@ def _config_from_dict(d: dict) -> TrainConfig:
     model, ppo = ModelConfig(**{"text_layout": LEGACY_TEXT_LAYOUT, **d.pop("model")}), PPOConfig(**d.pop("ppo"))
     d.pop("frames_per_update", None), d.pop("num_updates", None)
     return TrainConfig(model=model, ppo=ppo, **d)
+
+
+def check_up_front(cfg: TrainConfig) -> None:
+    """Before a run dir is written: the envs exist, and with a subgoal method the planner reads
+    their missions (UsageError naming the env and why otherwise)."""
+    envs = list(dict.fromkeys([*cfg.envs, *cfg.curriculum]))
+    check_env_ids(envs)
+    if uses_subgoals(cfg.method):
+        check_plannable(envs)
 
 
 def build_model(cfg: TrainConfig) -> ACModel:
@@ -355,7 +365,7 @@ def window_means(eps: deque[Episode]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
-    if args.resume:
+    if args.resume and (run_dir / "run.json").exists():
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
         # What may change on resume, when given: the budget, the stop rules (target, stage budget),
@@ -365,15 +375,16 @@ def run(args: argparse.Namespace) -> int:
                  "curriculum_stage_frames": args.curriculum_stage_frames}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None})
         run_id = info["run_id"]
+    elif args.resume:
+        raise UsageError(f"--resume: {run_dir} is not a run directory (no run.json); train without --resume first")
     else:
         if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
-            log.error("%s already holds a run: pass --resume to continue it, or choose another --run-dir", run_dir)
-            return 2
+            raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose another --run-dir")
         try:
             cfg = config_from_args(args)
         except ValueError as exc:  # settings that do not fit together: say which, no traceback
-            log.error("lgrl-trainer train: %s", exc)
-            return 2
+            raise UsageError(str(exc)) from None
+        check_up_front(cfg)
         run_id = new_run_id()
         write_run_file(run_dir, run_id, cfg.to_dict())
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
