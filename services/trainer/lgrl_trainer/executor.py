@@ -170,7 +170,11 @@ class ScriptedExecutor:
         if verb == "search":
             targets = _matching_cells(grid, ref, locs=locs)
             if not targets and self._partial:
-                return search.path(state, lambda f: grid.kind[f] == UNSEEN, final=[])
+                # Exploring opens a door only when nothing else is left to see: BabyAI's strict
+                # levels fail on a door toggled out of turn, and the planner names the door to
+                # open when exploring needs one.
+                explore = _Search(grid, key_color, GO_TO_DOOR_PENALTY)
+                return explore.path(state, lambda f: grid.kind[f] == UNSEEN, final=[])
             verb = "go_to"  # known already (or full view): looking at it is searching it
         else:
             targets = _matching_cells(grid, ref, verb, locs)
