@@ -180,8 +180,21 @@ class _Planning:
         self.steps.append(_subgoal(verb, obj, target.loc))
 
     def _put_mission(self, moved: Desc, fixed: Desc) -> None:
+        fixed_obj = self._locate(fixed) if self._known(fixed) else None
+        if fixed_obj is not None:
+            way = cheapest_way(self.grid, self.pos, _pos(fixed_obj))
+            if way is not None and way.obstacles:
+                # Clear the way to where it goes first: that may need the hands (and puts down
+                # what they hold, to be picked up again below).
+                self._clear_way(fixed_obj)
+        put_down = next((r for r in self.dropped if self._fits(r, moved)), None)
         if self.carrying is not None and self._fits(self.carrying, moved):
             held = self.carrying
+        elif put_down is not None:
+            self.dropped.remove(put_down)
+            self._hands_free()
+            self.steps.append(subgoal_of("pick_up", put_down))
+            held = put_down
         else:
             obj = self._locate(moved, pickable=True)
             if obj is None:
