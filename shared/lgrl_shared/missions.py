@@ -18,12 +18,13 @@ Forms read (after lower-casing and collapsing spaces; a final full stop is ignor
               before it); DoorKey's "use the key to open the door and then get to the goal";
               LockedRoom's "get the C key from the C room, unlock the C door and go to the goal";
               RedBlueDoors' "open the C door then the C door"; Fetch's "[go] get / [go] fetch /
-              you must fetch a C TYPE"; PutNear's "put the C TYPE near the C TYPE".
+              you must fetch a C TYPE"; PutNear's "put the C TYPE near the C TYPE"; Memory's "go
+              to the matching object at the end of the hallway" (the object like the cue seen at
+              the start, ahead of the start: the planner names it once it has seen the cue).
 
 Anything else raises UnsupportedMission, whose reason names these forms (KNOWN_FORMS): the planner
 answers it with HTTP 422 `unsupported_mission`, and the trainer refuses the env up front.
-Minigrid's Memory ("go to the matching object at the end of the hallway") names no object, and
-Playground has no mission at all: both are refused with their own reason.
+Playground has no mission at all: it is refused with its own reason.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ KNOWN_FORMS: tuple[str, ...] = (
     "open the COLOUR door then the COLOUR door",
     "[go] get | [go] fetch | you must fetch a COLOUR TYPE",
     "put the COLOUR TYPE near the COLOUR TYPE",
+    "go to the matching object at the end of the hallway",
 )
 """The mission forms the planners understand, as quoted in a refusal."""
 
@@ -150,11 +152,8 @@ _FIXED: list[tuple[str, re.Pattern[str]]] = [
     ("put_near", re.compile(
         rf"^put the (?P<c1>{_C}) (?P<t1>key|ball|box) near the (?P<c2>{_C}) (?P<t2>key|ball|box)$")),
 ]
-_REFUSED: list[tuple[re.Pattern[str], str]] = [
-    (re.compile(r"^go to the matching object at the end of the hallway$"),
-     "the mission names no object: it asks to remember the object seen at the start, and the subgoal "
-     "language names objects by type and colour only (cue and answer are the same colour)"),
-]
+_MEMORY_RE = re.compile(r"^go to the matching object at the end of the hallway$")
+_REFUSED: list[tuple[re.Pattern[str], str]] = []
 
 
 def normalize(text: str) -> str:
@@ -234,11 +233,26 @@ def parse_mission(text: str) -> Mission:
             raise UnsupportedMission(text, reason)
     if _GOAL_RE.match(norm):
         return Mission(phases=_goal(), form="goal")
+    if _MEMORY_RE.match(norm):
+        # Memory: the object like the one seen at the start (the cue, behind or beside the
+        # start), ahead at the end of the hallway. The planner names it once the cue is seen.
+        return Mission(phases=((Task("go_to", Desc(type=None, loc="front")),),), form="memory")
     for form, pattern in _FIXED:
         m = pattern.match(norm)
         if m is not None:
             return Mission(phases=_fixed(form, m), form=form)
     return Mission(phases=_babyai(norm, text), form="babyai")
+
+
+def uses_start_pose(mission: str) -> bool:
+    """Whether planning `mission` needs the agent's starting pose (a location, or Memory's cue)."""
+    try:
+        parsed = parse_mission(mission)
+    except UnsupportedMission:
+        return False
+    return parsed.form == "memory" or any(
+        t.object.loc is not None or (t.target is not None and t.target.loc is not None) for t in parsed.tasks
+    )
 
 
 def location_phrase(loc: str | None) -> str:

@@ -174,7 +174,12 @@ class ScriptedExecutor:
                 # levels fail on a door toggled out of turn, and the planner names the door to
                 # open when exploring needs one.
                 explore = _Search(grid, key_color, GO_TO_DOOR_PENALTY)
-                return explore.path(state, lambda f: grid.kind[f] == UNSEEN, final=[])
+                w = grid.width
+                if ref.loc is None:
+                    return explore.path(state, lambda f: grid.kind[f] == UNSEEN, final=[])
+                # "search for the key behind you": only that side of the start is explored
+                # (Memory's cue lies behind the start, the answer ahead, next to a trap).
+                return explore.path(state, lambda f: grid.kind[f] == UNSEEN and locs.at(ref.loc, (f % w, f // w)), final=[])
             verb = "go_to"  # known already (or full view): looking at it is searching it
         else:
             targets = _matching_cells(grid, ref, verb, locs)

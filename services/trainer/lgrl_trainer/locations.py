@@ -11,6 +11,7 @@ own (RoomGrid.room_from_pos) where the env has rooms, else a flood fill bounded 
 from __future__ import annotations
 
 from lgrl_shared.locations import in_half_plane
+from lgrl_shared.missions import uses_start_pose
 from lgrl_shared.schemas import LOCATIONS
 from lgrl_trainer.world import base_env
 
@@ -44,6 +45,8 @@ class StartLocations:
 
     def __init__(self) -> None:
         self.ids: dict[str, set[int]] = {loc: set() for loc in LOCATIONS}
+        self.start: tuple[int, int] = (0, 0)
+        self.facing: tuple[int, int] = (1, 0)
 
     def reset(self, env, needed: bool = True) -> None:
         """Snapshot at the episode's start; with `needed` False (no mission word for a location)
@@ -56,6 +59,7 @@ class StartLocations:
         inside = _room_test(env)
         start = (int(env.agent_pos[0]), int(env.agent_pos[1]))
         facing = _DIR_VEC[int(env.agent_dir)]
+        self.start, self.facing = start, facing
         w = env.width
         for i, obj in enumerate(env.grid.grid):
             if obj is None or obj.type == "wall":
@@ -71,8 +75,11 @@ class StartLocations:
         """`obj` (a WorldObj) lies at `loc` as the episode's start fixed it (True for no location)."""
         return loc is None or (obj is not None and id(obj) in self.ids[loc])
 
+    def at(self, loc: str, pos: tuple[int, int]) -> bool:
+        """A cell lies on the `loc` side of the starting pose (no room test: for exploring)."""
+        return in_half_plane(loc, self.start, self.facing, pos)
+
 
 def mentions_location(mission: str) -> bool:
-    """Whether a mission may use a location qualifier (all of them end in "you" or "your ...")."""
-    text = mission.lower()
-    return " you" in text
+    """Whether a mission's planning uses the starting pose (lgrl_shared.missions.uses_start_pose)."""
+    return uses_start_pose(mission)

@@ -151,9 +151,24 @@ class _Planning:
         nothing pending the last task is planned again (GoToDoor's `done` needs it repeated)."""
         self.keep = [t.object for t in mission.tasks] + [t.target for t in mission.tasks if t.target is not None]
         task, later = (pending[0], pending[1:]) if pending else (mission.phases[-1][-1], [])
+        if mission.form == "memory":
+            cue = self._memory_cue()
+            if cue is None:  # not seen yet: it lies behind the start (or beside it, then in view)
+                self.steps.append(subgoal_of("search", ObjectRef(type="key", loc="behind")))
+                return self.steps + [subgoal_of("go_to", ObjectRef(type="key", loc="front"))]
+            task = Task("go_to", Desc(type=cue.type, color=cue.color, loc="front"))
         self.explicit_doors = task.object.type == "goal"
         self._task(task)
         return self.steps + [_final_subgoal(t) for t in later]
+
+    def _memory_cue(self) -> WorldObject | None:
+        """Memory's cue: a key or ball known that does not lie ahead of the start."""
+        if self.world.start is None:
+            return None
+        for o in self.grid.objects.values():
+            if o.type in ("key", "ball") and not at_location(self.world, o.pos, "front", None):
+                return o
+        return None
 
     def _task(self, task: Task) -> None:
         target = task.object
