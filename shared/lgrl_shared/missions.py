@@ -116,9 +116,11 @@ class Mission:
         return "door_key" if self.form == "door_key" else self.phases[-1][-1].verb
 
     @property
-    def target(self) -> Desc:
-        """The last task's object."""
-        return self.phases[-1][-1].object
+    def target(self) -> ObjectRef | Desc:
+        """The last task's object, as an ObjectRef where its type is known (BabyAI's "object"
+        stays a Desc)."""
+        desc = self.phases[-1][-1].object
+        return desc if desc.type is None else desc.concrete()
 
     @property
     def reaches_goal(self) -> bool:
@@ -147,7 +149,7 @@ _FIXED: list[tuple[str, re.Pattern[str]]] = [
     ("door_key", re.compile(r"^use the key to open the door and then get to the goal$")),
     ("locked_room", re.compile(
         rf"^get the (?P<key>{_C}) key from the (?:{_C}) room, unlock the (?P<door>{_C}) door and go to the goal$")),
-    ("doors_in_order", re.compile(rf"^open the (?P<first>{_C}) door,? then (?:open )?the (?P<second>{_C}) door$")),
+    ("doors_in_order", re.compile(rf"^open the (?P<first>{_C}) door then the (?P<second>{_C}) door$")),
     ("fetch", re.compile(rf"^(?:go get|get|go fetch|fetch|you must fetch) (?:a|the) (?P<color>{_C}) (?P<type>key|ball)$")),
     ("put_near", re.compile(
         rf"^put the (?P<c1>{_C}) (?P<t1>key|ball|box) near the (?P<c2>{_C}) (?P<t2>key|ball|box)$")),

@@ -17,9 +17,12 @@ from lgrl_shared.grammar import (
 from lgrl_shared.schemas import COLORS, OBJECT_TYPES, VERBS, ObjectRef
 
 
+ONE_OBJECT_VERBS = [v for v in VERBS if v != "put_next"]  # put_next has two objects: tests/shared/test_missions.py
+
+
 def _valid_triples() -> list[tuple[str, str, str | None]]:
     out = []
-    for verb in VERBS:
+    for verb in ONE_OBJECT_VERBS:
         for obj_type in VERB_OBJECT_TYPES[verb]:
             colors = (*COLORS, None) if obj_type in COLORED_TYPES else (None,)
             out.extend((verb, obj_type, c) for c in colors)
@@ -35,13 +38,13 @@ def test_canonical_round_trip(verb: str, obj_type: str, color: str | None) -> No
 
 def test_round_trip_covers_every_verb_and_pickable_colour() -> None:
     triples = _valid_triples()
-    assert {v for v, _, _ in triples} == set(VERBS)
-    # 3 pickable types x 7 colourings x 3 verbs (pick_up, drop and the 3 of go_to/search),
+    assert {v for v, _, _ in triples} == set(ONE_OBJECT_VERBS)
+    # 3 pickable types x 7 colourings x 4 verbs (pick_up, drop, go_to, search), boxes also open,
     # plus doors (go_to, open, close, search) and the goal (go_to, search).
-    assert len(triples) == 3 * 7 * 4 + 7 * 4 + 2
+    assert len(triples) == 3 * 7 * 4 + 7 + 7 * 4 + 2
 
 
-IMPOSSIBLE_PAIRS = [(v, t) for v in VERBS for t in OBJECT_TYPES if t not in VERB_OBJECT_TYPES[v]]
+IMPOSSIBLE_PAIRS = [(v, t) for v in ONE_OBJECT_VERBS for t in OBJECT_TYPES if t not in VERB_OBJECT_TYPES[v]]
 
 
 @pytest.mark.parametrize(("verb", "obj_type"), IMPOSSIBLE_PAIRS)
@@ -116,7 +119,7 @@ REJECTED = [
     ("lock the door", None, "no action"),
     ("pick up the door", None, "cannot be picked up"),
     ("get the lava", None, "cannot be picked up"),
-    ("open the box", None, "only doors can be opened"),
+    ("open the lava", None, "only doors and boxes can be opened"),
     ("close the purple box", None, "only doors can be closed"),
     ("go to the wall", None, "cannot go to a wall"),
     ("drop it", None, "say which object"),
@@ -236,7 +239,7 @@ def test_later_plan_steps_skip_what_the_world_allows_now(text, world, expected: 
         ("pick up the purple ball", UNLOCK, "no purple ball"),
         ("go to the door", CORRIDOR, "ambiguous"),
         ("drop it", UNLOCK, "say which object"),
-        ("open the box", UNLOCK, "only doors"),
+        ("open the lava", UNLOCK, "only doors and boxes"),
     ],
 )
 def test_later_plan_steps_still_need_the_object(text, world, reason: str) -> None:

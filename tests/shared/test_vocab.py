@@ -33,13 +33,15 @@ def test_covers_every_mission_over_1000_seeds(env_id: str) -> None:
 
 
 def test_covers_every_canonical_subgoal() -> None:
+    target = ObjectRef(type="box", color="red", loc="behind")
     texts = [
-        canonical_text(verb, ObjectRef(type=t, color=c))
+        canonical_text(verb, ObjectRef(type=t, color=c, loc=loc), target if verb == "put_next" else None)
         for verb in VERBS
         for t in OBJECT_TYPES
         for c in ((*COLORS, None) if t in COLORED_TYPES else (None,))
+        for loc in (None, "front", "behind", "left", "right")
     ]
-    assert len(texts) == len(VERBS) * (4 * 7 + 3)
+    assert len(texts) == len(VERBS) * (4 * 7 + 3) * 5
     assert all(not VOCAB.unknown_words(t) for t in texts)
     assert {t for v in VERBS for t in VERB_OBJECT_TYPES[v]} <= set(WORDS)
 
