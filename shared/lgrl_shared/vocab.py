@@ -73,7 +73,12 @@ class Vocabulary:
     @property
     def fingerprint(self) -> str:
         """Short hash of the word list: equal fingerprints mean equal ids."""
-        return hashlib.sha256("\n".join(self._words).encode()).hexdigest()[:16]
+        return self.prefix_fingerprint(len(self._words))
+
+    def prefix_fingerprint(self, size: int) -> str:
+        """The fingerprint the first `size` tokens had as a vocabulary of their own: how a
+        checkpoint of an older, shorter version (ids are only ever appended) is recognised."""
+        return hashlib.sha256("\n".join(self._words[:size]).encode()).hexdigest()[:16]
 
     def __len__(self) -> int:
         return len(self._words)

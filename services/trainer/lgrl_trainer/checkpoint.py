@@ -9,6 +9,7 @@ checkpoint intact; `--resume` loads it and continues the same run.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import uuid
@@ -19,7 +20,11 @@ from typing import Any
 import numpy as np
 import torch
 
+log = logging.getLogger(__name__)
+
 CHECKPOINT_NAME = "checkpoint.pt"
+EMBEDDING_KEY = "word_embedding.weight"  # lgrl_trainer.model.ACModel's word embedding in a state dict
+UNK_ROW = 1  # lgrl_shared.vocab.UNK_ID
 RUN_FILE = "run.json"
 
 
@@ -121,13 +126,29 @@ def load_checkpoint(run_dir: Path) -> dict[str, Any]:
     return payload
 
 
-def check_vocab(payload: dict[str, Any], run_dir: Path) -> None:
-    """Token ids in the checkpoint's embedding must mean the same words as now."""
+def check_vocab(payload: dict[str, Any], run_dir: Path, allow_growth: bool = True) -> None:
+    """Token ids in the checkpoint's embedding must mean the same words as now.
+
+    A checkpoint of an older vocabulary of which this one is an extension (words are only ever
+    appended) still loads when `allow_growth`: its embedding gets a row per new word, a copy of
+    the <unk> row, so the policy reads those words exactly as it read them before (as <unk>),
+    and a warning names them. Resuming training needs the same vocabulary (the optimizer state
+    has the old shapes)."""
     from lgrl_shared.vocab import VOCAB
 
     saved = payload.get("vocab")
-    if saved is not None and saved["fingerprint"] != VOCAB.fingerprint:
-        raise ValueError(
-            f"the checkpoint in {run_dir} was trained with vocabulary {saved['version']} ({saved['fingerprint']}), "
-            f"this build has {VOCAB.version} ({VOCAB.fingerprint}): its token ids would mean other words"
-        )
+    if saved is None or saved["fingerprint"] == VOCAB.fingerprint:
+        return
+    weights = payload.get("model", {}).get(EMBEDDING_KEY)
+    rows = int(weights.shape[0]) if weights is not None else len(VOCAB)
+    if allow_growth and rows < len(VOCAB) and VOCAB.prefix_fingerprint(rows) == saved["fingerprint"]:
+        extra = torch.zeros(len(VOCAB) - rows, weights.shape[1], dtype=weights.dtype)
+        payload["model"][EMBEDDING_KEY] = torch.cat([weights, extra + weights[UNK_ROW]], dim=0)
+        new_words = VOCAB.words[rows:]
+        log.warning("%s was trained with vocabulary %s (%d tokens); this build has %s, whose %d newer words it reads as "
+                    "<unk>: %s", run_dir, saved["version"], rows, VOCAB.version, len(new_words), ", ".join(new_words))
+        return
+    raise ValueError(
+        f"the checkpoint in {run_dir} was trained with vocabulary {saved['version']} ({saved['fingerprint']}), "
+        f"this build has {VOCAB.version} ({VOCAB.fingerprint}): its token ids would mean other words"
+    )

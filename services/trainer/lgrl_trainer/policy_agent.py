@@ -7,6 +7,8 @@ LSTM memory across the episode.
 
 from __future__ import annotations
 
+import logging
+
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -14,6 +16,7 @@ import numpy as np
 import torch
 
 from lgrl_shared.schemas import Subgoal
+from lgrl_shared.vocab import VOCAB
 from lgrl_trainer.checkpoint import check_vocab, load_checkpoint, read_run_file
 from lgrl_trainer.config import TrainConfig, policy_sees_subgoal
 from lgrl_trainer.model import Obs
@@ -23,6 +26,9 @@ def load_run_config(run_dir: Path) -> TrainConfig:
     from lgrl_trainer.train import _config_from_dict
 
     return _config_from_dict(read_run_file(run_dir)["settings"])
+
+
+log = logging.getLogger(__name__)
 
 
 class PolicyAgent:
@@ -50,16 +56,27 @@ class PolicyAgent:
         self._text_key: tuple[str, str] | None = None
         self._text: torch.Tensor | None = None
         self._text_feat: torch.Tensor | None = None
+        self.unknown_words: set[str] = set()
+        """Words met that the vocabulary does not have (each warned about once)."""
 
     def reset(self, env, obs) -> None:
         self._memory = torch.zeros(1, self.model.memory_size)
+
+    def _warn_unknown(self, text: str) -> None:
+        for word in VOCAB.unknown_words(text):
+            if word not in self.unknown_words:
+                self.unknown_words.add(word)
+                log.warning("the policy meets the word %r, which vocabulary %s does not have: it reads it as <unk> "
+                            "(in %r)", word, VOCAB.version, text)
 
     def text_key(self, obs, subgoal: Subgoal | None) -> tuple[str, str]:
         """What the policy reads: the mission, and the subgoal for the methods that show it."""
         return obs["mission"], subgoal.text if (subgoal is not None and self._show_subgoal) else ""
 
     def encode_text(self, key: tuple[str, str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Tokens (1, L) and text GRU features (1, F) of a text key."""
+        """Tokens (1, L) and text GRU features (1, F) of a text key; a word the vocabulary does
+        not have is read as <unk>, and said once per word."""
+        self._warn_unknown(" ".join(key))
         tokens = torch.from_numpy(self.model.layout.encode(*key)).unsqueeze(0)
         return tokens, self.model.text_features(tokens)
 

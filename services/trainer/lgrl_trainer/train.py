@@ -187,7 +187,7 @@ class Trainer:
             log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
         elif resume:
             ckpt = load_checkpoint(self.run_dir)
-            check_vocab(ckpt, self.run_dir)
+            check_vocab(ckpt, self.run_dir, allow_growth=False)
             self.model.load_state_dict(ckpt["model"])
             self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
             self.state = ckpt["state"]
