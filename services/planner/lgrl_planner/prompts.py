@@ -105,7 +105,7 @@ def _history_lines(history: Sequence[Subgoal]) -> str:
     # the model verbatim.
     if not history:
         return "none yet"
-    return "\n".join(f"{i}. {canonical_text(sg.verb, sg.object)}" for i, sg in enumerate(history, start=1))
+    return "\n".join(f"{i}. {canonical_text(sg.verb, sg.object, sg.target)}" for i, sg in enumerate(history, start=1))
 
 
 def render(world: WorldState, history: Sequence[Subgoal], description: str) -> list[Message]:

@@ -63,7 +63,7 @@ def _wrong_colour(sg: Subgoal, world: WorldState, rng: random.Random) -> str | N
     if sg.object.type not in COLORED_TYPES or sg.object.color is None:
         return None
     color = rng.choice([c for c in COLORS if c != sg.object.color])
-    return canonical_text(sg.verb, ObjectRef(type=sg.object.type, color=color))
+    return canonical_text(sg.verb, ObjectRef(type=sg.object.type, color=color), sg.target)
 
 
 def _wrong_object(sg: Subgoal, world: WorldState, rng: random.Random) -> str | None:
@@ -76,7 +76,7 @@ def _wrong_object(sg: Subgoal, world: WorldState, rng: random.Random) -> str | N
     obj = rng.choice(others)
     # Keep the verb where it fits the other object ("pick up" a ball for a key), else walk to it.
     verb = sg.verb if obj.type in VERB_OBJECT_TYPES[sg.verb] else "go_to"
-    return canonical_text(verb, obj)
+    return canonical_text(verb, obj, sg.target if verb == "put_next" else None)
 
 
 def _skipped_step(plan: list[Subgoal]) -> str | None:
