@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval coverage clean
+.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval coverage new-family clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -53,6 +53,11 @@ scripted-eval: install
 # results/coverage/envs/); about 40 min on 2 cores.
 coverage: install
 	$(BIN)/lgrl-trainer --log-level WARNING coverage --episodes 100 --full-episodes 20 --jobs 2 --out results/coverage
+
+# Issue 18's deliverable 5: lgrl vs base on MultiRoom-N4-S5 and FourRooms, 600k frames each, one
+# after the other (about 15-25 min each on 2 shared cores). Resumable: FRAMES=N raises the budget.
+new-family: install
+	FRAMES=$${FRAMES:-600000} scripts/new_family_curves.sh
 
 docs-img: install
 	$(BIN)/python scripts/make_screenshot.py --out docs/img/trace-viewer.png
