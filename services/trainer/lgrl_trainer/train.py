@@ -46,6 +46,7 @@ from lgrl_trainer.rollout import CollectorProcess, CollectorSpec, InlineCollecto
 from lgrl_trainer.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.slot_planning import AsyncPlanning
 from lgrl_trainer.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
+from lgrl_trainer.usage import UsageError, check_env_ids, check_plannable
 from lgrl_trainer.vec_env import Episode, assign_env_ids, vocab_size
 
 log = logging.getLogger(__name__)
@@ -163,6 +164,15 @@ def _config_from_dict(d: dict) -> TrainConfig:
     return TrainConfig(model=model, ppo=ppo, **d)
 
 
+def check_up_front(cfg: TrainConfig) -> None:
+    """Before a run dir is written: the envs exist, and with a subgoal method the planner reads
+    their missions (UsageError naming the env and why otherwise)."""
+    envs = list(dict.fromkeys([*cfg.envs, *cfg.curriculum]))
+    check_env_ids(envs)
+    if uses_subgoals(cfg.method):
+        check_plannable(envs)
+
+
 def build_model(cfg: TrainConfig) -> ACModel:
     return ACModel(replace(cfg.model, vocab_size=vocab_size()))
 
@@ -203,7 +213,7 @@ class Trainer:
             log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
         elif resume:
             ckpt = load_checkpoint(self.run_dir)
-            check_vocab(ckpt, self.run_dir)
+            check_vocab(ckpt, self.run_dir, allow_growth=False)
             if "optimizer" not in ckpt:
                 raise ValueError(f"{self.run_dir} holds a published agent (no optimizer state): it can be evaluated, "
                                  "not resumed; train a new run instead")
@@ -392,7 +402,7 @@ def window_means(eps: deque[Episode]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
-    if args.resume:
+    if args.resume and (run_dir / "run.json").exists():
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
         # What may change on resume, when given: the budget, the stop rules (target, stage budget),
@@ -402,22 +412,22 @@ def run(args: argparse.Namespace) -> int:
                  "curriculum_stage_frames": args.curriculum_stage_frames}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None}, **planner_options(args))
         run_id = info["run_id"]
+    elif args.resume:
+        raise UsageError(f"--resume: {run_dir} is not a run directory (no run.json); train without --resume first")
     else:
         if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
-            log.error("%s already holds a run: pass --resume to continue it, or choose another --run-dir", run_dir)
-            return 2
+            raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose another --run-dir")
         try:
             cfg = config_from_args(args)
         except ValueError as exc:  # settings that do not fit together: say which, no traceback
-            log.error("lgrl-trainer train: %s", exc)
-            return 2
+            raise UsageError(str(exc)) from None
+        check_up_front(cfg)
         run_id = new_run_id()
         write_run_file(run_dir, run_id, cfg.to_dict())
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
              run_id, run_dir, cfg.method, cfg.curriculum or cfg.envs, cfg.frames, cfg.num_envs, cfg.rollout_len)
     try:
         trainer = Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard)
-    except ValueError as exc:  # a checkpoint that cannot be resumed: say why, no traceback
-        log.error("lgrl-trainer train: %s", exc)
-        return 2
+    except ValueError as exc:  # a checkpoint that cannot be resumed (vocabulary, published agent): say why
+        raise UsageError(str(exc)) from None
     return trainer.run()

@@ -9,6 +9,18 @@ object at a time, so whatever it holds is dropped before the next pick-up. Under
 object not seen yet becomes "search for ..." (the executor explores) followed by what would be
 done with it; a closed door that is the only way on to unexplored cells may be opened first.
 
+Missions (lgrl_shared.missions) are phases of tasks. Which tasks are done is read from the
+history of completed subgoals (a task is done by the first completed subgoal after the previous
+phase that carries it out); the plan is the plan for the first task still to do, followed by
+the final subgoal of each task after it. Further rules:
+- A door a pending `open` task names that already stands open is closed and opened again:
+  BabyAI counts only the toggle that opens it.
+- A locked door whose key is nowhere known, with boxes known, gets "open the box" first: keys
+  hide in boxes (KeyInBox, ObstructedMaze). A box a task names is never opened.
+- On the way to a goal square, closed doors are subgoals of their own ("open the red door"),
+  which tells the agent the way through MultiRoom-like mazes; elsewhere the executor opens them.
+- `put_next` picks the object up (after what clears the way to it), then puts it down.
+
 The plan is what the rule set believes remains, so its length is the n of the LGRL reward.
 """
 
@@ -18,7 +30,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from lgrl_shared.grammar import Mission, SubgoalParseError, make_subgoal, parse_mission
+from lgrl_shared.grammar import subgoal_of
+from lgrl_shared.locations import at_location, start_room
+from lgrl_shared.missions import ANY_OBJECT_TYPES, Desc, Mission, Task, UnsupportedMission, parse_mission
 from lgrl_shared.schemas import ObjectRef, Subgoal, WorldObject, WorldState
 from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reachable
 
@@ -35,13 +49,41 @@ class NoPlanError(ValueError):
 
 
 def rule_plan(world: WorldState, history: Sequence[Subgoal]) -> list[Subgoal]:
-    """The remaining plan for `world`'s mission; raises NoPlanError."""
+    """The remaining plan for `world`'s mission; raises NoPlanError (UnsupportedMission, a
+    NoPlanError too, for a mission it cannot read)."""
     try:
         mission = parse_mission(world.mission)
-    except SubgoalParseError as exc:
-        raise NoPlanError(exc.reason) from exc
+    except UnsupportedMission as exc:
+        raise UnsupportedMissionPlan(exc) from exc
     _check_not_looping(history)
-    return _Planning.start(world).plan(mission)
+    return _Planning.start(world).plan(mission, pending_tasks(mission, history))
+
+
+class UnsupportedMissionPlan(NoPlanError):
+    """rule_plan's NoPlanError for a mission the grammar cannot read; `unsupported` says why."""
+
+    def __init__(self, unsupported: UnsupportedMission) -> None:
+        super().__init__(unsupported.reason)
+        self.unsupported = unsupported
+
+
+def pending_tasks(mission: Mission, history: Sequence[Subgoal]) -> list[Task]:
+    """The tasks not yet done, in the order they are to be done (current phase first)."""
+    start = 0
+    for p, phase in enumerate(mission.phases):
+        done_at: list[int] = []
+        pending: list[Task] = []
+        for task in phase:
+            at = next((i for i in range(start, len(history)) if task.done_by(history[i])), None)
+            if at is None:
+                pending.append(task)
+            else:
+                done_at.append(at)
+        if pending:
+            later = [t for ph in mission.phases[p + 1 :] for t in ph]
+            return pending + later
+        start = max(done_at) + 1
+    return []
 
 
 def _check_not_looping(history: Sequence[Subgoal]) -> None:
@@ -52,16 +94,27 @@ def _check_not_looping(history: Sequence[Subgoal]) -> None:
             raise NoPlanError(f"{sg.text!r} was completed {counts[sg.text]} times; the plan goes round in circles")
 
 
-def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef) -> bool:
-    return obj.type == ref.type and (ref.color is None or obj.color == ref.color)
+_PICKABLE = ("key", "ball", "box")
 
 
-def _ref(obj: WorldObject | ObjectRef) -> ObjectRef:
-    return ObjectRef(type=obj.type, color=obj.color)
+def _matches(obj: WorldObject | ObjectRef, ref: ObjectRef | Desc) -> bool:
+    type_ok = obj.type in ANY_OBJECT_TYPES if ref.type is None else obj.type == ref.type
+    return type_ok and (ref.color is None or obj.color == ref.color)
 
 
-def _subgoal(verb: str, obj: WorldObject | ObjectRef) -> Subgoal:
-    return make_subgoal(verb, obj.type, obj.color)
+
+def _ref(obj: WorldObject | ObjectRef, loc: str | None = None) -> ObjectRef:
+    return ObjectRef(type=obj.type, color=obj.color, loc=loc)
+
+
+def _subgoal(verb: str, obj: WorldObject | ObjectRef, loc: str | None = None) -> Subgoal:
+    """The subgoal on `obj`; `loc` keeps a mission's location qualifier in its text."""
+    return subgoal_of(verb, _ref(obj, loc))
+
+
+def _final_subgoal(task: Task) -> Subgoal:
+    fallback = "door" if task.verb == "open" else "ball"
+    return subgoal_of(task.verb, task.object.concrete(fallback), task.target.concrete() if task.target else None)
 
 
 @dataclass
@@ -72,8 +125,13 @@ class _Planning:
     pos: Pos
     carrying: ObjectRef | None
     partial: bool
+    world: WorldState
+    room: set[Pos] | None  # the room the agent started in (for BabyAI locations)
     steps: list[Subgoal] = field(default_factory=list)
     dropped: list[ObjectRef] = field(default_factory=list)  # put down by this plan, off the grid copy
+    explicit_doors: bool = False  # closed doors on the way are subgoals (goal missions)
+    keep: list[ObjectRef] = field(default_factory=list)  # descriptions of objects the tasks name
+    _opening_way: bool = False  # inside _open_way_to_unseen (it must not call itself)
 
     @classmethod
     def start(cls, world: WorldState) -> _Planning:
@@ -82,52 +140,128 @@ class _Planning:
             pos=(int(world.agent.pos[0]), int(world.agent.pos[1])),
             carrying=world.agent.carrying,
             partial=world.observability == "partial",
+            world=world,
+            room=start_room(world),
         )
 
     # -- missions ---------------------------------------------------------------------------
 
-    def plan(self, mission: Mission) -> list[Subgoal]:
-        target = mission.target
-        if mission.kind == "pick_up" and self.carrying is not None and _matches(self.carrying, target):
-            return [_subgoal("pick_up", self.carrying)]  # done already; the tracker sees it complete
-        if mission.kind == "open":
-            self._open_mission(target)
-        elif mission.kind == "door_key":
-            self._reach_mission("go_to", target)
-        else:
-            self._reach_mission(mission.kind, target)
-        return self.steps
+    def plan(self, mission: Mission, pending: list[Task]) -> list[Subgoal]:
+        """Steps for the first pending task, then the final subgoal of each later one. With
+        nothing pending the last task is planned again (GoToDoor's `done` needs it repeated)."""
+        self.keep = [t.object for t in mission.tasks] + [t.target for t in mission.tasks if t.target is not None]
+        task, later = (pending[0], pending[1:]) if pending else (mission.phases[-1][-1], [])
+        if mission.form == "memory":
+            cue = self._memory_cue()
+            if cue is None:  # not seen yet: it lies behind the start (or beside it, then in view)
+                self.steps.append(subgoal_of("search", ObjectRef(type="key", loc="behind")))
+                return self.steps + [subgoal_of("go_to", ObjectRef(type="key", loc="front"))]
+            task = Task("go_to", Desc(type=cue.type, color=cue.color, loc="front"))
+        self.explicit_doors = task.object.type == "goal"
+        self._task(task)
+        return self.steps + [_final_subgoal(t) for t in later]
 
-    def _reach_mission(self, verb: str, target: ObjectRef) -> None:
-        obj = self._locate(target)
+    def _memory_cue(self) -> WorldObject | None:
+        """Memory's cue: a key or ball known that does not lie ahead of the start."""
+        if self.world.start is None:
+            return None
+        for o in self.grid.objects.values():
+            if o.type in ("key", "ball") and not at_location(self.world, o.pos, "front", None):
+                return o
+        return None
+
+    def _task(self, task: Task) -> None:
+        target = task.object
+        if task.verb == "open":
+            self._open_mission(target)
+        elif task.verb == "put_next":
+            self._put_mission(target, task.target)
+        elif task.verb == "pick_up" and self.carrying is not None and self._fits(self.carrying, target):
+            self.steps.append(_subgoal("pick_up", self.carrying, target.loc))  # done; the tracker sees it
+        else:
+            self._reach_mission(task.verb, target)
+
+    def _reach_mission(self, verb: str, target: Desc) -> None:
+        obj = self._locate(target, pickable=verb == "pick_up")
         if obj is None:
-            self._search_for(target, unlock_first=True)
+            self._search_for(target.concrete(), unlock_first=True)
             if verb == "pick_up":
                 self._hands_free()
-            self.steps.append(_subgoal(verb, target))
+            self.steps.append(subgoal_of(verb, target.concrete()))
             return
         self._clear_way(obj)
         if verb == "pick_up":
             self._hands_free()
-        self.steps.append(_subgoal(verb, obj))
+        self.steps.append(_subgoal(verb, obj, target.loc))
 
-    def _open_mission(self, target: ObjectRef) -> None:
-        doors = [o for o in self._known(target) if o.state != "open"] or self._known(target)
+    def _put_mission(self, moved: Desc, fixed: Desc) -> None:
+        fixed_obj = self._locate(fixed) if self._known(fixed) else None
+        if fixed_obj is not None:
+            way = cheapest_way(self.grid, self.pos, _pos(fixed_obj))
+            if way is not None and way.obstacles:
+                # Clear the way to where it goes first: that may need the hands (and puts down
+                # what they hold, to be picked up again below).
+                self._clear_way(fixed_obj)
+        put_down = next((r for r in self.dropped if self._fits(r, moved)), None)
+        if self.carrying is not None and self._fits(self.carrying, moved):
+            held = self.carrying
+        elif put_down is not None:
+            self.dropped.remove(put_down)
+            self._hands_free()
+            self.steps.append(subgoal_of("pick_up", put_down))
+            held = put_down
+        else:
+            obj = self._locate(moved, pickable=True)
+            if obj is None:
+                self._search_for(moved.concrete(), unlock_first=True)
+                self._hands_free()
+                held = moved.concrete()
+                self.steps.append(subgoal_of("pick_up", held))
+            else:
+                self._fetch(obj, 0)
+                held = _ref(obj, moved.loc)
+        self.carrying = held
+        known = self._known(fixed)
+        if not known and self.partial:
+            self.steps.append(subgoal_of("search", fixed.concrete()))
+        # A fixed object given as "a door" or "the object" is named by the one the plan would
+        # use when its colour is known; otherwise the description stands.
+        named = _ref(known[0], fixed.loc) if fixed.type is None and known else fixed.concrete("ball")
+        self.steps.append(subgoal_of("put_next", _ref(held, moved.loc), named))
+
+    def _open_mission(self, target: Desc) -> None:
+        known = self._known(target)
+        doors = [o for o in known if o.state != "open"]
         door = self._cheapest(doors)
+        if door is None and known:
+            # Already open but the task is not done: BabyAI counts only a toggle that opens it.
+            door = self._cheapest(known)
+            if door is not None:
+                self._clear_way(door)
+                self.steps.append(_subgoal("close", door, target.loc))
+                self.steps.append(_subgoal("open", door, target.loc))
+                return
         if door is None:
-            self._search_for(target, unlock_first=False)
-            self.steps.append(_subgoal("open", target))
-            return
-        if door.state == "open":
-            self.steps.append(_subgoal("open", door))
+            self._search_for(target.concrete("door"), unlock_first=False)
+            self.steps.append(subgoal_of("open", target.concrete("door")))
             return
         self._clear_way(door)
-        self._open(door)
+        self._open(door, loc=target.loc)
 
     # -- building blocks --------------------------------------------------------------------
 
-    def _known(self, ref: ObjectRef) -> list[WorldObject]:
-        return [o for o in self.grid.objects.values() if _matches(o, ref)]
+    def _fits(self, obj: WorldObject | ObjectRef, ref: ObjectRef | Desc) -> bool:
+        """`obj` fits the description `ref`, its BabyAI location included."""
+        if not _matches(obj, ref):
+            return False
+        if ref.loc is None:
+            return True
+        if isinstance(obj, ObjectRef):  # carried: the description was resolved when it was picked up
+            return obj.loc == ref.loc or obj.loc is None
+        return at_location(self.world, obj.pos, ref.loc, self.room)
+
+    def _known(self, ref: ObjectRef | Desc, pickable: bool = False) -> list[WorldObject]:
+        return [o for o in self.grid.objects.values() if self._fits(o, ref) and (not pickable or o.type in _PICKABLE)]
 
     def _cheapest(self, objs: list[WorldObject]) -> WorldObject | None:
         best: tuple[int, WorldObject] | None = None
@@ -137,8 +271,8 @@ class _Planning:
                 best = (way.cost, obj)
         return best[1] if best else None
 
-    def _locate(self, ref: ObjectRef) -> WorldObject | None:
-        found = self._known(ref)
+    def _locate(self, ref: ObjectRef | Desc, pickable: bool = False) -> WorldObject | None:
+        found = self._known(ref, pickable)
         if not found:
             return None
         obj = self._cheapest(found)
@@ -154,11 +288,22 @@ class _Planning:
             way = cheapest_way(self.grid, self.pos, _pos(target))
             if way is None:
                 raise NoPlanError(f"the {target.color or ''} {target.type} at {list(target.pos)} cannot be reached")
-            if not way.obstacles:
+            closed = self._closed_door_on(way.cells) if self.explicit_doors else None
+            if not way.obstacles and closed is None:
                 if way.cells:
                     self.pos = way.cells[-1]
                 return
+            if closed is not None and (not way.obstacles or way.cells.index(closed) < way.cells.index(way.obstacles[0])):
+                door = self.grid.objects[closed]
+                self._clear_way(door, depth + 1)
+                self._open(door, depth + 1)
+                continue
             blocker = self.grid.objects[way.obstacles[0]]
+            if self.explicit_doors and blocker.type == "ball":
+                # A ball on the way to a goal square is a moving obstacle (Dynamic-Obstacles, whose
+                # agent cannot even pick up): the executor waits for it to move on.
+                self.pos = way.cells[-1] if way.cells else self.pos
+                return
             if blocker.type == "door":
                 self._clear_way(blocker, depth + 1)
                 self._open(blocker, depth + 1)
@@ -166,11 +311,20 @@ class _Planning:
                 self._move_aside(blocker, depth + 1)
         raise NoPlanError(f"the way to the {target.color or ''} {target.type} does not clear")
 
-    def _open(self, door: WorldObject, depth: int = 0) -> None:
+    def _closed_door_on(self, cells: list[Pos]) -> Pos | None:
+        for c in cells:
+            obj = self.grid.objects.get(c)
+            if obj is not None and obj.type == "door" and obj.state == "closed":
+                return c
+        return None
+
+    def _open(self, door: WorldObject, depth: int = 0, loc: str | None = None) -> None:
         """Open a door the agent stands next to (fetching its key first if it is locked)."""
         if door.state == "locked" and not (self.carrying == ObjectRef(type="key", color=door.color)):
             key_ref = ObjectRef(type="key", color=door.color)
             key = self._locate(key_ref)
+            if key is None and key_ref not in self.dropped:
+                key = self._key_from_box(key_ref, depth)
             if key is None and key_ref in self.dropped:
                 # Put down earlier in this plan to free the hands (lies where it blocks nothing).
                 self.dropped.remove(key_ref)
@@ -185,8 +339,21 @@ class _Planning:
             else:
                 self._fetch(key, depth + 1)
             self._clear_way(door, depth + 1)
-        self.steps.append(_subgoal("open", door))
+        self.steps.append(_subgoal("open", door, loc))
         self.grid.open_door(_pos(door))
+
+    def _key_from_box(self, key_ref: ObjectRef, depth: int) -> WorldObject | None:
+        """A key that is nowhere known may hide in a box: open the cheapest box no task names, and
+        plan as if the key lay where the box stood. Under partial the reachable world is explored
+        first (the key may simply not be seen yet). None if there is no such box."""
+        if self.partial and frontier(self.grid, reachable(self.grid, self.pos)):
+            return None
+        boxes = [o for o in self.grid.objects.values() if o.type == "box" and not self._kept(o)]
+        box = self._cheapest(boxes)
+        if box is None:
+            return None
+        self._clear_way(box, depth + 1)
+        return self._open_box(box, key_ref.color)
 
     def _fetch(self, obj: WorldObject, depth: int) -> None:
         self._clear_way(obj, depth)
@@ -199,8 +366,40 @@ class _Planning:
         # Picked up and held until the hands are needed: then it is dropped where it blocks
         # nothing (the executor picks the cell), so on the planning grid it is simply gone. Held,
         # not dropped at once, because it may be just what is needed next (DoorKey's key lies in
-        # front of its door).
+        # front of its door). A box in the way while a locked door's key is missing is opened
+        # instead: it may hold that key (KeyInBox puts it in front of the door).
+        missing = self._missing_key_colors()
+        if obj.type == "box" and missing and not self._kept(obj):
+            self._clear_way(obj, depth)
+            self._open_box(obj, missing[0])
+            return
         self._fetch(obj, depth)
+
+    def _kept(self, obj: WorldObject) -> bool:
+        return any(_matches(obj, k) for k in self.keep)
+
+    def _missing_key_colors(self) -> list[str]:
+        """Colours of locked doors whose key is neither known, carried nor dropped by this plan."""
+        out = []
+        for o in self.grid.objects.values():
+            if o.type != "door" or o.state != "locked" or o.color in out:
+                continue
+            ref = ObjectRef(type="key", color=o.color)
+            if self.carrying == ref or ref in self.dropped or self._known(ref):
+                continue
+            out.append(o.color)
+        return out
+
+    def _open_box(self, box: WorldObject, key_color: str) -> WorldObject:
+        """`open the box` (the agent stands next to it); the plan goes on as if the key of
+        `key_color` lay where the box stood (the planner is asked again once the box is open)."""
+        self.steps.append(_subgoal("open", box))
+        key = WorldObject(type="key", color=key_color, pos=box.pos)
+        pos = _pos(box)
+        self.grid.objects[pos] = key
+        self.grid.codes[pos[1]][pos[0]] = "K"
+        self.grid._recost(pos)
+        return key
 
     def _hands_free(self) -> None:
         if self.carrying is not None:
@@ -217,20 +416,49 @@ class _Planning:
             # A locked door hides part of the world; the target is most likely behind it (as in
             # KeyCorridor and UnlockPickup), so the door is opened before exploring elsewhere.
             locked = [o for o in self.grid.objects.values() if o.type == "door" and o.state == "locked"]
-            door = self._cheapest(locked)
+            # A door whose key is at hand (known, carried, put down) first: UnlockToUnlock hides
+            # the second door's key behind the first door.
+            missing = set(self._missing_key_colors())
+            door = self._cheapest([o for o in locked if o.color not in missing]) or self._cheapest(locked)
             if door is not None and self._leads_to_unseen(door):
                 self._clear_way(door)
                 self._open(door)
-                self.steps.append(_subgoal("search", ref))
+                self.steps.append(subgoal_of("search", ref))
                 return
         if not frontier(self.grid, region):
-            raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+            if not self._open_way_to_unseen():
+                raise NoPlanError(f"no {_phrase(ref)} is known and nothing reachable is left to explore")
+            self.steps.append(subgoal_of("search", ref))
+            return
+
         door = self._exploration_door()
         if door is not None:
             self._clear_way(door)
             self.steps.append(_subgoal("open", door))
             self.grid.open_door(_pos(door))
-        self.steps.append(_subgoal("search", ref))
+        self.steps.append(subgoal_of("search", ref))
+
+    def _open_way_to_unseen(self) -> bool:
+        """Nothing is left to explore without dealing with an obstacle: clear the cheapest way to
+        the nearest unseen cell (unlock a door, move an object aside). False if there is none, or
+        when clearing it would need this very search again (a key behind the door it locks)."""
+        if self._opening_way:
+            return False
+        unseen = [(x, y) for y, row in enumerate(self.grid.codes) for x, c in enumerate(row) if c == "?"]
+        unseen.sort(key=lambda c: abs(c[0] - self.pos[0]) + abs(c[1] - self.pos[1]))
+        for cell in unseen[:8]:
+            way = cheapest_way(self.grid, self.pos, cell)
+            if way is None or not way.obstacles:
+                continue
+            self._opening_way = True
+            try:
+                self._clear_way(WorldObject(type="wall", pos=cell))
+            except NoPlanError:
+                return False
+            finally:
+                self._opening_way = False
+            return True
+        return False
 
     def _leads_to_unseen(self, door: WorldObject) -> bool:
         return any(self.grid.code(n) == "?" for n in self.grid.neighbours(_pos(door)))
@@ -288,4 +516,4 @@ def _phrase(ref: ObjectRef) -> str:
 
 def backend_identity() -> dict[str, Any]:
     """What identifies this backend's answers (for the planner service's cache key)."""
-    return {"backend": "rule", "version": 1}
+    return {"backend": "rule", "version": 2}
