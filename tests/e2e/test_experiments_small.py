@@ -317,7 +317,7 @@ def test_publish_only_writes_results_from_unfinished_runs_and_trains_nothing(tmp
 def test_publish_only_is_refused_where_there_is_nothing_to_publish(tmp_path: Path) -> None:
     cmd = [*DRIVER, "robustness", "--publish-only", "--results-dir", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "x")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "--publish-only is an option of keycorridor and convergence" in out.stderr
+    assert out.returncode == 2 and "--publish-only is an option of keycorridor, convergence and transfer" in out.stderr
 
 
 def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
