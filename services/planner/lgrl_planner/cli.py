@@ -1,4 +1,5 @@
-"""`lgrl-planner`: `serve` runs the planner service, `bench` measures it on loopback.
+"""`lgrl-planner`: `serve` runs the planner service, `bench` measures it on loopback, `llm-serve`
+runs the local llama.cpp server of the `local` backend.
 
 Flags override LGRL_PLANNER_* variables, which override the defaults; API keys come only from
 the environment (DEEPSEEK_API_KEY, OPENAI_API_KEY, LGRL_PLANNER_API_KEY).
@@ -31,10 +32,15 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="uvicorn worker processes (default 1)")
     p.add_argument("--auth-tokens", dest="auth_tokens", default=None, help="comma-separated bearer tokens (prefer LGRL_PLANNER_AUTH_TOKENS)")
     p.add_argument("--log-level", dest="log_level", default=None, help="logging level (default INFO)")
+    p.add_argument("--structured-output", dest="structured_output", choices=("auto", "json_schema", "json_object", "off"),
+                   default=None, help="response_format sent to LLM backends (default auto)")
+    p.add_argument("--prompt-version", dest="prompt_version", default=None,
+                   help="prompt template version (default: the backend's own; compact for local)")
 
 
 def settings_from_args(args: argparse.Namespace) -> tuple[Settings, dict[str, Any]]:
-    overrides = {k: getattr(args, k) for k in ("host", "port", "backend", "fallbacks", "data_dir", "workers", "auth_tokens", "log_level")}
+    overrides = {k: getattr(args, k) for k in ("host", "port", "backend", "fallbacks", "data_dir", "workers", "auth_tokens", "log_level",
+                                          "structured_output", "prompt_version")}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     return Settings(**overrides), overrides
 
@@ -76,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="throughput and latency on loopback", description=bench.__doc__.split("\n")[0])
     bench.add_arguments(b)
     b.set_defaults(_run=bench.run)
+    from lgrl_planner import llm_server
+
+    m = sub.add_parser("llm-serve", help="the local llama.cpp server (backend `local`)", description=llm_server.__doc__.split("\n")[0])
+    llm_server.add_arguments(m)
+    m.set_defaults(_run=llm_server.run)
     return parser
 
 

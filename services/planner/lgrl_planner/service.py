@@ -110,7 +110,7 @@ class PlannerService:
     def identity(self, name: str, chain: BackendChain) -> dict[str, Any]:
         identity = self._identities.get(name)
         if identity is None:
-            identity = {**chain.cache_identity(), "prompt_version": PROMPT_VERSION}
+            identity = {"prompt_version": PROMPT_VERSION, **chain.cache_identity()}
             self._identities[name] = identity
         return identity
 
@@ -318,7 +318,7 @@ class PlannerService:
             latency_ms=latency_ms,
             world=item.world,
             description=item.description,
-            prompt_version=PROMPT_VERSION,
+            prompt_version=self.identity(request.backend or self.settings.backend, item.chain)["prompt_version"],
             cache_key=item.key,
             request_id=request.request_id,
         )

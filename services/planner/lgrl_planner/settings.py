@@ -18,7 +18,9 @@ from typing import Annotated, Any
 from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-BACKEND_NAMES: tuple[str, ...] = ("rule", "deepseek", "openai", "openai-compatible", "noisy-rule")
+BACKEND_NAMES: tuple[str, ...] = ("rule", "deepseek", "openai", "openai-compatible", "local", "noisy-rule")
+NO_FALLBACK = "none"
+"""`fallbacks=none`: no fallback at all, not even the rule backend (measuring a model alone)."""
 
 ENV_PREFIX = "LGRL_PLANNER_"
 
@@ -60,6 +62,18 @@ class Settings(BaseSettings):
     compat_model: str = Field(default="local-model")
     compat_api_key: SecretStr | None = Field(default=None, validation_alias=AliasChoices("LGRL_PLANNER_API_KEY"))
 
+    # --- LLM answers: structured output, prompt, the local llama.cpp server -------------------
+    structured_output: str = Field(
+        default="auto",
+        description="response_format sent to LLMs: auto (what the server takes), json_schema (an enum of the "
+                    "subgoals valid in this world), json_object (JSON mode), off",
+    )
+    prompt_version: str | None = Field(
+        default=None, description="prompt template version; unset: the backend's own default (compact for local)"
+    )
+    local_base_url: str = Field(default="http://127.0.0.1:8081/v1", description="`lgrl-planner llm-serve`'s server")
+    local_model: str = Field(default="smollm2-135m-instruct", description="model alias the local server serves")
+
     noisy_error_rate: float = Field(default=0.2, ge=0, le=1, description="noisy-rule: share of answers given an LLM-like error (simulation)")
     noisy_seed: int = Field(default=0, description="noisy-rule: seed of its error draws")
 
@@ -99,6 +113,21 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown backend {name!r}; choose one of {', '.join(BACKEND_NAMES)}")
         return name
 
+    @field_validator("structured_output")
+    @classmethod
+    def _known_structured_mode(cls, mode: str) -> str:
+        modes = ("auto", "json_schema", "json_object", "off")
+        if mode not in modes:
+            raise ValueError(f"unknown structured output mode {mode!r}; choose one of {', '.join(modes)}")
+        return mode
+
+    @field_validator("prompt_version")
+    @classmethod
+    def _known_prompt(cls, version: str | None) -> str | None:
+        from lgrl_planner.prompts import check_prompt_version  # prompts imports no settings
+
+        return None if version is None else check_prompt_version(version)
+
     @field_validator("fallbacks", "auth_tokens", mode="before")
     @classmethod
     def _split_list(cls, value: Any) -> Any:
@@ -113,7 +142,9 @@ class Settings(BaseSettings):
     @field_validator("fallbacks")
     @classmethod
     def _known_fallbacks(cls, names: list[str]) -> list[str]:
-        unknown = [n for n in names if n not in BACKEND_NAMES]
+        if NO_FALLBACK in names and names != [NO_FALLBACK]:
+            raise ValueError(f"fallbacks {NO_FALLBACK!r} stands alone: it means no fallback at all")
+        unknown = [n for n in names if n not in (*BACKEND_NAMES, NO_FALLBACK)]
         if unknown:
             raise ValueError(f"unknown fallback backends {unknown}; choose from {', '.join(BACKEND_NAMES)}")
         return names

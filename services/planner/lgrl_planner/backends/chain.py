@@ -24,7 +24,7 @@ from lgrl_planner.backends.openai_compat import OpenAICompatBackend
 from lgrl_planner.backends.presets import PRESETS, chat_config
 from lgrl_planner.backends.rule_backend import RULE_BACKEND, RuleBackend
 from lgrl_planner.prompts import PROMPT_VERSION
-from lgrl_planner.settings import Settings
+from lgrl_planner.settings import NO_FALLBACK, Settings
 
 logger = logging.getLogger(__name__)
 
@@ -105,11 +105,14 @@ def _failure_record(backend: Backend, error: str, exc: BaseException) -> dict[st
 
 
 class BackendChain:
-    """Backends tried in order; the rule backend is appended if it is not already last."""
+    """Backends tried in order; the rule backend is appended if it is not already last, unless
+    `rule_last` is False (settings `fallbacks=none`: a model measured alone, its failures shown)."""
 
-    def __init__(self, backends: Sequence[Backend], *, deadline_s: float = 60.0) -> None:
+    def __init__(self, backends: Sequence[Backend], *, deadline_s: float = 60.0, rule_last: bool = True) -> None:
         chain = [b for b in backends if b.name != RULE_BACKEND]
-        self.backends: list[Backend] = [*chain, RuleBackend()]
+        if not rule_last and not chain:
+            chain = [RuleBackend()]  # `--backend rule --fallbacks none` is still the rule backend
+        self.backends: list[Backend] = [*chain, RuleBackend()] if rule_last else chain
         self.deadline_s = deadline_s
 
     @property
@@ -127,8 +130,9 @@ class BackendChain:
         return all(getattr(b, "local", False) for b in self.backends)
 
     def cache_identity(self) -> dict[str, Any]:
-        """The primary backend's identity and the prompt version: what a cached answer is keyed on."""
-        return {**self.primary.cache_identity(), "prompt_version": PROMPT_VERSION}
+        """The primary backend's identity and the prompt version (the backend's own, if it has
+        one: LLM backends choose theirs by setting): what a cached answer is keyed on."""
+        return {"prompt_version": PROMPT_VERSION, **self.primary.cache_identity()}
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> ChainResult:
         loop = asyncio.get_running_loop()
@@ -137,7 +141,7 @@ class BackendChain:
         attempts: list[dict[str, Any]] = []
         no_plan = False
         for backend in self.backends:
-            last = backend is self.backends[-1]
+            last = backend is self.backends[-1] and backend.name == RULE_BACKEND
             try:
                 answer = await self._ask(backend, world, history, description, None if last else deadline - loop.time())
             except Exception as exc:
@@ -212,8 +216,10 @@ def build_chain(settings: Settings, override: str | None = None) -> BackendChain
     """The chain `override or settings.backend`, then settings.fallbacks, then the rule backend.
     The chain ends at the rule backend wherever it stands (a primary `rule` is a chain of one).
     Every name is checked before any client is made, so a bad one leaves nothing open."""
+    rule_last = settings.fallbacks != [NO_FALLBACK]
     names = list(dict.fromkeys([override or settings.backend, *settings.fallbacks]))
+    names = [n for n in names if n != NO_FALLBACK]
     if RULE_BACKEND in names:
         names = names[: names.index(RULE_BACKEND)]
     makers = [_maker(name, settings) for name in names]
-    return BackendChain([make() for make in makers], deadline_s=settings.total_deadline_s)
+    return BackendChain([make() for make in makers], deadline_s=settings.total_deadline_s, rule_last=rule_last)

@@ -17,7 +17,7 @@ from lgrl_shared.grammar import SubgoalParseError
 from lgrl_shared.schemas import Subgoal, WorldState
 
 from lgrl_planner.backends.base import BackendAnswer, BackendError
-from lgrl_planner.prompts import Message, ParsedAnswer, parse_answer, prompt_text, reask_message, render
+from lgrl_planner.prompts import PROMPT_VERSION, Message, ParsedAnswer, parse_answer, prompt_text, reask_message, render
 
 
 @dataclass(frozen=True)
@@ -105,9 +105,13 @@ async def converse(
     *,
     backend: str,
     model: str | None,
+    version: str = PROMPT_VERSION,
+    options: Sequence[str] = (),
+    json_answer: bool = False,
 ) -> BackendAnswer:
-    """Ask once, re-ask once if the answer is unusable; BackendAnswer or CallFailed."""
-    messages = render(world, history, description)
+    """Ask once, re-ask once if the answer is unusable; BackendAnswer or CallFailed. `version`,
+    `options` and `json_answer` shape the prompt (prompts.render)."""
+    messages = render(world, history, description, version=version, options=options, json_answer=json_answer)
     log = CallLog(prompt=prompt_text(messages))
     for ask in (1, 2):
         completion = await complete(messages, log)
@@ -119,6 +123,6 @@ async def converse(
             log.errors.append(f"answer {ask} unusable: {reason}")
         if ask == 1:
             # Only `content` goes back, never a reasoning model's reasoning.
-            messages = [*messages, {"role": "assistant", "content": completion.text}, reask_message(reason)]
+            messages = [*messages, {"role": "assistant", "content": completion.text}, reask_message(reason, version)]
             log.prompt = prompt_text(messages)
     raise CallFailed(backend, f"no usable answer after one re-ask: {reason}", log)

@@ -9,7 +9,10 @@ Failure policy, per decision:
   not started;
 - other 4xx (400 bad request, 401/403 key, 402 balance, 404 model, 422 parameters) are never
   retried: trying again cannot help;
-- an answer that does not parse or does not fit the world is re-asked once (dialogue.converse).
+- an answer that does not parse or does not fit the world is re-asked once (dialogue.converse);
+- a 400 or 422 to a request that carried `response_format` (structured.py) is taken for a server
+  that does not take the field: the request is sent again at once without it, this backend sends
+  none from then on, and the decision's errors (so its trace) say so.
 
 The API key is sent in the Authorization header and nowhere else: it is not in the config's repr,
 the log lines or the error strings (a server's error text is scrubbed of it too).
@@ -30,14 +33,19 @@ import httpx
 from pydantic import SecretStr
 
 from lgrl_shared.schemas import Subgoal, WorldState
+from lgrl_shared.subgoal_space import valid_subgoals
 
 from lgrl_planner.backends.base import DEADLINE_MARGIN_S, DECISION_DEADLINE, BackendAnswer
 from lgrl_planner.backends.dialogue import CallFailed, CallLog, Completion, converse
+from lgrl_planner.backends.structured import Dialect, response_format
 from lgrl_planner.prompts import PROMPT_VERSION, Message
 
 logger = logging.getLogger(__name__)
 
 RETRY_STATUSES = frozenset({429}) | frozenset(range(500, 600))
+# What a server that does not know `response_format` (or this shape of it) answers: 400 from
+# most, 422 from FastAPI-based ones (llama-cpp-python's server validates the body with pydantic).
+FORMAT_REJECTED_STATUSES = frozenset({400, 422})
 _ERROR_TEXT_CHARS = 200
 
 
@@ -57,6 +65,9 @@ class ChatConfig:
     max_retries: int = 2
     backoff_base_s: float = 0.5
     backoff_max_s: float = 8.0
+    structured_output: str = "off"  # resolved: json_schema, json_object or off (never auto)
+    dialect: Dialect = "openai"
+    prompt_version: str = PROMPT_VERSION
 
     @property
     def url(self) -> str:
@@ -104,6 +115,7 @@ class OpenAICompatBackend:
         self.name = config.backend
         self._rng = rng or random.Random()
         self._sleep = sleep
+        self._format_rejected: str | None = None  # the server's words, once it refused response_format
         self._client = httpx.AsyncClient(
             transport=transport,
             timeout=config.attempt_timeout_s,
@@ -119,8 +131,14 @@ class OpenAICompatBackend:
             "temperature": c.temperature,
             "top_p": c.top_p,
             "max_tokens": c.max_tokens,
-            "prompt_version": PROMPT_VERSION,
+            "prompt_version": c.prompt_version,
+            "structured_output": c.structured_output,
         }
+
+    @property
+    def structured_output(self) -> str:
+        """The mode requests are sent with now: the configured one until the server refused it."""
+        return "off" if self._format_rejected is not None else self.config.structured_output
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
         deadline = asyncio.get_running_loop().time() + self.config.deadline_s
@@ -128,10 +146,17 @@ class OpenAICompatBackend:
         if chain_deadline is not None:
             deadline = min(deadline, chain_deadline - DEADLINE_MARGIN_S)
 
-        async def complete(messages: list[Message], log: CallLog) -> Completion:
-            return await self._complete(messages, log, deadline)
+        mode = self.structured_output
+        options = [sg.text for sg in valid_subgoals(world)]
+        fmt = response_format(mode, self.config.dialect, options, with_reasoning=self.config.prompt_version == PROMPT_VERSION)
 
-        return await converse(complete, world, history, description, backend=self.name, model=self.config.model)
+        async def complete(messages: list[Message], log: CallLog) -> Completion:
+            return await self._complete(messages, log, deadline, fmt)
+
+        return await converse(
+            complete, world, history, description, backend=self.name, model=self.config.model,
+            version=self.config.prompt_version, options=options, json_answer=mode != "off",
+        )
 
     async def aclose(self) -> None:
         await self._client.aclose()
@@ -151,9 +176,9 @@ class OpenAICompatBackend:
             headers["Authorization"] = f"Bearer {self.config.api_key.get_secret_value()}"
         return headers
 
-    def _body(self, messages: list[Message]) -> dict[str, Any]:
+    def _body(self, messages: list[Message], fmt: dict[str, Any] | None) -> dict[str, Any]:
         c = self.config
-        return {
+        body: dict[str, Any] = {
             "model": c.model,
             "messages": messages,
             "temperature": c.temperature,
@@ -161,10 +186,22 @@ class OpenAICompatBackend:
             "max_tokens": c.max_tokens,
             "stream": False,
         }
+        if fmt is not None and self._format_rejected is None:
+            body["response_format"] = fmt
+        return body
 
-    async def _complete(self, messages: list[Message], log: CallLog, deadline: float) -> Completion:
+    def _drop_format(self, body: dict[str, Any], status: int, detail: str, log: CallLog) -> None:
+        """The server refused `response_format`: remember it, and say so in the trace and the log."""
+        self._format_rejected = detail
+        body.pop("response_format", None)
+        note = (f"structured output {self.config.structured_output} refused by the server (HTTP {status}: {detail}); "
+                "asked again without response_format, which this backend no longer sends")
+        log.errors.append(note)
+        logger.warning("%s (%s): %s", self.name, self.config.model, note)
+
+    async def _complete(self, messages: list[Message], log: CallLog, deadline: float, fmt: dict[str, Any] | None = None) -> Completion:
         loop = asyncio.get_running_loop()
-        body = self._body(messages)
+        body = self._body(messages, fmt)
         attempt = 0
         while True:
             remaining = deadline - loop.time()
@@ -185,6 +222,9 @@ class OpenAICompatBackend:
                     return self._completion(response, log)
                 # The raised error appends "(HTTP status)" itself; log lines lead with it.
                 detail = self._error_text(response)
+                if status in FORMAT_REJECTED_STATUSES and "response_format" in body:
+                    self._drop_format(body, status, detail, log)
+                    continue  # at once, and not counted as a retry: the request itself changed
                 if status not in RETRY_STATUSES:
                     raise self._fail(detail, log, status=status)
                 retry_after = parse_retry_after(response.headers.get("retry-after"))

@@ -3,7 +3,12 @@
 - `deepseek`: https://api.deepseek.com, model deepseek-chat or deepseek-reasoner
   (settings.deepseek_model), key DEEPSEEK_API_KEY;
 - `openai`: https://api.openai.com/v1, gpt-4o, key OPENAI_API_KEY;
-- `openai-compatible`: any base URL (vLLM, Ollama, llama.cpp server), key optional.
+- `openai-compatible`: any base URL (vLLM, Ollama, llama.cpp server), key optional;
+- `local`: the llama.cpp server of `lgrl-planner llm-serve` (llama-cpp-python, a small GGUF model
+  shipped by a package), settings.local_base_url, no key, the compact prompt by default.
+
+Each preset also says which structured output `auto` means for its server and how that server
+spells a JSON schema (backends/structured.py).
 
 Keys come from the Settings object (SecretStr), never from os.environ here.
 """
@@ -16,6 +21,8 @@ from dataclasses import dataclass
 from pydantic import SecretStr
 
 from lgrl_planner.backends.openai_compat import ChatConfig
+from lgrl_planner.backends.structured import Dialect, resolve_mode
+from lgrl_planner.prompts import COMPACT_PROMPT_VERSION, PROMPT_VERSION
 from lgrl_planner.settings import Settings
 
 
@@ -27,6 +34,9 @@ class Preset:
     api_key: Callable[[Settings], SecretStr | None]
     key_env: str  # where the key comes from, for the error that says it is missing
     key_required: bool
+    auto_structured: str = "json_schema"  # what `structured_output=auto` sends this server
+    dialect: Dialect = "openai"
+    default_prompt: str = PROMPT_VERSION
 
 
 PRESETS: dict[str, Preset] = {
@@ -37,6 +47,7 @@ PRESETS: dict[str, Preset] = {
         api_key=lambda s: s.deepseek_api_key,
         key_env="DEEPSEEK_API_KEY",
         key_required=True,
+        auto_structured="json_object",  # DeepSeek has JSON mode, no schemas
     ),
     "openai": Preset(
         name="openai",
@@ -53,6 +64,16 @@ PRESETS: dict[str, Preset] = {
         api_key=lambda s: s.compat_api_key,
         key_env="LGRL_PLANNER_API_KEY",
         key_required=False,
+    ),
+    "local": Preset(
+        name="local",
+        base_url=lambda s: s.local_base_url,
+        model=lambda s: s.local_model,
+        api_key=lambda s: None,
+        key_env="",
+        key_required=False,
+        dialect="llama.cpp",
+        default_prompt=COMPACT_PROMPT_VERSION,
     ),
 }
 
@@ -78,4 +99,7 @@ def chat_config(name: str, settings: Settings) -> ChatConfig:
         max_retries=settings.max_retries,
         backoff_base_s=settings.backoff_base_s,
         backoff_max_s=settings.backoff_max_s,
+        structured_output=resolve_mode(settings.structured_output, preset.auto_structured),
+        dialect=preset.dialect,
+        prompt_version=settings.prompt_version or preset.default_prompt,
     )
