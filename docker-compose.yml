@@ -5,6 +5,9 @@
 #   docker compose up --scale trainer=3   # three workers, one planner
 #   open http://localhost:8000/ui         # the trace viewer
 #
+# With the local LLM (llama.cpp server + SmolLM2-135M, built from source in about 6 minutes):
+#   LGRL_PLANNER_BACKEND=local docker compose --profile llm up --build -d llm planner
+#
 # Values in ${...} are read by compose from .env (or the shell); see docs/deployment.md.
 name: lgrl
 
@@ -20,6 +23,7 @@ services:
         required: false
     environment:
       LGRL_PLANNER_BACKEND: ${LGRL_PLANNER_BACKEND:-rule}
+      LGRL_PLANNER_LOCAL_BASE_URL: ${LGRL_PLANNER_LOCAL_BASE_URL:-http://llm:8081/v1}
     ports:
       - "${LGRL_PLANNER_PORT:-8000}:8000"
     volumes:
@@ -60,6 +64,24 @@ services:
       planner:
         condition: service_healthy
     restart: on-failure
+
+  # The `local` backend's model server; only with `--profile llm` (its image builds llama.cpp).
+  llm:
+    profiles: ["llm"]
+    build:
+      context: .
+      dockerfile: services/llm/Dockerfile
+    image: lgrl-llm:latest
+    command: ["lgrl-planner", "llm-serve", "--host", "0.0.0.0", "--port", "8081"]
+    expose:
+      - "8081"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8081/v1/models', timeout=4).status == 200 else 1)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 5
+    restart: unless-stopped
 
 volumes:
   planner-data:

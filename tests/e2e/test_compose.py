@@ -30,6 +30,7 @@ COMPOSE = ROOT / "docker-compose.yml"
 ENV_EXAMPLE = ROOT / ".env.example"
 PLANNER_DOCKERFILE = ROOT / "services/planner/Dockerfile"
 TRAINER_DOCKERFILE = ROOT / "services/trainer/Dockerfile"
+LLM_DOCKERFILE = ROOT / "services/llm/Dockerfile"
 
 _VAR_RE = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
 
@@ -99,7 +100,7 @@ def test_docker_compose_config_accepts_the_file(tmp_path: Path) -> None:
 
 def test_services_images_and_ports(compose: dict) -> None:
     services = compose["services"]
-    assert set(services) == {"planner", "trainer"}
+    assert set(services) == {"planner", "trainer", "llm"}
     assert services["planner"]["build"] == {"context": ".", "dockerfile": "services/planner/Dockerfile"}
     assert services["trainer"]["build"] == {"context": ".", "dockerfile": "services/trainer/Dockerfile"}
     assert interpolate(services["planner"]["ports"][0]) == "8000:8000"
@@ -201,6 +202,21 @@ def test_planner_command_serves_and_passes_its_healthcheck(compose: dict, tmp_pa
         assert (planner.data_dir / "traces.sqlite3").exists()
     # and the same check fails once nothing answers
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=30).returncode != 0
+
+
+def test_llm_service_runs_llm_serve_behind_a_profile(compose: dict) -> None:
+    from lgrl_planner.cli import build_parser
+
+    llm = compose["services"]["llm"]
+    assert llm["profiles"] == ["llm"]  # `docker compose up` alone does not build llama.cpp
+    assert llm["build"] == {"context": ".", "dockerfile": "services/llm/Dockerfile"}
+    (cmd,) = dockerfile_instruction(LLM_DOCKERFILE, "CMD")
+    assert json.loads(cmd) == llm["command"]
+    args = build_parser().parse_args(llm["command"][1:])
+    assert (args.command, args.host, args.port) == ("llm-serve", "0.0.0.0", 8081)
+    assert "http://127.0.0.1:8081/v1/models" in llm["healthcheck"]["test"][3]
+    planner_env = compose["services"]["planner"]["environment"]
+    assert interpolate(planner_env["LGRL_PLANNER_LOCAL_BASE_URL"]) == "http://llm:8081/v1"
 
 
 def test_trainer_command_is_a_valid_train_command(compose: dict) -> None:

@@ -1,0 +1,65 @@
+"""The LLM measurement driver's own arithmetic (figures from traces, percentiles, the prompt
+summary) and its command line; the real server runs in tests/e2e/test_llm_local.py."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from lgrl_trainer.llm_eval import build_parser, decision_stats, percentile, prompt_summary
+
+
+def _trace(i: int, *, cached: bool = False, valid: bool = True, backend: str = "local", first_bad: bool = False,
+           ok: bool = True, latency: float = 1000.0) -> dict:
+    errors = ["answer 1 unusable: no final subgoal"] if first_bad else []
+    attempt = {"backend": "local", "ok": ok, "errors": errors, "prompt_tokens": 300, "completion_tokens": 12,
+               "error": None if ok else "no usable answer after one re-ask: no final subgoal"}
+    return {"id": f"t{i}", "cached": cached, "valid": valid, "backend": backend, "latency_ms": latency,
+            "attempts": [] if cached else [attempt]}
+
+
+def test_percentile_interpolates() -> None:
+    assert percentile([], 50) is None
+    assert percentile([4.0], 95) == 4.0
+    assert percentile([1.0, 2.0, 3.0, 4.0], 50) == 2.5
+    assert percentile(list(map(float, range(101))), 95) == 95.0
+
+
+def test_decision_stats_counts_model_calls_only() -> None:
+    traces = [
+        _trace(0, latency=1000), _trace(1, latency=3000, first_bad=True),
+        _trace(2, ok=False, valid=False, latency=5000, first_bad=True),
+        _trace(3, cached=True, latency=2),
+    ]
+    s = decision_stats(traces, "local")
+    assert (s["decisions"], s["cached"], s["model_calls"]) == (4, 1, 3)
+    assert s["valid_share"] == pytest.approx(2 / 3)
+    assert s["first_answer_valid_share"] == pytest.approx(1 / 3)
+    assert s["model_share"] == pytest.approx(3 / 4)  # the cached answer is the model's too
+    assert s["latency_ms_p50"] == 3000 and s["prompt_tokens_mean"] == 300
+    assert s["top_failures"][0] == ("no final subgoal", 2)
+
+
+def test_decision_stats_under_fallback() -> None:
+    fell = {**_trace(5, backend="rule", ok=False, valid=True), "fallbacks": ["local"]}
+    s = decision_stats([_trace(4), fell], "local")
+    assert s["model_share"] == 0.5 and s["valid_share"] == 0.5
+
+
+def test_prompt_summary() -> None:
+    rows = [
+        {"status": 200, "subgoal": "pick up the red key", "rule": "pick up the red key", "first_ok": True, "prompt_tokens": 200, "seconds": 1.0},
+        {"status": 200, "subgoal": "go to the red door", "rule": "pick up the red key", "first_ok": False, "prompt_tokens": 400, "seconds": 2.0},
+        {"status": 502, "subgoal": None, "rule": "open the red door", "prompt_tokens": 300, "seconds": 3.0},
+    ]
+    s = prompt_summary(rows)
+    assert s["valid_share"] == pytest.approx(2 / 3) and s["rule_agreement"] == pytest.approx(1 / 3)
+    assert s["first_answer_valid_share"] == pytest.approx(1 / 3) and s["prompt_tokens_mean"] == 300
+
+
+def test_command_line_takes_any_checkpoint(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["agents", "--checkpoint", str(tmp_path), "--llm-backend", "deepseek", "--episodes", "5"])
+    assert args.checkpoint == tmp_path and args.llm_backend == "deepseek" and args.envs[0] == "MiniGrid-KeyCorridorS3R3-v0"
+    m = build_parser().parse_args(["measure", "--modes", "json_schema", "--envs", "GoToObj"])
+    assert m.modes == ["json_schema"] and m.envs == ["BabyAI-GoToObj-v0"] and m.full_cell == ["json_schema", "compact"]
