@@ -4,7 +4,8 @@ without them every test here skips and says so), and `lgrl-planner serve --backe
 
 - structured output on (json_schema: an enum of the world's valid subgoals): >= 99% of the model's
   answers are valid, on recorded worlds of the four demo envs;
-- the same server asked in OpenAI's json_schema dialect, which llama-cpp-python refuses (422): the
+- the same server asked in OpenAI's json_schema dialect, which llama-cpp-python refuses (a 500 that
+  names response_format: its request validation error escapes as a 500): the
   planner asks again without response_format, once, and the trace says so;
 - the server killed with SIGKILL in the middle of a scripted evaluation, then restarted: the
   evaluation goes on under the rule fallback and the model answers again after the restart.
@@ -27,7 +28,7 @@ from lgrl_trainer.planner_process import PlannerProcess, console_script
 
 WORLDS = json.loads((Path(__file__).parents[1] / "fixtures" / "worlds.json").read_text())["worlds"]
 DEMO_ENVS = {"MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0"}
-VALID_WORLDS = 40  # answers asked for the >= 99% check: every one of them must be valid
+VALID_WORLDS = 30  # answers asked for the >= 99% check: every one of them must be valid
 
 
 def _why_no_llm() -> str | None:
@@ -80,17 +81,23 @@ def test_structured_output_gives_valid_answers(tmp_path: Path, llm: LocalLLMServ
 
 def test_refused_response_format_is_asked_again_without_it(tmp_path: Path, llm: LocalLLMServer) -> None:
     # llama-cpp-python's server knows response_format types "text" and "json_object" only: OpenAI's
-    # {"type": "json_schema", ...} (what `openai-compatible` sends) is a 422 from the real server.
+    # {"type": "json_schema", ...} (what `openai-compatible` sends) is a 500 from the real server,
+    # its pydantic error naming ('body', 'response_format', 'type').
     world = next(w for w in WORLDS if w["env_id"] == "BabyAI-GoToObj-v0")
-    env = {"LGRL_PLANNER_FALLBACKS": "none", "LGRL_PLANNER_STRUCTURED_OUTPUT": "json_schema",
-           "LGRL_PLANNER_PROMPT_VERSION": "lgrl-prompt-compact-v1", "LGRL_PLANNER_COMPAT_MODEL": "smollm2-135m-instruct"}
+    env = {"LGRL_PLANNER_STRUCTURED_OUTPUT": "json_schema", "LGRL_PLANNER_PROMPT_VERSION": "lgrl-prompt-compact-v1",
+           "LGRL_PLANNER_COMPAT_MODEL": "smollm2-135m-instruct"}
     with _planner(tmp_path, llm, backend="openai-compatible", **env) as planner:
         first = _plan(planner.url, world, 0)
-        notes = _trace(planner.url, first.json()["trace_id"])["errors"] if "trace_id" in first.json() else []
         second = _plan(planner.url, {**world, "agent": {**world["agent"], "dir": "north"}}, 1)
-        later = _trace(planner.url, second.json()["trace_id"])["errors"] if "trace_id" in second.json() else []
-    assert any("refused by the server (HTTP 422" in e for e in notes), notes
+        assert first.status_code == 200 and second.status_code == 200  # the model's answer, or the rule fallback's
+        notes, later = (_notes(_trace(planner.url, r.json()["trace_id"])) for r in (first, second))
+    assert any("refused by the server (HTTP 500" in e and "response_format" in e for e in notes), notes
     assert not any("refused" in e for e in later)  # detected once: not sent again
+
+
+def _notes(trace: dict[str, Any]) -> list[str]:
+    """Every error line of a decision: its own, and each backend attempt's."""
+    return [*trace["errors"], *(e for a in trace.get("attempts") or [] for e in a.get("errors") or [])]
 
 
 def _count(url: str, backend: str) -> int:

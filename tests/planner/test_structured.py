@@ -127,6 +127,20 @@ def test_refused_response_format_is_dropped_once(openai_server: FakeOpenAI, stat
     assert not second.errors
 
 
+def test_500_naming_response_format_is_a_refusal(openai_server: FakeOpenAI) -> None:
+    # llama-cpp-python's server: its validation error of the field escapes as a 500 that names it
+    openai_server.script(
+        http_error(500, error="1 validation error: {'loc': ('body', 'response_format', 'type')}"),
+        answer("Subgoal: pick up the purple key"),
+        http_error(500, error="out of memory"),
+    )
+    backend = _backend(openai_server, "json_schema")
+    with pytest.raises(Exception) as err:  # the second call's plain 500 is a fault, not a refusal
+        asyncio.run(_plan_twice(backend))
+    assert "response_format" in openai_server.bodies[0] and "response_format" not in openai_server.bodies[1]
+    assert "out of memory" in str(err.value)
+
+
 def test_other_400_still_fails(openai_server: FakeOpenAI) -> None:
     openai_server.script(http_error(400, error="bad request"), http_error(400, error="bad request"))
     backend = _backend(openai_server, "off")

@@ -37,6 +37,11 @@ DEFAULT_MODEL = "smollm2-135m-instruct"
 # The compact prompt and its answer fit in well under 1,024 tokens; the long one in about 1,700.
 # A context much larger than needed only costs memory.
 DEFAULT_CTX = 2048
+# llama.cpp's CPU threads meet at a barrier per layer; OpenMP's default is to spin there. On cores
+# shared with other work (a trainer, other jobs) a spinning thread holds the core its partner
+# needs: measured here at load 25 on 2 cores, one 112-token decision took 22-69 s with 2 spinning
+# threads and 0.6-1.1 s with OMP_WAIT_POLICY=passive. A value the caller set is kept.
+SERVER_ENV = {"OMP_WAIT_POLICY": "passive"}
 
 
 class LLMServerError(RuntimeError):
@@ -105,6 +110,11 @@ def server_command(
     ]
 
 
+def server_env() -> dict[str, str]:
+    """The server's environment: ours, with SERVER_ENV's defaults where unset."""
+    return {**SERVER_ENV, **os.environ}
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -158,7 +168,7 @@ class LocalLLMServer:
         cmd = self.command()
         self.work_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as out:
-            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=server_env())
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -210,5 +220,5 @@ def run(args) -> int:
         return 2
     print(f"llama.cpp server for {args.model} at {server.base_url} "
           f"(planner: --backend local, LGRL_PLANNER_LOCAL_BASE_URL={server.base_url})", file=sys.stderr, flush=True)
-    os.execv(cmd[0], cmd)
+    os.execve(cmd[0], cmd, server_env())
     return 0  # not reached

@@ -10,9 +10,10 @@ Failure policy, per decision:
 - other 4xx (400 bad request, 401/403 key, 402 balance, 404 model, 422 parameters) are never
   retried: trying again cannot help;
 - an answer that does not parse or does not fit the world is re-asked once (dialogue.converse);
-- a 400 or 422 to a request that carried `response_format` (structured.py) is taken for a server
-  that does not take the field: the request is sent again at once without it, this backend sends
-  none from then on, and the decision's errors (so its trace) say so.
+- a 400 or 422 to a request that carried `response_format` (structured.py), or a 5xx whose error
+  text names the field, is taken for a server that does not take it: the request is sent again at
+  once without it, this backend sends none from then on, and the decision's errors (so its trace)
+  say so.
 
 The API key is sent in the Authorization header and nowhere else: it is not in the config's repr,
 the log lines or the error strings (a server's error text is scrubbed of it too).
@@ -44,8 +45,14 @@ logger = logging.getLogger(__name__)
 
 RETRY_STATUSES = frozenset({429}) | frozenset(range(500, 600))
 # What a server that does not know `response_format` (or this shape of it) answers: 400 from
-# most, 422 from FastAPI-based ones (llama-cpp-python's server validates the body with pydantic).
+# most, 422 from FastAPI-based ones, and 500 from llama-cpp-python's server, whose validation error
+# of the field escapes as a 500 that names it ("('body', 'response_format', 'type')").
 FORMAT_REJECTED_STATUSES = frozenset({400, 422})
+
+
+def refuses_format(status: int, detail: str) -> bool:
+    """Whether an error answer to a request with `response_format` is a refusal of that field."""
+    return status in FORMAT_REJECTED_STATUSES or (status >= 500 and "response_format" in detail)
 _ERROR_TEXT_CHARS = 200
 
 
@@ -222,7 +229,7 @@ class OpenAICompatBackend:
                     return self._completion(response, log)
                 # The raised error appends "(HTTP status)" itself; log lines lead with it.
                 detail = self._error_text(response)
-                if status in FORMAT_REJECTED_STATUSES and "response_format" in body:
+                if "response_format" in body and refuses_format(status, detail):
                     self._drop_format(body, status, detail, log)
                     continue  # at once, and not counted as a retry: the request itself changed
                 if status not in RETRY_STATUSES:
