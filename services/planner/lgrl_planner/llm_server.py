@@ -17,6 +17,7 @@ in the planner imports it; this module only starts `python -m llama_cpp.server` 
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import logging
 import os
@@ -202,7 +203,7 @@ class LocalLLMServer:
         self.stop()
 
 
-def add_arguments(p) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="interface (default 127.0.0.1; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT})")
     p.add_argument("--model", default=DEFAULT_MODEL, help=f"{' | '.join(MODELS)} | PATH.gguf (default {DEFAULT_MODEL})")
@@ -210,7 +211,7 @@ def add_arguments(p) -> None:
     p.add_argument("--work-dir", type=Path, default=Path("data/llm"), help="where an assembled model file is kept")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     """`lgrl-planner llm-serve`: the server in the foreground (exec), until it is stopped."""
     server = LocalLLMServer(args.work_dir, model=args.model, host=args.host, port=args.port, threads=args.threads)
     try:

@@ -4,6 +4,7 @@
         [--envs UnlockPickup,KeyCorridorS3R3,DoorKey-8x8,GoToObj] [--episodes 200] [--out results/llm]
     python -m lgrl_trainer.llm_eval prompts [--episodes 10] ...     # the prompts on the same decisions
     python -m lgrl_trainer.llm_eval agents --checkpoint RUN_DIR [--llm-backend local|deepseek|openai]
+    python -m lgrl_trainer.llm_eval tables                          # the tables again from the JSONs
 
 `measure` (issue 19, deliverable 4): the model alone, fallback off (`LGRL_PLANNER_FALLBACKS=none`):
 for each structured-output mode and prompt, the scripted executor follows the model's subgoals on
@@ -44,6 +45,7 @@ from typing import Any
 
 import httpx
 
+from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 from lgrl_trainer.planner_process import PlannerProcess, console_script
 
 log = logging.getLogger(__name__)
@@ -288,7 +290,7 @@ class _Recorder:
         self._inner = LocalPlanner()
         self.decisions: list[dict[str, Any]] = []
 
-    def plan_batch(self, requests):
+    def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResponse | PlanError]:
         answers = self._inner.plan_batch(requests)
         for req, ans in zip(requests, answers):
             rule = getattr(ans, "subgoal", None)
@@ -478,7 +480,20 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--mode", default="json_schema", help="structured output of the LLM row")
     a.add_argument("--prompt", default="compact", choices=tuple(PROMPTS), help="prompt of the local LLM row")
     a.set_defaults(_run=run_agents)
+    t = sub.add_parser("tables", help="write the tables again from the JSONs under --out")
+    t.add_argument("--out", type=Path, default=Path("results/llm"))
+    t.set_defaults(_run=run_tables)
     return parser
+
+
+def run_tables(args: argparse.Namespace) -> int:
+    """Every table again from the unit JSONs under --out (after a run was cut off)."""
+    write_measure_table(args.out)
+    if (args.out / "prompts").is_dir():
+        write_prompts_table(args.out / "prompts")
+    if (args.out / "agents").is_dir():
+        write_agents_table(args.out)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
