@@ -477,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(a, AGENT_ENVS, 100)
     a.add_argument("--checkpoint", type=Path, required=True, metavar="RUN_DIR")
     a.add_argument("--llm-backend", default="local", choices=("local", "deepseek", "openai", "openai-compatible"))
-    a.add_argument("--mode", default="json_schema", help="structured output of the LLM row")
+    a.add_argument("--mode", default="auto", help="structured output of the LLM row (auto: json_schema for local, JSON mode for deepseek)")
     a.add_argument("--prompt", default="compact", choices=tuple(PROMPTS), help="prompt of the local LLM row")
     a.set_defaults(_run=run_agents)
     t = sub.add_parser("tables", help="write the tables again from the JSONs under --out")
