@@ -21,7 +21,8 @@ from lgrl_planner.cache import AnswerCache, CachedAnswer
 from lgrl_planner.navigation import GridModel
 from lgrl_planner.plan_routes import PlanRoutes
 from lgrl_planner.settings import Settings
-from lgrl_planner.traces import RawJSON, TraceRecord
+from lgrl_planner.trace_codec import unpack
+from lgrl_planner.traces import _COLUMNS, RawJSON, TraceRecord
 
 Exchange = tuple[int, Any]
 
@@ -86,10 +87,12 @@ def test_raw_json_fields_give_the_same_trace_body() -> None:
         "cached": True, "valid": True, "latency_ms": 0.2, "world": '{"mission":"m"}', "description": "d",
         "cache_key": "k", "source_trace_id": "s",
     }  # fmt: skip
-    plain = TraceRecord(**common, parsed_subgoal=answer.subgoal, plan=answer.plan).row()
-    spliced = TraceRecord(**common, parsed_subgoal=RawJSON(answer.subgoal_json), plan=RawJSON(answer.plan_json)).row()
-    assert plain[:-1] == spliced[:-1]
-    assert json.loads(spliced[-1]) == json.loads(plain[-1])
+    for shared in ({}, {"planned_world": '{"mission":"m"}', "max_steps": 9}):  # context inline, and stored apart
+        plain = TraceRecord(**common, **shared, parsed_subgoal=answer.subgoal, plan=answer.plan).row()
+        spliced = TraceRecord(**common, **shared, parsed_subgoal=RawJSON(answer.subgoal_json), plan=RawJSON(answer.plan_json)).row()
+        body = _COLUMNS.index("body")
+        assert plain[:body] + plain[body + 1 :] == spliced[:body] + spliced[body + 1 :]
+        assert json.loads(unpack(spliced[body])) == json.loads(unpack(plain[body]))
 
 
 # --- the grid's kept entry costs -------------------------------------------------------------

@@ -180,8 +180,8 @@ def trace(trace_id: str, service: ServiceDep) -> Response:
 
 
 @router.get("/v1/cache/stats", response_model=CacheStats, responses=_ERRORS, summary="cache hits, misses, entries, size")
-def cache_stats(service: ServiceDep) -> Response:
-    return _json(service.cache.stats())
+async def cache_stats(service: ServiceDep) -> Response:
+    return _json(await service.cache.astats())
 
 
 @router.get("/healthz", summary="the process is alive")
@@ -191,7 +191,8 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", summary="cache and trace store usable", responses={503: {"description": "not ready, with the reasons"}})
 async def readyz(service: ServiceDep) -> JSONResponse:
-    cache, traces = await asyncio.to_thread(lambda: (service.cache.check(), service.traces.check()))
+    # Both at once: a store that is down answers within its timeout, and the other is not kept waiting.
+    cache, traces = await asyncio.gather(service.cache.acheck(), asyncio.to_thread(service.traces.check))
     checks = {"cache": cache or "ok", "traces": traces or "ok"}  # each store by name: "ok" or why not
     reasons = [r for r in (cache, traces) if r]
     if reasons:

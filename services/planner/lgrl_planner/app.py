@@ -26,14 +26,14 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from lgrl_planner import __doc__ as package_doc
 from lgrl_planner import ui
 from lgrl_planner.api import PLAN_HANDLERS, error_response, router
-from lgrl_planner.cache import AnswerCache
 from lgrl_planner.metrics import Metrics
 from lgrl_planner.plan_routes import PlanRoutes
 from lgrl_planner.security import OPEN_PATHS, GuardMiddleware, install_redaction
 from lgrl_planner.service import PlannerService
 from lgrl_planner.settings import Settings, get_settings
 from lgrl_planner.store_health import StoreHealth
-from lgrl_planner.traces import TraceStore, TraceStoreUnavailable
+from lgrl_planner.stores import TraceBackend, open_cache, open_traces
+from lgrl_planner.traces import TraceStoreUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -95,22 +95,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # No mkdir of the data dir here: each store creates its part, and one that cannot (a
         # read-only or full disk) leaves the planner answering, unready, until it can.
-        cache = AnswerCache(
-            settings.cache_dir,
-            ttl_s=settings.cache_ttl_s,
-            size_limit_bytes=settings.cache_size_limit_bytes,
-            lease_s=settings.singleflight_lease_s,
-            poll_s=settings.singleflight_poll_s,
-            memory_entries=settings.cache_memory_entries,
-            retry_s=settings.store_retry_s,
-            health=_store_health("cache", metrics),
-        )
-        traces = TraceStore(
-            settings.trace_db,
-            max_rows=settings.trace_max_rows,
-            max_age_s=settings.trace_max_age_s,
-            health=_store_health("traces", metrics),
-        )
+        cache = open_cache(settings, _store_health("cache", metrics))
+        traces = open_traces(settings, _store_health("traces", metrics))
         service = PlannerService(settings, cache, traces, metrics)
         app.state.service = service
         retention = asyncio.create_task(_retention_loop(traces, settings.trace_retention_interval_s))
@@ -119,7 +105,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # otherwise stall requests for tens of milliseconds now and then.
         gc.collect()
         gc.freeze()
-        log.info("planner ready: backend %s, fallbacks %s, data under %s", settings.backend, settings.fallbacks, settings.data_dir)
+        log.info("planner ready: backend %s, fallbacks %s, cache %s, traces %s", settings.backend, settings.fallbacks,
+                 type(cache).__name__, type(traces).__name__)
         try:
             yield
         finally:
@@ -128,7 +115,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await retention
             await service.aclose()
             traces.close()
-            cache.close()
+            await cache.aclose()
             log.info("planner stopped")
 
     app = FastAPI(
@@ -181,7 +168,7 @@ def _store_health(store: str, metrics: Metrics) -> StoreHealth:
     return StoreHealth(store, count=metrics.child(metrics.store_write_failures, store).inc)
 
 
-async def _retention_loop(traces: TraceStore, interval_s: float) -> None:
+async def _retention_loop(traces: TraceBackend, interval_s: float) -> None:
     while True:
         try:
             await asyncio.to_thread(traces.enforce_retention)

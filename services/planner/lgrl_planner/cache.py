@@ -59,6 +59,7 @@ from pydantic import BaseModel, ValidationError
 from lgrl_shared.schemas import Subgoal, WorldState
 
 from lgrl_planner.store_health import StoreHealth, describe_error
+from lgrl_planner.stores.base import AnswerStore
 
 log = logging.getLogger(__name__)
 
@@ -266,7 +267,9 @@ class _DiskWriter:
                     stop = True
 
 
-class AnswerCache:
+class AnswerCache(AnswerStore):
+    """The embedded AnswerStore: diskcache under the data dir, a memory tier in front."""
+
     def __init__(
         self,
         directory: Path,
@@ -395,6 +398,22 @@ class AnswerCache:
     def flush(self) -> None:
         """Wait until every put_later so far is on disk."""
         self._writer.flush()
+
+    # --- AnswerStore: the interface the pipeline uses (diskcache answers without suspending) --
+    async def lookup(self, keys: Sequence[str]) -> list[CachedAnswer | None]:
+        return [self.get(key) for key in keys]
+
+    async def store(self, key: str, answer: CachedAnswer, *, durable: bool) -> None:
+        (self.put if durable else self.put_later)(key, answer)
+
+    async def astats(self) -> CacheStats:
+        return await asyncio.to_thread(self.stats)
+
+    async def acheck(self) -> str | None:
+        return await asyncio.to_thread(self.check)
+
+    async def aclose(self) -> None:
+        self.close()
 
     async def single_flight(
         self,

@@ -33,12 +33,13 @@ from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanRespo
 
 from lgrl_planner.backends.base import BackendError
 from lgrl_planner.backends.chain import BackendChain, ChainExhausted, build_chain
-from lgrl_planner.cache import AnswerCache, CachedAnswer, SingleFlightTimeout, cache_key, planned_world_json, world_json
+from lgrl_planner.cache import CachedAnswer, SingleFlightTimeout, cache_key, planned_world_json, world_json
 from lgrl_planner.metrics import Metrics
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import BACKEND_NAMES, Settings
 from lgrl_planner.security import RedactingFilter
-from lgrl_planner.traces import RawJSON, TraceRecord, TraceStore, TraceStoreUnavailable
+from lgrl_planner.stores.base import AnswerStore, TraceBackend
+from lgrl_planner.traces import RawJSON, TraceRecord, TraceStoreUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -79,10 +80,11 @@ class _Item:
     description: str
     chain: BackendChain
     key: str
+    planned_world: str  # canonical JSON of request.world less its step counters: the trace's shared context
 
 
 class PlannerService:
-    def __init__(self, settings: Settings, cache: AnswerCache, traces: TraceStore, metrics: Metrics) -> None:
+    def __init__(self, settings: Settings, cache: AnswerStore, traces: TraceBackend, metrics: Metrics) -> None:
         self.settings = settings
         self.cache = cache
         self.traces = traces
@@ -128,6 +130,7 @@ class PlannerService:
         results: list[PlanResponse | PlanError | None] = [None] * len(requests)
         records: list[TraceRecord] = []
         misses: list[tuple[int, _Item]] = []
+        prepared: list[tuple[int, _Item]] = []
         for i, request in enumerate(requests):
             if isinstance(request, PlanError):
                 results[i] = request
@@ -136,7 +139,10 @@ class PlannerService:
             if isinstance(item, PlanError):
                 results[i] = item
                 continue
-            hit = self.cache.get(item.key)
+            prepared.append((i, item))
+        # One lookup for the whole batch: a networked cache answers it in one round trip.
+        found = await self.cache.lookup([item.key for _, item in prepared]) if prepared else []
+        for (i, item), hit in zip(prepared, found):
             if hit is None:
                 self.metrics.cache_misses.inc()
                 misses.append((i, item))
@@ -176,7 +182,7 @@ class PlannerService:
             prepared = (description, key)
             self._prepared.put(memo_key, prepared)
         description, key = prepared
-        return _Item(request, t0, world_json(request.world), description, chain, key)
+        return _Item(request, t0, world_json(request.world), description, chain, key, planned)
 
     def _reuse(self, item: _Item, hit: CachedAnswer) -> tuple[PlanResponse, TraceRecord]:
         """Answer from a cached (or another caller's) decision: no backend is called."""
@@ -213,7 +219,7 @@ class PlannerService:
             # A fallback's answer is shared with callers waiting now, but not cached: the key is
             # the primary backend's, and a passing outage must not pin the fallback's answer.
             if answer is not None and answer.backend == item.chain.primary.name:
-                (self.cache.put_later if local else self.cache.put)(item.key, answer)
+                await self.cache.store(item.key, answer, durable=not local)
             return answer
 
         deadline = time.monotonic() + self.settings.total_deadline_s
@@ -321,6 +327,8 @@ class PlannerService:
             prompt_version=PROMPT_VERSION,
             cache_key=item.key,
             request_id=request.request_id,
+            planned_world=item.planned_world,
+            max_steps=request.world.max_steps,
         )
 
     def _write(self, records: list[TraceRecord]) -> Future:

@@ -14,6 +14,7 @@ from functools import lru_cache
 from pathlib import Path
 import json
 from typing import Annotated, Any
+from urllib.parse import urlsplit
 
 from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -84,6 +85,17 @@ class Settings(BaseSettings):
     trace_max_age_s: float | None = Field(default=30 * 24 * 3600.0, gt=0, description="drop decisions older than this; None: keep")
     trace_retention_interval_s: float = Field(default=60.0, gt=0, description="how often retention runs")
 
+    # --- shared stores (several planner replicas on one Redis and one Postgres) ----------------
+    # Unset, the embedded defaults: diskcache and SQLite under data_dir. SecretStr: a URL may hold a
+    # password, and these never show in a log line, a trace or /readyz (stores.redact_url).
+    cache_url: SecretStr | None = Field(default=None, description="redis://[:PASS@]HOST:PORT/DB: the answer cache in Redis")
+    trace_url: SecretStr | None = Field(default=None, description="postgresql://USER:PASS@HOST:PORT/DB: the traces in Postgres")
+    store_timeout_s: float = Field(default=1.0, gt=0, description="one operation on Redis or Postgres; past it the store counts as down")
+    cache_max_entries: int = Field(default=1_000_000, ge=1, description="Redis: answers kept; the oldest stored are evicted first")
+    trace_backlog_max_records: int = Field(
+        default=100_000, ge=0, description="traces held in memory while Postgres is down, written when it is back; past it counted lost"
+    )
+
     # --- security and limits ----------------------------------------------------------------
     auth_tokens: Annotated[list[SecretStr], NoDecode] = Field(
         default_factory=list,
@@ -129,13 +141,32 @@ class Settings(BaseSettings):
     def secret_values(self) -> list[str]:
         """Every secret these settings hold (tokens, API keys): what logs and traces must mask."""
         keys = (self.deepseek_api_key, self.openai_api_key, self.compat_api_key)
-        return [s.get_secret_value() for s in (*self.auth_tokens, *keys) if s is not None and s.get_secret_value()]
+        found = [s.get_secret_value() for s in (*self.auth_tokens, *keys) if s is not None and s.get_secret_value()]
+        # A store URL's password, and the URL itself (a log line may quote either).
+        for url in (self.cache_url, self.trace_url):
+            if url is not None and (password := urlsplit(url.get_secret_value()).password):
+                found += [password, url.get_secret_value()]
+        return found
 
     def public_dict(self) -> dict[str, Any]:
         """Settings safe to log: secrets masked, tokens counted."""
         out = self.model_dump(mode="json", exclude={"auth_tokens"})
         out["auth_tokens"] = f"{len(self.auth_tokens)} set"
+        for name in ("cache_url", "trace_url"):
+            url = getattr(self, name)
+            out[name] = None if url is None else redact_url(url.get_secret_value())
         return out
+
+
+def redact_url(url: str) -> str:
+    """A store URL fit for a log line or /readyz: its password (and a Redis URL's lone password) masked."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    user = f"{parts.username}:" if parts.username else ":"
+    host = parts.hostname or ""
+    netloc = f"{user}***@{host}" + (f":{parts.port}" if parts.port else "")
+    return parts._replace(netloc=netloc).geturl()
 
 
 @lru_cache(maxsize=1)

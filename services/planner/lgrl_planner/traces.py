@@ -37,6 +37,8 @@ from typing import Any, TypeVar, cast
 from pydantic import BaseModel, Field
 
 from lgrl_planner.store_health import StoreHealth, describe_error
+from lgrl_planner.trace_codec import KnownContexts, context_json, join, pack, unpack
+from lgrl_planner.stores.base import TraceBackend
 
 log = logging.getLogger(__name__)
 
@@ -68,16 +70,28 @@ CREATE INDEX IF NOT EXISTS traces_backend ON traces (backend, seq);
 CREATE INDEX IF NOT EXISTS traces_cached ON traces (cached, seq);
 CREATE INDEX IF NOT EXISTS traces_ts ON traces (ts);
 CREATE TABLE IF NOT EXISTS readiness_probe (id INTEGER PRIMARY KEY CHECK (id = 1), ts REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS contexts (key TEXT PRIMARY KEY, ts REAL NOT NULL, body BLOB NOT NULL) WITHOUT ROWID;
 """
+SCHEMA_VERSION = 2
+"""1: world and description inline in every body (JSON text). 2: a decision's context (world less
+step counters, description) stored once per cache key in `contexts`, named by `traces.context`;
+bodies compressed (trace_codec). A version 1 file is migrated in place on open (one added
+column); its rows are read as they are."""
 
 _COLUMNS = (
     "id", "ts", "run_id", "episode_id", "env_id", "step", "backend", "model", "cached", "valid",
     "subgoal", "latency_ms", "prompt_tokens", "completion_tokens", "retries", "prompt_version", "body",
+    "context",
 )  # fmt: skip
 _BODY_FIELDS = (
     "world", "description", "prompt", "raw_completion", "reasoning", "parsed_subgoal", "plan",
     "validation", "errors", "fallbacks", "attempts", "cache_key", "source_trace_id", "request_id",
 )  # fmt: skip
+# A body whose context is stored apart: the world's max_steps stays (step is a column).
+_SHARED_BODY_FIELDS = ("max_steps", *(f for f in _BODY_FIELDS if f not in ("world", "description", "cache_key")))
+CONTEXT_MARGIN_S = 3600.0
+"""A context unreferenced by any trace is dropped by retention once it is this old: writers that
+remember having written one re-assert it (which renews its ts) well within this time."""
 
 
 class RawJSON(str):
@@ -121,6 +135,20 @@ class TraceRecord:
     cache_key: str | None = None
     source_trace_id: str | None = None
     request_id: str | None = None
+    # The world less its step counters (canonical JSON, as the cache key hashed it) and its
+    # max_steps: with a cache key, the record's context is stored once (trace_codec).
+    planned_world: str | None = None
+    max_steps: int | None = None
+
+    @property
+    def shares_context(self) -> bool:
+        return self.planned_world is not None and self.cache_key is not None
+
+    def context(self) -> tuple[str, bytes] | None:
+        """(cache key, packed context) of a record whose context is stored apart, else None."""
+        if not self.shares_context:
+            return None
+        return cast(str, self.cache_key), pack(context_json(cast(str, self.planned_world), self.description))
 
     def redact(self, redact: Callable[[str], str]) -> None:
         """Pass every text an LLM or its API wrote (which may quote a key it was sent) through
@@ -136,11 +164,17 @@ class TraceRecord:
         # By hand, not dataclasses.asdict: that deep-copies the world, the hot path's biggest cost.
         # The world arrives as JSON text already (or a dict, encoded here); it is spliced in as is.
         # RawJSON fields (a hit's subgoal and plan, encoded once per cached answer) likewise.
-        world = self.world if isinstance(self.world, str) else json.dumps(self.world, separators=(",", ":"))
         raw = {k: v for k in _SPLICED if isinstance(v := getattr(self, k), RawJSON)}
-        rest = json.dumps({k: getattr(self, k) for k in _BODY_FIELDS if k != "world" and k not in raw}, separators=(",", ":"))
-        body = '{"world":' + world + "," + "".join(f'"{k}":{v},' for k, v in raw.items()) + rest[1:]
-        values = {"cached": int(self.cached), "valid": int(self.valid), "body": body}
+        spliced = "".join(f'"{k}":{v},' for k, v in raw.items())
+        if self.shares_context:
+            rest = json.dumps({k: getattr(self, k) for k in _SHARED_BODY_FIELDS if k not in raw}, separators=(",", ":"))
+            body = "{" + spliced + rest[1:]
+        else:
+            world = self.world if isinstance(self.world, str) else json.dumps(self.world, separators=(",", ":"))
+            rest = json.dumps({k: getattr(self, k) for k in _BODY_FIELDS if k != "world" and k not in raw}, separators=(",", ":"))
+            body = '{"world":' + world + "," + spliced + rest[1:]
+        values = {"cached": int(self.cached), "valid": int(self.valid), "body": pack(body),
+                  "context": self.cache_key if self.shares_context else None}
         return tuple(values[c] if c in values else getattr(self, c) for c in _COLUMNS)
 
 
@@ -201,6 +235,30 @@ class TraceStoreUnavailable(RuntimeError):
     """The database cannot be opened, read or written now; the message says which and why."""
 
 
+# A trace with its context (NULL for a first-layout row, whose body holds its world).
+_SELECT = "SELECT t.*, c.body AS context_body FROM traces t LEFT JOIN contexts c ON c.key = t.context"
+# A context seen again renews its ts, so retention keeps it (trace_codec.KnownContexts).
+_CONTEXT_SQL = "INSERT INTO contexts (key, ts, body) VALUES (?, ?, ?) ON CONFLICT (key) DO UPDATE SET ts = excluded.ts"
+
+
+def row_to_trace(row: dict[str, Any]) -> Trace:
+    """A stored row (its columns, `body`, `context` and the joined `context_body`) as a Trace;
+    both stores' rows, of either layout."""
+    context, context_body = row.pop("context", None), row.pop("context_body", None)
+    body = row.pop("body")
+    row.pop("seq", None)
+    data = {**row, **json.loads(unpack(body))}
+    if context is not None:
+        data["cache_key"] = context
+        if context_body is None:  # cannot happen while retention keeps referenced contexts
+            data.update(world={}, description="(context not found)")
+            data.pop("max_steps", None)
+    data = join(data, context_body)
+    data["cached"] = bool(data["cached"])
+    data["valid"] = bool(data["valid"])
+    return Trace.model_validate(data)
+
+
 _Method = TypeVar("_Method", bound=Callable[..., Any])
 
 
@@ -237,7 +295,9 @@ class _Job:
     done: Future
 
 
-class TraceStore:
+class TraceStore(TraceBackend):
+    """The embedded TraceBackend: SQLite (WAL) under the data dir."""
+
     def __init__(
         self,
         path: Path,
@@ -256,6 +316,7 @@ class TraceStore:
         self._ensure_schema()  # when it fails, the planner still starts: the writer tries again
         self._pending = 0
         self._pending_lock = threading.Lock()
+        self._contexts_dropped = threading.Event()  # retention tells the writer to forget what it stored
         self._queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
         self._writer = threading.Thread(target=self._write_loop, name="trace-writer", daemon=True)
         self._closed = False
@@ -279,6 +340,10 @@ class TraceStore:
                 conn = self._connect()
                 try:
                     conn.executescript(_SCHEMA)
+                    columns = {r[1] for r in conn.execute("PRAGMA table_info(traces)")}
+                    if "context" not in columns:  # a version 1 file: its rows stay as they are
+                        conn.execute("ALTER TABLE traces ADD COLUMN context TEXT")
+                    conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
                 finally:
                     conn.close()
             except (OSError, sqlite3.Error) as exc:
@@ -329,6 +394,7 @@ class TraceStore:
         conn: sqlite3.Connection | None = None  # opened by _commit once the store can be opened
         # OR IGNORE: a retried decision (same request_id, same trace id) keeps its first record.
         sql = f"INSERT OR IGNORE INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+        known = KnownContexts()
         while True:
             job = self._queue.get()
             if job is None:
@@ -345,17 +411,28 @@ class TraceStore:
                     break
                 jobs.append(more)
             rows: list[tuple[Any, ...]] = []
+            contexts: dict[str, tuple[str, float, bytes]] = {}
             written: list[tuple[_Job, int]] = []
+            now = time.time()
             for j in jobs:
                 try:
                     job_rows = [r.row() for r in j.records]
+                    for r in j.records:
+                        if r.shares_context and r.cache_key not in contexts and known.needed(r.cache_key, now):
+                            key, body = cast(tuple[str, bytes], r.context())
+                            contexts[key] = (key, now, body)
                 except (TypeError, ValueError) as exc:  # a record that is not JSON: fail its own job only
                     log.error("trace records not written: %s", exc)
                     j.done.set_exception(exc)
                     continue
                 rows.extend(job_rows)
                 written.append((j, len(job_rows)))
-            conn, error = self._commit(conn, sql, rows)
+            if self._contexts_dropped.is_set():
+                self._contexts_dropped.clear()
+                known.forget()
+            conn, error = self._commit(conn, sql, rows, list(contexts.values()))
+            if error is None:
+                known.stored(list(contexts), now)
             if error is not None:
                 for j, _ in written:
                     j.done.set_exception(error)
@@ -370,7 +447,7 @@ class TraceStore:
             conn.close()
 
     def _commit(
-        self, conn: sqlite3.Connection | None, sql: str, rows: list[tuple[Any, ...]]
+        self, conn: sqlite3.Connection | None, sql: str, rows: list[tuple[Any, ...]], contexts: list[tuple[str, float, bytes]]
     ) -> tuple[sqlite3.Connection | None, TraceStoreUnavailable | None]:
         """Commit rows in one transaction: (the writer's connection, None), or (it, why not) with
         the rows counted as lost. No rows (a flush) need no store and always succeed."""
@@ -384,6 +461,8 @@ class TraceStore:
                     return None, TraceStoreUnavailable(f"trace store {self.path} cannot be opened: {failure}")
                 conn = self._connect()
             conn.execute("BEGIN IMMEDIATE")
+            # Contexts first, in the same transaction: a trace is never committed without its own.
+            conn.executemany(_CONTEXT_SQL, contexts)
             conn.executemany(sql, rows)
             conn.execute("COMMIT")
         except sqlite3.Error as exc:  # a read-only or full disk: SQLite rolls the batch back whole
@@ -412,6 +491,13 @@ class TraceStore:
                 row = conn.execute("SELECT seq FROM traces ORDER BY seq DESC LIMIT 1 OFFSET ?", (self.max_rows,)).fetchone()
                 if row is not None:
                     dropped += conn.execute("DELETE FROM traces WHERE seq <= ?", (row[0],)).rowcount
+            if dropped:
+                gone = conn.execute(
+                    "DELETE FROM contexts WHERE ts < ? AND key NOT IN (SELECT context FROM traces WHERE context IS NOT NULL)",
+                    (now - CONTEXT_MARGIN_S,),
+                ).rowcount
+                if gone:
+                    self._contexts_dropped.set()
         except sqlite3.Error as exc:  # a full disk: logged once per kind; retention runs again later
             self.health.failed("retention", exc)
         if dropped:
@@ -421,16 +507,12 @@ class TraceStore:
     # --- reads ------------------------------------------------------------------------------
     @staticmethod
     def _to_trace(row: sqlite3.Row) -> Trace:
-        data = {k: row[k] for k in row.keys() if k not in ("body", "seq")}
-        data.update(json.loads(row["body"]))
-        data["cached"] = bool(data["cached"])
-        data["valid"] = bool(data["valid"])
-        return Trace.model_validate(data)
+        return row_to_trace({k: row[k] for k in row.keys()})
 
     @_reads
     def get(self, trace_id: str) -> Trace | None:
         self.flush()
-        row = self._reader().execute("SELECT * FROM traces WHERE id = ?", (trace_id,)).fetchone()
+        row = self._reader().execute(_SELECT + " WHERE t.id = ?", (trace_id,)).fetchone()
         return None if row is None else self._to_trace(row)
 
     @_reads
@@ -449,16 +531,16 @@ class TraceStore:
         where, args = [], []
         for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
             if value is not None:
-                where.append(f"{column} = ?")
+                where.append(f"t.{column} = ?")
                 args.append(value)
         if cached is not None:
-            where.append("cached = ?")
+            where.append("t.cached = ?")
             args.append(int(cached))
         if cursor is not None:
-            where.append("seq < ?")
+            where.append("t.seq < ?")
             args.append(decode_cursor(cursor))
-        sql = "SELECT * FROM traces" + (" WHERE " + " AND ".join(where) if where else "")
-        sql += " ORDER BY seq DESC LIMIT ?"
+        sql = _SELECT + (" WHERE " + " AND ".join(where) if where else "")
+        sql += " ORDER BY t.seq DESC LIMIT ?"
         rows = self._reader().execute(sql, (*args, limit + 1)).fetchall()
         more = len(rows) > limit
         rows = rows[:limit]
