@@ -12,7 +12,7 @@ import pytest
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 
-from lgrl_trainer.planner_client import HttpPlanner, PlannerRequestError, PlannerUnavailable
+from lgrl_trainer.planner_client import HttpPlanner, PlannerRequestError, PlannerUnavailable, parse_planner_urls
 
 
 def requests_for(worlds, body, n: int, *, run_id: str = "run-c") -> list[PlanRequest]:
@@ -86,3 +86,53 @@ def test_gives_up_after_the_outage_deadline(worlds, body) -> None:
             client.plan_batch(requests_for(worlds, body, 1))
         assert 0.5 <= time.monotonic() - t0 < 5
         assert client.health()["status"] == "unreachable"
+
+
+# --- several replicas: spread and failover ---------------------------------------------------
+
+
+def _decisions(url: str, run_id: str) -> int:
+    return sum(r["decisions"] for r in httpx.get(url + "/v1/runs").json() if r["run_id"] == run_id)
+
+
+def test_requests_spread_over_replicas_and_fail_over_when_one_dies(start_planner, worlds, body, caplog) -> None:
+    a, b = start_planner(name="a"), start_planner(name="b")
+    with HttpPlanner(f"{a.url}, {b.url}/", run_id="run-spread", backoff_base_s=0.1, seed=1) as client:
+        assert client.urls == [a.url, b.url]
+        for i in range(4):
+            assert all(isinstance(r, PlanResponse) for r in client.plan_batch(requests_for(worlds, body, 2, run_id=f"x{i}")))
+        assert (_decisions(a.url, "run-spread"), _decisions(b.url, "run-spread")) == (4, 4)  # in turn
+        a.stop()
+        t0 = time.monotonic()
+        with caplog.at_level(logging.WARNING, logger="lgrl_trainer.planner_client"):
+            results = [client.plan_batch(requests_for(worlds, body, 2, run_id=f"y{i}")) for i in range(4)]
+        assert time.monotonic() - t0 < 5  # no outage wait while a replica answers
+        assert all(isinstance(r, PlanResponse) for batch in results for r in batch)
+        assert _decisions(b.url, "run-spread") == 4 + 8
+        assert any(f"planner at {a.url} unreachable" in m and "next replica" in m for m in caplog.messages)
+        a.start()
+        for i in range(6):  # back in turn once its rest is over
+            client.plan_batch(requests_for(worlds, body, 1, run_id=f"z{i}"))
+            time.sleep(0.1)
+        assert _decisions(a.url, "run-spread") > 0
+
+
+def test_every_replica_down_is_the_same_outage_rule(worlds, body) -> None:
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    urls = ",".join(f"http://127.0.0.1:{p}" for p in ports)
+    with HttpPlanner(urls, outage_deadline_s=1.0, backoff_base_s=0.1, backoff_max_s=0.2) as client:
+        t0 = time.monotonic()
+        with pytest.raises(PlannerUnavailable, match="unreachable for") as info:
+            client.plan_batch(requests_for(worlds, body, 1))
+        assert time.monotonic() - t0 < 5 and all(str(p) in str(info.value) for p in ports)
+        assert client.health()["status"] == "unreachable"
+
+
+@pytest.mark.parametrize("bad", ["", "127.0.0.1:8000", "http://a:1,,http://b:2", "ftp://x"])
+def test_a_malformed_url_list_is_refused(bad: str) -> None:
+    with pytest.raises(ValueError, match="comma-separated"):
+        parse_planner_urls(bad)

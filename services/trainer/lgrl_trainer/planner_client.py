@@ -1,10 +1,15 @@
 """HttpPlanner: the trainer's Planner over the planner service's `POST /v1/plan/batch`.
 
-One keep-alive httpx.Client per planner. When the service is unreachable (connection refused or
-reset, timeouts, 5xx) the call waits with jittered exponential backoff and carries on once the
-service is back, so a planner restart does not kill a training run; after `outage_deadline_s` of
-outage it raises PlannerUnavailable, which says what to do. A 4xx is the caller's mistake and is
-raised at once (PlannerRequestError), except 413, on which the chunk is split in two.
+One keep-alive httpx.Client per planner replica: `base_url` is one URL or several, comma-separated
+(replicas that share one cache and one trace store, see docs/deployment.md). Requests are spread
+over the replicas in turn; when one is unreachable (connection refused or reset, timeouts, 5xx)
+the same request goes at once to the next, and the one that failed is left out for a while
+(jittered exponential backoff per replica). A retried request keeps its request_id, so the shared
+trace store records it once whichever replica answers. Only when every replica has failed does
+the call wait (the same backoff), and it carries on once any is back, so a planner restart does
+not kill a training run; after `outage_deadline_s` with no replica answering it raises
+PlannerUnavailable, which says what to do. A 4xx is the caller's mistake and is raised at once
+(PlannerRequestError), except 413, on which the chunk is split in two.
 No torch and no minigrid here.
 """
 
@@ -14,6 +19,7 @@ import logging
 import random
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import httpx
@@ -42,6 +48,23 @@ class _Outage(Exception):
     """One failed attempt that is worth retrying."""
 
 
+def parse_planner_urls(text: str) -> list[str]:
+    """The replica URLs of a `--planner-url` value: one URL or several, comma-separated."""
+    urls = [u.strip().rstrip("/") for u in text.split(",")]
+    bad = [u for u in urls if not u.startswith(("http://", "https://")) or len(u) <= len("http://")]
+    if not urls or bad:
+        raise ValueError(f"planner URL(s) {text!r}: each must be http://HOST:PORT or https://..., comma-separated")
+    return urls
+
+
+@dataclass
+class _Replica:
+    url: str
+    client: httpx.Client
+    down_until: float = 0.0  # time.monotonic() before which this replica is not tried first
+    failures: int = 0  # consecutive failed attempts: its backoff
+
+
 class HttpPlanner:
     def __init__(
         self,
@@ -57,7 +80,8 @@ class HttpPlanner:
         max_batch: int = DEFAULT_MAX_BATCH,
         seed: int | None = None,
     ) -> None:
-        self.base_url = base_url.rstrip("/")
+        self.urls = parse_planner_urls(base_url)
+        self.base_url = ",".join(self.urls)
         self.run_id = run_id
         self.backend = backend
         self.outage_deadline_s = outage_deadline_s
@@ -66,12 +90,16 @@ class HttpPlanner:
         self.max_batch = max_batch
         self._rng = random.Random(seed)
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._client = httpx.Client(
-            base_url=self.base_url,
-            headers=headers,
-            timeout=httpx.Timeout(timeout_s, connect=min(5.0, timeout_s)),
-            limits=httpx.Limits(max_keepalive_connections=4, keepalive_expiry=60.0),
-        )
+        self._replicas = [
+            _Replica(url, httpx.Client(
+                base_url=url,
+                headers=headers,
+                timeout=httpx.Timeout(timeout_s, connect=min(5.0, timeout_s)),
+                limits=httpx.Limits(max_keepalive_connections=4, keepalive_expiry=60.0),
+            ))
+            for url in self.urls
+        ]
+        self._next = self._rng.randrange(len(self._replicas))  # trainers sharing replicas start apart
 
     # --- Planner ----------------------------------------------------------------------------
     def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResponse | PlanError]:
@@ -83,15 +111,19 @@ class HttpPlanner:
         return results
 
     def health(self) -> dict[str, Any]:
-        """The planner's /readyz answer, or {"status": "unreachable", "reason": ...}; never raises."""
-        try:
-            response = self._client.get("/readyz", timeout=5.0)
-            return response.json()
-        except (httpx.HTTPError, ValueError) as exc:
-            return {"status": "unreachable", "reason": f"{type(exc).__name__}: {exc}"}
+        """The first replica's /readyz answer that comes, or {"status": "unreachable", "reason": ...}
+        naming each replica's failure; never raises."""
+        reasons = []
+        for replica in self._replicas:
+            try:
+                return replica.client.get("/readyz", timeout=5.0).json()
+            except (httpx.HTTPError, ValueError) as exc:
+                reasons.append(f"{replica.url}: {type(exc).__name__}: {exc}")
+        return {"status": "unreachable", "reason": "; ".join(reasons)}
 
     def close(self) -> None:
-        self._client.close()
+        for replica in self._replicas:
+            replica.client.close()
 
     def __enter__(self) -> HttpPlanner:
         return self
@@ -124,35 +156,57 @@ class HttpPlanner:
             raise PlannerRequestError(response.status_code, f"{len(results)} results for {len(chunk)} requests")
         return results
 
+    def _order(self) -> list[_Replica]:
+        """Replicas to try for one request: from the next in turn (spreading the load), those not
+        resting after a failure first."""
+        n = len(self._replicas)
+        start, self._next = self._next, (self._next + 1) % n
+        turn = [self._replicas[(start + i) % n] for i in range(n)]
+        now = time.monotonic()
+        return [r for r in turn if r.down_until <= now] + [r for r in turn if r.down_until > now]
+
     def _post_until_reachable(self, path: str, body: bytes) -> httpx.Response:
         outage_start: float | None = None
         attempt = 0
         while True:
-            try:
-                response = self._post(path, body)
-            except _Outage as exc:
-                now = time.monotonic()
-                outage_start = now if outage_start is None else outage_start
-                left = self.outage_deadline_s - (now - outage_start)
-                if left <= 0:
-                    raise PlannerUnavailable(
-                        f"planner at {self.base_url} unreachable for {now - outage_start:.0f}s (last error: {exc}); "
-                        f"start it (lgrl-planner serve --host HOST --port PORT), check --planner-url, "
-                        f"or allow a longer outage (outage_deadline_s={self.outage_deadline_s:g})"
-                    ) from None
-                delay = min(self.backoff_max_s, self.backoff_base_s * 2**attempt) * self._rng.uniform(0.5, 1.0)
-                delay = min(delay, left)
-                log.warning("planner at %s unreachable (%s), retrying in %.1fs (deadline in %.0fs)", self.base_url, exc, delay, left)
-                time.sleep(delay)
-                attempt += 1
-                continue
-            if outage_start is not None:
-                log.info("planner at %s is back after %.1fs", self.base_url, time.monotonic() - outage_start)
-            return response
+            errors: list[str] = []
+            for replica in self._order():
+                try:
+                    response = self._post(replica, path, body)
+                except _Outage as exc:
+                    replica.failures += 1
+                    rest = min(self.backoff_max_s, self.backoff_base_s * 2 ** (replica.failures - 1))
+                    replica.down_until = time.monotonic() + rest * self._rng.uniform(0.5, 1.0)
+                    errors.append(f"{replica.url}: {exc}")
+                    if len(self._replicas) > 1:
+                        log.warning("planner at %s unreachable (%s), trying the next replica", replica.url, exc)
+                    continue
+                if replica.failures:
+                    log.info("planner at %s answers again", replica.url)
+                    replica.failures, replica.down_until = 0, 0.0
+                if outage_start is not None:
+                    log.info("planner at %s is back after %.1fs", replica.url, time.monotonic() - outage_start)
+                return response
+            # Every replica failed this round: wait, then try them all again.
+            now = time.monotonic()
+            outage_start = now if outage_start is None else outage_start
+            left = self.outage_deadline_s - (now - outage_start)
+            last = "; ".join(errors)
+            if left <= 0:
+                raise PlannerUnavailable(
+                    f"planner at {self.base_url} unreachable for {now - outage_start:.0f}s (last error: {last}); "
+                    f"start it (lgrl-planner serve --host HOST --port PORT), check --planner-url, "
+                    f"or allow a longer outage (outage_deadline_s={self.outage_deadline_s:g})"
+                ) from None
+            delay = min(self.backoff_max_s, self.backoff_base_s * 2**attempt) * self._rng.uniform(0.5, 1.0)
+            delay = min(delay, left)
+            log.warning("planner at %s unreachable (%s), retrying in %.1fs (deadline in %.0fs)", self.base_url, last, delay, left)
+            time.sleep(delay)
+            attempt += 1
 
-    def _post(self, path: str, body: bytes) -> httpx.Response:
+    def _post(self, replica: _Replica, path: str, body: bytes) -> httpx.Response:
         try:
-            response = self._client.post(path, content=body, headers={"Content-Type": "application/json"})
+            response = replica.client.post(path, content=body, headers={"Content-Type": "application/json"})
         except httpx.TransportError as exc:  # refused, reset, timed out, protocol broken
             raise _Outage(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from exc
         if response.status_code >= 500:

@@ -78,7 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-dir", default=d.run_dir)
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--planner-url", default=None, help="planner service; without it, subgoal methods use the in-process LocalPlanner")
+    p.add_argument("--planner-url", default=None, help="planner service URL, or several replicas comma-separated (spread and failover); "
+                        "without it, subgoal methods use the in-process LocalPlanner")
     p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
     p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every this many updates")
     p.add_argument("--target-success", type=float, default=None, help="stop once the rolling success rate reaches this")
@@ -355,6 +356,14 @@ def window_means(eps: deque[Episode]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
+    if args.planner_url is not None:
+        from lgrl_trainer.planner_client import parse_planner_urls
+
+        try:
+            parse_planner_urls(args.planner_url)
+        except ValueError as exc:
+            log.error("lgrl-trainer train: --planner-url: %s", exc)
+            return 2
     if args.resume:
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
