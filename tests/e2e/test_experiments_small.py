@@ -205,53 +205,6 @@ def test_keycorridor_table_against_the_paper(tmp_path: Path) -> None:
         write_keycorridor_table(tmp_path, noisy_error_rate=0.2)
 
 
-class _Step:
-    """A TaskPool task: a real subprocess that notes its start (and whether what it waits for was
-    done by then) and, unless told to fail, leaves a marker that makes it done."""
-
-    def __init__(self, tmp: Path, label: str, after: _Step | None = None, fail: bool = False) -> None:
-        self.label, self.after, self.fail = label, after, fail
-        self.marker, self.log_file, self.order = tmp / f"{label}.done", tmp / "tasks.log", tmp / "order.txt"
-
-    @property
-    def done(self) -> bool:
-        return self.marker.exists()
-
-    @property
-    def ready(self) -> bool:
-        return self.after is None or self.after.done
-
-    def prepare(self) -> None:
-        pass
-
-    def argv(self, planner_url: str) -> list[str]:
-        waited = "" if self.after is None else str(self.after.marker)
-        code = (f"import os, sys, time; open({str(self.order)!r}, 'a').write({self.label!r} + "
-                f"(' after-done' if {waited!r} and os.path.exists({waited!r}) else '') + '\\n'); time.sleep(0.3); "
-                + ("sys.exit(1)" if self.fail else f"open({str(self.marker)!r}, 'w').close()"))
-        return [sys.executable, "-c", code]
-
-    def finished(self, returncode: int, wall_s: float) -> None:
-        pass
-
-
-def test_task_pool_runs_an_evaluation_once_its_run_is_done_and_drops_those_of_a_failed_run(tmp_path: Path) -> None:
-    a = _Step(tmp_path, "train-a")
-    b = _Step(tmp_path, "train-b", fail=True)
-    tasks = [a, _Step(tmp_path, "eval-a", after=a), b, _Step(tmp_path, "eval-b", after=b), _Step(tmp_path, "train-c")]
-    failed = experiments.TaskPool(1).run(tasks, "http://unused")
-    assert failed == ["train-b", "eval-b"]
-    assert (tmp_path / "order.txt").read_text().split("\n")[:-1] == ["train-a", "eval-a after-done", "train-b", "train-c"]
-
-    # Two jobs: the evaluation is passed over while its run trains, then starts after it.
-    two = tmp_path / "two"
-    two.mkdir()
-    a, c = _Step(two, "train-a"), _Step(two, "train-c")
-    assert experiments.TaskPool(2).run([a, _Step(two, "eval-a", after=a), c], "http://unused") == []
-    started = (two / "order.txt").read_text().split("\n")[:-1]
-    assert sorted(started[:2]) == ["train-a", "train-c"] and started[2] == "eval-a after-done"
-
-
 def _log_row(frames: int, episodes: int, success: float) -> dict[str, str]:
     return {"frames": str(frames), "charts/episodes": str(episodes), "charts/success_rate": str(success)}
 

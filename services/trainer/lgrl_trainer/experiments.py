@@ -14,6 +14,10 @@ under `runs/<experiment>/` (not committed); what is published goes to `results/<
 `--publish-only` (keycorridor, convergence) publishes the runs as they stand, finished or not,
 without training or evaluating: interim results of an experiment that spans sessions.
 
+Trainings and evaluations run as Ray tasks (lgrl_trainer.ray_tasks): a local Ray instance, or a
+running cluster with `--ray-address ADDRESS` (then `--planner-url` names a planner the cluster's
+hosts reach). Results land in the same places either way.
+
 `--small` shrinks everything (a few thousand frames, 10 episodes, small rollouts) and, unless
 told otherwise, writes under `runs/small/`: the plumbing test, never a result.
 """
@@ -23,8 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -34,7 +36,8 @@ from pathlib import Path
 
 
 from lgrl_trainer.config import METHODS, resolve_env_id
-from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script, stop_process
+from lgrl_trainer.planner_process import PlannerProcess, PlannerStartError, console_script
+from lgrl_trainer.ray_tasks import RayTasks
 from lgrl_trainer.run_log import complete_text, read_rows, training_seconds
 
 log = logging.getLogger(__name__)
@@ -128,7 +131,9 @@ def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: 
     """The experiment's planner; none when nothing is left to run, nor for a dry run (which
     prints its commands with a placeholder URL)."""
     if s.dry_run or not needed:
-        return nullcontext("http://127.0.0.1:PORT")
+        return nullcontext(s.planner_url or "http://127.0.0.1:PORT")
+    if s.planner_url:
+        return nullcontext(s.planner_url)
     return planner_server(data_dir, noisy_error_rate)
 
 
@@ -282,80 +287,6 @@ class EvalBatch:
         self._tmp.unlink()
 
 
-class TaskPool:
-    """Runs tasks as subprocesses, `jobs` at a time; SIGTERM or Ctrl-C stops them (the trainer
-    checkpoints on SIGTERM), so a rerun resumes."""
-
-    def __init__(self, jobs: int, dry_run: bool = False) -> None:
-        if jobs < 1:
-            raise ExperimentError(f"--jobs must be >= 1, got {jobs}")
-        self.jobs = jobs
-        self.dry_run = dry_run
-
-    def run(self, tasks: Sequence[TrainRun | EvalBatch], planner_url: str) -> list[str]:
-        """Run the tasks not yet done, in order, each as soon as a job is free and what it waits
-        for is done (an evaluation waits for its training run); the labels of those that failed
-        or could not run."""
-        queue = [t for t in tasks if not t.done]
-        for t in tasks:
-            if t.done:
-                log.info("%s: done, skipped", t.label)
-        if self.dry_run:
-            for t in queue:
-                print(" ".join(t.argv(planner_url)))
-            return []
-        failed: list[str] = []
-        running: list[tuple[TrainRun | EvalBatch, subprocess.Popen, float]] = []
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-        try:
-            while queue or running:
-                while len(running) < self.jobs and (task := next((t for t in queue if t.ready), None)):
-                    queue.remove(task)
-                    running.append(self._start(task, planner_url))
-                if queue and not running:  # what they wait for has ended without finishing
-                    for task in queue:
-                        log.error("%s: not run, since %s did not finish", task.label, getattr(task.after, "label", "?"))
-                    failed += [t.label for t in queue]
-                    break
-                time.sleep(0.5)
-                for item in [r for r in running if r[1].poll() is not None]:
-                    running.remove(item)
-                    task, proc, t0 = item
-                    task.finished(proc.returncode, time.monotonic() - t0)
-                    if proc.returncode != 0:
-                        log.error("%s exited with %d; see %s", task.label, proc.returncode, task.log_file)
-                        failed.append(task.label)
-                    else:
-                        log.info("%s finished in %.0f s", task.label, time.monotonic() - t0)
-        except KeyboardInterrupt:
-            log.warning("interrupted: stopping %d running task(s); rerun the same command to resume", len(running))
-            for task, proc, t0 in running:
-                stop_process(proc, grace_s=120)
-                task.finished(proc.returncode, time.monotonic() - t0)
-            raise
-        finally:
-            signal.signal(signal.SIGTERM, previous)
-        return failed
-
-    @staticmethod
-    def _start(task: TrainRun | EvalBatch, planner_url: str) -> tuple[TrainRun | EvalBatch, subprocess.Popen, float]:
-        task.prepare()
-        argv = task.argv(planner_url)
-        task.log_file.parent.mkdir(parents=True, exist_ok=True)
-        log.info("%s: %s", task.label, " ".join(argv[2:]))
-        with open(task.log_file, "ab") as out:
-            out.write(f"\n$ {' '.join(argv)}\n".encode())
-            out.flush()
-            # Own session: a terminal's Ctrl-C reaches only this driver, which then sends each task
-            # one SIGTERM (a second signal would make the trainer stop without its checkpoint).
-            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-        return task, proc, time.monotonic()
-
-
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 # --- settings -----------------------------------------------------------------------------------
 
 
@@ -369,7 +300,7 @@ class Settings:
     episodes: int
     methods: list[str]
     seeds: list[int]
-    jobs: int
+    jobs: int | None
     small: bool
     dry_run: bool
     publish_only: bool
@@ -380,6 +311,17 @@ class Settings:
     tasks: list[str]
     eval_batch: int | None = None
     """`eval --batch` for every evaluation; None: 1 for Table 2 and robustness, MIXED_EVAL_BATCH for mixed."""
+    ray_address: str | None = None
+    """a running Ray cluster; None: a local Ray instance."""
+    task_cpus: float = 1.0
+    """CPUs each training run or evaluation declares to Ray."""
+    planner_url: str | None = None
+    """a planner (or comma-separated replicas) every task uses, instead of one started on loopback."""
+
+    def tasks_runner(self, jobs: int | None = None) -> RayTasks:
+        # Locally --jobs defaults to one task per core here; on a cluster Ray's CPU count decides.
+        jobs = jobs if jobs is not None else self.jobs if self.jobs is not None else None if self.ray_address else 2
+        return RayTasks(jobs, address=self.ray_address, task_cpus=self.task_cpus, dry_run=self.dry_run)
 
     @property
     def train_extra(self) -> list[str]:
@@ -398,6 +340,10 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ExperimentError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+    if args.jobs is not None and args.jobs < 1:
+        raise ExperimentError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.task_cpus <= 0:
+        raise ExperimentError(f"--task-cpus must be > 0, got {args.task_cpus:g}")
     if args.eval_batch is not None and args.eval_batch < 1:
         raise ExperimentError(f"--eval-batch must be at least 1, got {args.eval_batch}")
     if args.seeds and args.experiment != "convergence":
@@ -424,6 +370,9 @@ def settings_from_args(args: argparse.Namespace, default_frames: int) -> Setting
         error_rates=args.error_rates or list(ROBUSTNESS_RATES),
         tasks=tasks,
         eval_batch=args.eval_batch,
+        ray_address=args.ray_address,
+        task_cpus=args.task_cpus,
+        planner_url=args.planner_url,
     )
 
 
@@ -470,7 +419,7 @@ def run_keycorridor(s: Settings) -> int:
     failed: list[str] = []
     if not s.publish_only:
         with planner_for(s, s.runs / "keycorridor" / "planner-data", s.noisy_error_rate, needed) as url:
-            failed = TaskPool(s.jobs, s.dry_run).run(tasks, url)
+            failed = s.tasks_runner().run(tasks, url)
     if s.dry_run:
         return 0
     csvs = _publish_logs(runs, results, lambda r: f"{r.run_dir.name}.csv")
@@ -753,7 +702,7 @@ def run_convergence(s: Settings) -> int:
     failed: list[str] = []
     if not s.publish_only:
         with planner_for(s, s.runs / "convergence" / "planner-data", s.noisy_error_rate, needed) as url:
-            failed = TaskPool(s.jobs, s.dry_run).run(tasks, url)
+            failed = s.tasks_runner().run(tasks, url)
     if s.dry_run:
         return 0
     results = s.results / "convergence"
@@ -930,7 +879,7 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
             continue
         # The error rate is a planner setting: one planner per rate (answers are cached per rate).
         with planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate) as url:
-            failed += TaskPool(1, s.dry_run).run([batch], url)
+            failed += s.tasks_runner(jobs=1).run([batch], url)
     if s.dry_run:
         return 0
     write_robustness_table(results, method, s.error_rates, env)
@@ -984,7 +933,14 @@ def _common(p: argparse.ArgumentParser, frames: int | None) -> None:
     p.add_argument("--methods", type=_names, default=None, help=f"comma-separated (default all: {','.join(METHODS)})")
     p.add_argument("--seeds", type=_ints, default=None, help="training seeds (convergence; default 1,2,3; --small: 1,2)")
     p.add_argument("--tasks", type=_names, default=None, help=f"convergence tasks (default {','.join(CONVERGENCE_TASKS)})")
-    p.add_argument("--jobs", type=int, default=2, help="training runs at a time (default 2, one per core here)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="tasks at a time (default: 2 on local Ray, one per core here; on a cluster, as its CPUs allow)")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="run the trainings and evaluations on this Ray cluster (HOST:PORT or ray://...); default: local Ray")
+    p.add_argument("--task-cpus", type=float, default=1.0, help="CPUs each training run or evaluation declares to Ray (default 1)")
+    p.add_argument("--planner-url", default=None,
+                   help="keycorridor, convergence: use this planner (or comma-separated replicas) instead of starting one "
+                        "on loopback; needed when tasks run on other hosts")
     p.add_argument("--curriculum-threshold", type=float, default=KEYCORRIDOR_THRESHOLD,
                    help=f"keycorridor: rolling success that promotes a stage and ends the run (default {KEYCORRIDOR_THRESHOLD})")
     p.add_argument("--curriculum-stage-frames", type=int, default=None,
@@ -1026,6 +982,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.experiment != "robustness" and (args.checkpoint or args.env):
             raise ExperimentError("--checkpoint and --env are options of robustness")
+        if args.planner_url and args.experiment not in ("keycorridor", "convergence"):
+            raise ExperimentError("--planner-url is an option of keycorridor and convergence (robustness starts a planner per error rate)")
         if args.publish_only and args.experiment not in ("keycorridor", "convergence"):
             raise ExperimentError("--publish-only is an option of keycorridor and convergence")
         s = settings_from_args(args, default_frames)

@@ -1,0 +1,84 @@
+"""The experiment driver's tasks on a two-node Ray cluster on loopback (conftest.ray_cluster): the
+order rules of RayTasks with real subprocess tasks, and a `--small` sweep with `--ray-address`
+whose results land where a local sweep puts them, spread over both nodes, and which a rerun skips."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from lgrl_trainer.ray_tasks import RayTasks
+
+DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
+
+
+class _Step:
+    """A RayTasks task: a real subprocess that notes its start (and whether what it waits for was
+    done by then) and, unless told to fail, leaves a marker that makes it done."""
+
+    def __init__(self, tmp: Path, label: str, after: _Step | None = None, fail: bool = False) -> None:
+        self.label, self.after, self.fail = label, after, fail
+        self.marker, self.log_file, self.order = tmp / f"{label}.done", tmp / "tasks.log", tmp / "order.txt"
+
+    @property
+    def done(self) -> bool:
+        return self.marker.exists()
+
+    @property
+    def ready(self) -> bool:
+        return self.after is None or self.after.done
+
+    def prepare(self) -> None:
+        pass
+
+    def argv(self, planner_url: str) -> list[str]:
+        waited = "" if self.after is None else str(self.after.marker)
+        code = (f"import os, sys, time; open({str(self.order)!r}, 'a').write({self.label!r} + "
+                f"(' after-done' if {waited!r} and os.path.exists({waited!r}) else '') + '\\n'); time.sleep(0.3); "
+                + ("sys.exit(1)" if self.fail else f"open({str(self.marker)!r}, 'w').close()"))
+        return [sys.executable, "-c", code]
+
+    def finished(self, returncode: int, wall_s: float) -> None:
+        pass
+
+
+def test_an_evaluation_runs_once_its_run_is_done_and_those_of_a_failed_run_are_dropped(tmp_path: Path, ray_cluster: str) -> None:
+    a = _Step(tmp_path, "train-a")
+    b = _Step(tmp_path, "train-b", fail=True)
+    tasks = [a, _Step(tmp_path, "eval-a", after=a), b, _Step(tmp_path, "eval-b", after=b), _Step(tmp_path, "train-c")]
+    failed = RayTasks(1, address=ray_cluster).run(tasks, "http://unused")
+    assert failed == ["train-b", "eval-b"]
+    assert (tmp_path / "order.txt").read_text().split("\n")[:-1] == ["train-a", "eval-a after-done", "train-b", "train-c"]
+
+    # Two at a time: the evaluation is passed over while its run trains, then starts after it.
+    two = tmp_path / "two"
+    two.mkdir()
+    a, c = _Step(two, "train-a"), _Step(two, "train-c")
+    assert RayTasks(2, address=ray_cluster).run([a, _Step(two, "eval-a", after=a), c], "http://unused") == []
+    started = (two / "order.txt").read_text().split("\n")[:-1]
+    assert sorted(started[:2]) == ["train-a", "train-c"] and started[2] == "eval-a after-done"
+
+
+def test_a_small_sweep_on_the_cluster_lands_in_the_same_layout_and_resumes(tmp_path: Path, ray_cluster: str) -> None:
+    res, runs = tmp_path / "results", tmp_path / "runs"
+    cmd = [*DRIVER, "convergence", "--small", "--tasks", "mixed", "--methods", "lgrl", "--seeds", "1,2", "--frames", "256",
+           "--episodes", "2", "--ray-address", ray_cluster, "--results-dir", str(res), "--runs-dir", str(runs)]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert f"Ray cluster at {ray_cluster}" in out.stderr
+    mixed = res / "convergence" / "mixed"
+    for seed in (1, 2):
+        assert json.loads((runs / "convergence" / "mixed" / "lgrl" / f"seed{seed}" / "done.json").read_text())["frames_trained"] == 256
+        for short in ("UnlockPickup", "GoToObject"):
+            e = json.loads((mixed / "eval" / f"lgrl_seed{seed}_{short}.json").read_text())
+            assert e["episodes"] == 2 and e["frames_trained"] == 256
+    assert (mixed / "summary.json").exists()
+    # Two tasks at a time on two one-CPU nodes: both nodes ran some.
+    logs = "".join(p.read_text() for p in runs.rglob("*.log")) + "".join(p.read_text() for p in res.rglob("eval.log"))
+    assert set(re.findall(r"# on Ray node (127\.0\.0\.\d)", logs)) == {"127.0.0.2", "127.0.0.3"}
+
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "done, skipped" in again.stderr and "Ray cluster at" not in again.stderr
