@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser demo test bench bench-planner bench-trainer load-test docs-img scripted-eval clean
+.PHONY: install browser stores demo test bench bench-planner bench-trainer load-test docs-img scripted-eval clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -22,10 +22,18 @@ browser:
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; } || \
 	  echo "chromium not installed: the browser test will try again, else skip with the reason"
 
+# Debian's redis-server and PostgreSQL for the shared-store tests (tests/planner/test_shared_stores.py
+# starts its own servers on loopback from these binaries; without them it skips with the reason).
+stores:
+	@{ command -v redis-server >/dev/null 2>&1 && ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; } || \
+	  { command -v apt-get >/dev/null && apt-get update -q && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends redis-server postgresql; } || \
+	  echo "redis-server or postgresql not installed: the shared-store tests will skip with the reason"
+
 demo: install
 	$(BIN)/python -m lgrl_trainer.demo
 
-test: install browser
+test: install browser stores
 	$(BIN)/pytest -q tests
 
 bench: bench-planner bench-trainer

@@ -97,8 +97,13 @@ def test_docker_compose_config_accepts_the_file(tmp_path: Path) -> None:
 # --- the compose file as YAML ---------------------------------------------------------------
 
 
+def _default_services(compose: dict) -> dict:
+    """The services `docker compose up` starts: those without a profile."""
+    return {name: svc for name, svc in compose["services"].items() if not svc.get("profiles")}
+
+
 def test_services_images_and_ports(compose: dict) -> None:
-    services = compose["services"]
+    services = _default_services(compose)
     assert set(services) == {"planner", "trainer"}
     assert services["planner"]["build"] == {"context": ".", "dockerfile": "services/planner/Dockerfile"}
     assert services["trainer"]["build"] == {"context": ".", "dockerfile": "services/trainer/Dockerfile"}
@@ -114,8 +119,23 @@ def test_trainer_can_scale(compose: dict) -> None:
     assert "--run-dir /runs/$${HOSTNAME}" in trainer_shell_command(trainer)
 
 
+def test_replicas_profile_shares_redis_and_postgres(compose: dict) -> None:
+    services = compose["services"]
+    replicas = {name for name, svc in services.items() if svc.get("profiles") == ["replicas"]}
+    assert replicas == {"redis", "postgres", "planner-a", "planner-b", "trainer-replicas"}
+    for name in ("planner-a", "planner-b"):
+        env = services[name]["environment"]
+        assert env["LGRL_PLANNER_CACHE_URL"] == "redis://redis:6379/0"
+        assert interpolate(env["LGRL_PLANNER_TRACE_URL"]) == "postgresql://lgrl:lgrl-change-me@postgres:5432/lgrl"
+        assert services[name]["command"] == services["planner"]["command"]
+        assert set(services[name]["depends_on"]) == {"redis", "postgres"}
+    assert {interpolate(services[n]["ports"][0]) for n in ("planner-a", "planner-b")} == {"8001:8000", "8002:8000"}
+    script = interpolate(trainer_shell_command(services["trainer-replicas"]))
+    assert "--planner-url http://planner-a:8000,http://planner-b:8000" in script
+
+
 def test_named_volumes_hold_data_and_runs(compose: dict) -> None:
-    assert set(compose["volumes"]) == {"planner-data", "trainer-runs"}
+    assert set(compose["volumes"]) == {"planner-data", "trainer-runs", "postgres-data"}
     assert compose["services"]["planner"]["volumes"] == ["planner-data:/data"]
     assert compose["services"]["trainer"]["volumes"] == ["trainer-runs:/runs"]
     planner_cmd = compose["services"]["planner"]["command"]

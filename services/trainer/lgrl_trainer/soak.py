@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -100,6 +101,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the planner's in-memory bound (LGRL_PLANNER_CACHE_MEMORY_ENTRIES; default its own): "
                         "a short run with a small bound fills it in a short prefill")
     p.add_argument("--workers", type=int, default=4, help="trainer subprocesses (default 4)")
+    p.add_argument("--replicas", type=int, default=1, help="planner replicas; trainers and load spread over them (default 1)")
+    p.add_argument("--cache-url", default=None, help="LGRL_PLANNER_CACHE_URL of every replica (redis://...); default diskcache")
+    p.add_argument("--trace-url", default=None, help="LGRL_PLANNER_TRACE_URL of every replica (postgresql://...); default SQLite")
     p.add_argument("--clients", type=int, default=16, help="load generator connections, one request in flight each (default 16)")
     p.add_argument("--env", default=DEFAULT_ENV, help=f"the trainers' env(s), comma-separated (default {DEFAULT_ENV})")
     p.add_argument("--num-envs", type=int, default=16, help="envs per trainer (default 16)")
@@ -141,8 +145,11 @@ class _Broken(Exception):
 class LoadGenerator:
     """--clients keep-alive connections, each sending one request at a time until stopped."""
 
-    def __init__(self, port: int, worlds: list[dict[str, Any]], args: argparse.Namespace) -> None:
-        self.port, self.hostport = port, f"127.0.0.1:{port}"
+    def __init__(self, port: int | list[int], worlds: list[dict[str, Any]], args: argparse.Namespace) -> None:
+        # Several ports (planner replicas): each connection goes to the next in turn.
+        self.ports = [port] if isinstance(port, int) else list(port)
+        self.port, self.hostport = self.ports[0], f"127.0.0.1:{self.ports[0]}"
+        self._connections = 0
         self.worlds = worlds
         self.batch_share, self.batch_size, self.miss_share = args.batch_share, args.batch_size, args.miss_share
         self.timeout_s = args.timeout
@@ -173,8 +180,10 @@ class LoadGenerator:
     async def client_loop(self, stop: asyncio.Event) -> None:
         """One connection's loop; a broken connection is counted and replaced."""
         while not stop.is_set():
+            port = self.ports[self._connections % len(self.ports)]
+            self._connections += 1
             try:
-                async with Connection("127.0.0.1", self.port) as conn:
+                async with Connection("127.0.0.1", port) as conn:
                     while not stop.is_set():
                         await self._one(conn)
             except _Broken:
@@ -380,7 +389,8 @@ def parse_metrics(text: str) -> dict[str, Any]:
         labels_d = {k: v.strip('"') for k, v in labels_d.items()}
         v = float(value)
         if name == "lgrl_planner_errors_total":
-            out["errors_by_status"][labels_d["status"]] = v
+            # += : the text may be several replicas' /metrics one after the other
+            out["errors_by_status"][labels_d["status"]] = out["errors_by_status"].get(labels_d["status"], 0.0) + v
         elif name == "lgrl_planner_http_requests_total":
             out["http_requests"] += v
             out["http_5xx"] += v if labels_d.get("status", "").startswith("5") else 0
@@ -428,16 +438,23 @@ class Soak:
     def __init__(self, args: argparse.Namespace, work_dir: Path) -> None:
         self.args = args
         self.work_dir = work_dir
-        memory = {} if args.planner_memory_entries is None else {"LGRL_PLANNER_CACHE_MEMORY_ENTRIES": str(args.planner_memory_entries)}
-        self.planner = PlannerProcess(work_dir / "planner", log_level="WARNING", env=memory)
+        env = {} if args.planner_memory_entries is None else {"LGRL_PLANNER_CACHE_MEMORY_ENTRIES": str(args.planner_memory_entries)}
+        env |= {k: v for k, v in (("LGRL_PLANNER_CACHE_URL", args.cache_url), ("LGRL_PLANNER_TRACE_URL", args.trace_url)) if v}
+        # Replicas share the stores the URLs name; without URLs each would keep its own data dir.
+        self.planners = [PlannerProcess(work_dir / (f"planner-{i}" if i else "planner"), log_level="WARNING", env=env)
+                         for i in range(args.replicas)]
+        self.planner = self.planners[0]  # the one whose memory is sampled
         self.workers: list[TrainerWorker] = []
         self.rss_samples: list[tuple[float, float]] = []
         self._died: set[int] = set()
 
     async def run(self) -> dict[str, Any]:
         args = self.args
-        with self.planner:
-            self.workers = [TrainerWorker(i, self.planner.url, self.work_dir / f"trainer-{i}", args) for i in range(args.workers)]
+        with contextlib.ExitStack() as planners:
+            for planner in self.planners:
+                planners.enter_context(planner)
+            urls = ",".join(p.url for p in self.planners)  # a trainer spreads over the replicas
+            self.workers = [TrainerWorker(i, urls, self.work_dir / f"trainer-{i}", args) for i in range(args.workers)]
             for worker in self.workers:
                 worker.start()
             try:
@@ -457,7 +474,7 @@ class Soak:
         await prefill(self.planner.port, worlds, args.prefill, check_stats)
         # The load generator starts once the trainers are up: on two cores it would slow their start.
         await self._trainers_up(t_start)
-        gen = LoadGenerator(self.planner.port, worlds, args)
+        gen = LoadGenerator([p.port for p in self.planners], worlds, args)
         seen = _Observed(worlds=len(worlds), phases=[check_stats, gen.stats])
         stop = asyncio.Event()
         tasks = [asyncio.create_task(gen.client_loop(stop)) for _ in range(args.clients)]
@@ -481,7 +498,7 @@ class Soak:
         for worker in self.workers:  # SIGTERM to all first: they stop in parallel
             worker.signal_stop()
         await asyncio.gather(*(asyncio.to_thread(w.wait_stopped, STOP_GRACE_S) for w in self.workers))
-        seen.metrics = parse_metrics((await fetch(self.planner.port, "/metrics")).decode())
+        seen.metrics = parse_metrics("\n".join([(await fetch(p.port, "/metrics")).decode() for p in self.planners]))
         seen.final = [w.totals() for w in self.workers]
         return self._report(seen)
 
@@ -567,6 +584,9 @@ class Soak:
             "cpus": os.cpu_count(),
             "load_avg_end": [round(x, 2) for x in seen.load_avg],
             "failed_decisions": loadgen_failed + trainers["failed"],
+            # Where the planner ran: replicas, and which stores they shared (URLs left out: passwords).
+            "replicas": len(self.planners),
+            "stores": {"cache": "redis" if args.cache_url else "diskcache", "traces": "postgres" if args.trace_url else "sqlite"},
             "loadgen": loadgen,
             "trainers": trainers,
             "planner": planner,
