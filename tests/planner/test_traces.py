@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import json
+import sqlite3
+import time
 from pathlib import Path
 
 import httpx
@@ -10,7 +13,7 @@ import pytest
 
 from lgrl_planner.app import create_app
 from lgrl_planner.settings import Settings
-from lgrl_planner.traces import CursorError, TraceRecord, TraceStore
+from lgrl_planner.traces import CONTEXT_MARGIN_S, CursorError, TraceRecord, TraceStore
 
 
 def record(i: int, *, run_id: str = "r", ts: float = 1000.0, cached: bool = False) -> TraceRecord:
@@ -98,4 +101,67 @@ def test_pending_counts_what_the_writer_is_behind_by(tmp_path: Path) -> None:
         f.result(timeout=30)
     store.flush()
     assert store.pending == 0 and store.count() == 500
+    store.close()
+
+
+# --- layout 2: contexts stored once, bodies compressed; layout 1 files still read ----------------
+
+_V1_SCHEMA = """CREATE TABLE traces (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE, ts REAL NOT NULL,
+run_id TEXT NOT NULL, episode_id TEXT NOT NULL, env_id TEXT NOT NULL, step INTEGER NOT NULL, backend TEXT NOT NULL,
+model TEXT, cached INTEGER NOT NULL, valid INTEGER NOT NULL, subgoal TEXT, latency_ms REAL NOT NULL,
+prompt_tokens INTEGER NOT NULL, completion_tokens INTEGER NOT NULL, retries INTEGER NOT NULL, prompt_version TEXT,
+body TEXT NOT NULL)"""
+
+
+def shared(i: int, key: str, *, cached: bool, step: int) -> TraceRecord:
+    """A record as the service makes it: its world less step counters is the context of `key`."""
+    world = {"env_id": "E", "mission": "m", "step": step, "max_steps": 50, "observability": "full", "width": 5, "height": 5,
+             "agent": {"pos": [1, 1], "dir": "east", "carrying": None}, "objects": [], "cells": None}  # fmt: skip
+    planned = json.dumps({k: v for k, v in world.items() if k not in ("step", "max_steps")}, separators=(",", ":"))
+    return TraceRecord(id=f"s{i}", ts=1000.0 + i, run_id="r", episode_id="e", env_id="E", step=step, backend="rule",
+                       cached=cached, valid=True, latency_ms=0.1, world=json.dumps(world), description=f"desc {key}",
+                       cache_key=key, planned_world=planned, max_steps=50, source_trace_id="s0" if cached else None)  # fmt: skip
+
+
+def test_a_context_is_stored_once_and_every_decision_under_its_key_reads_it_back(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3")
+    store.add([shared(0, "k1", cached=False, step=0), shared(1, "k1", cached=True, step=7), shared(2, "k2", cached=False, step=3)])
+    hit = store.get("s1")
+    assert hit.world["step"] == 7 and hit.world["max_steps"] == 50 and list(hit.world)[:4] == ["env_id", "mission", "step", "max_steps"]
+    assert hit.description == "desc k1" and hit.cache_key == "k1" and hit.source_trace_id == "s0"
+    store.close()
+    conn = sqlite3.connect(tmp_path / "t.sqlite3")
+    assert conn.execute("SELECT COUNT(*) FROM contexts").fetchone()[0] == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert all(isinstance(b, bytes) and b.startswith(b"z1") for (b,) in conn.execute("SELECT body FROM traces"))
+
+
+def test_a_layout_1_file_is_migrated_and_its_rows_read_as_before(tmp_path: Path) -> None:
+    path = tmp_path / "t.sqlite3"
+    conn = sqlite3.connect(path)
+    conn.execute(_V1_SCHEMA)
+    body = {"world": {"mission": "old"}, "description": "old d", "prompt": None, "raw_completion": None, "reasoning": None,
+            "parsed_subgoal": None, "plan": [], "validation": "ok", "errors": [], "fallbacks": [], "attempts": [],
+            "cache_key": "ok1", "source_trace_id": None, "request_id": None}  # fmt: skip
+    conn.execute("INSERT INTO traces (id, ts, run_id, episode_id, env_id, step, backend, model, cached, valid, subgoal, latency_ms,"
+                 " prompt_tokens, completion_tokens, retries, prompt_version, body) VALUES ('old', 1.0, 'r', 'e', 'E', 4, 'rule',"
+                 " NULL, 0, 1, 'x', 0.1, 0, 0, 0, 'v1', ?)", (json.dumps(body),))  # fmt: skip
+    conn.commit()
+    conn.close()
+    store = TraceStore(path)
+    store.add([shared(0, "k1", cached=False, step=0)])
+    old = store.get("old")
+    assert old.world == {"mission": "old"} and old.description == "old d" and old.cache_key == "ok1" and old.step == 4
+    assert [t.id for t in store.list(limit=5).traces] == ["s0", "old"]
+    store.close()
+
+
+def test_retention_drops_contexts_no_decision_uses_any_more(tmp_path: Path) -> None:
+    store = TraceStore(tmp_path / "t.sqlite3", max_rows=1)
+    store.add([shared(0, "k1", cached=False, step=0), shared(1, "k2", cached=False, step=1)]).result(timeout=10)
+    assert store.enforce_retention(now=time.time() + CONTEXT_MARGIN_S + 10) == 1  # contexts are stamped when written
+    conn = sqlite3.connect(tmp_path / "t.sqlite3")
+    assert [k for (k,) in conn.execute("SELECT key FROM contexts")] == ["k2"]
+    store.add([shared(2, "k1", cached=True, step=5)]).result(timeout=10)  # the writer stores k1 again
+    assert store.get("s2").description == "desc k1"
     store.close()

@@ -414,6 +414,9 @@ class TraceStore(TraceBackend):
             contexts: dict[str, tuple[str, float, bytes]] = {}
             written: list[tuple[_Job, int]] = []
             now = time.time()
+            if self._contexts_dropped.is_set():  # retention dropped contexts: store each again on its next use
+                self._contexts_dropped.clear()
+                known.forget()
             for j in jobs:
                 try:
                     job_rows = [r.row() for r in j.records]
@@ -427,9 +430,6 @@ class TraceStore(TraceBackend):
                     continue
                 rows.extend(job_rows)
                 written.append((j, len(job_rows)))
-            if self._contexts_dropped.is_set():
-                self._contexts_dropped.clear()
-                known.forget()
             conn, error = self._commit(conn, sql, rows, list(contexts.values()))
             if error is None:
                 known.stored(list(contexts), now)
