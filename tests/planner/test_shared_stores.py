@@ -99,6 +99,19 @@ def test_a_decision_on_one_replica_is_a_hit_on_the_other_and_traces_read_from_ei
     _no_secret(a.log(), b.log(), *ready, str(page), str(stats))
 
 
+def test_the_redis_cache_keeps_its_ttl_and_its_entry_bound(start_planner, store_env, worlds, body) -> None:
+    env = {**store_env, "LGRL_PLANNER_CACHE_MAX_ENTRIES": "8", "LGRL_PLANNER_CACHE_TTL_S": "1.5"}
+    a, b = _replicas(start_planner, env)
+    with a.client() as ca, b.client() as cb:
+        assert ca.post("/v1/plan", json=body(worlds[60])).json()["cached"] is False
+        time.sleep(2.0)  # past the TTL: the other replica, which never held it in memory, misses
+        assert cb.post("/v1/plan", json=body(worlds[60], episode_id="later")).json()["cached"] is False
+        for i in range(61, 91):
+            ca.post("/v1/plan", json=body(worlds[i]))
+        count = _wait(lambda: (n := ca.get("/v1/cache/stats").json()["count"]) <= 8 + 2 and n, 5, "the oldest answers evicted")
+    assert count >= 1
+
+
 async def _spread(urls: list[str], payload: dict, n: int) -> list[dict]:
     async with httpx.AsyncClient(timeout=60.0, limits=httpx.Limits(max_connections=n)) as client:
         responses = await asyncio.gather(*(client.post(urls[i % len(urls)] + "/v1/plan", json=payload) for i in range(n)))

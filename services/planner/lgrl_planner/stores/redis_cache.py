@@ -193,7 +193,8 @@ class RedisAnswerCache(AnswerStore):
 
         ok, _ = await self._guarded("write", op, records=len(items))
         self._since_trim += len(items)
-        if ok and self._since_trim >= _TRIM_EVERY:
+        # Checked every _TRIM_EVERY writes (a ZCARD round trip), sooner for a small bound.
+        if ok and self._since_trim >= min(_TRIM_EVERY, max(1, self.max_entries // 4)):
             self._since_trim = 0
             await self._guarded("trim", lambda: self._trim(now))
 
