@@ -211,3 +211,11 @@ def test_postgres_slow_keeps_plans_answering(start_planner, store_env, pg_server
             blocker.rollback()
         ids = _wait(lambda: (found := _trace_ids(pg_server, url)) and len(found) == 9 and found, 15, "traces written after the lock")
     assert len(set(ids)) == 9
+
+
+@pytest.mark.parametrize("key", ["ab" * 32, "k1", "x" * 31, "x" * 32, "é" * 20])
+def test_a_context_key_is_stored_compactly_and_read_back_as_it_was(key: str) -> None:
+    from lgrl_planner.stores.postgres_traces import key_bytes, key_text
+
+    raw = key_bytes(key)
+    assert key_text(raw) == key and (len(raw) == 32) == (key == "ab" * 32)

@@ -2,7 +2,8 @@
 
 `LGRL_PLANNER_TRACE_URL=postgresql://USER:PASS@HOST:PORT/DB`. The same tables as the SQLite
 store's layout 2 (traces.py, trace_codec.py): summary columns with the same indexes, a compressed
-body, a decision's context stored once per cache key in `contexts`; `lgrl_schema` holds the
+body, a decision's context stored once per cache key in `contexts` (keys as their 32 bytes:
+key_bytes); `lgrl_schema` holds the
 version, and the schema is created on start under an advisory lock (two replicas starting at
 once would otherwise race on CREATE TABLE). Same API as the SQLite store: idempotent by trace id
 (ON CONFLICT DO NOTHING: a decision retried with its request_id, on this replica or another, is
@@ -27,6 +28,7 @@ import functools
 import logging
 import os
 import queue
+import re
 import socket
 import threading
 import time
@@ -80,7 +82,7 @@ CREATE TABLE IF NOT EXISTS traces (
     retries INTEGER NOT NULL,
     prompt_version TEXT,
     body BYTEA NOT NULL,
-    context TEXT
+    context BYTEA
 );
 CREATE INDEX IF NOT EXISTS traces_run ON traces (run_id, seq);
 CREATE INDEX IF NOT EXISTS traces_run_episode ON traces (run_id, episode_id, seq);
@@ -88,12 +90,42 @@ CREATE INDEX IF NOT EXISTS traces_episode ON traces (episode_id, seq);
 CREATE INDEX IF NOT EXISTS traces_backend ON traces (backend, seq);
 CREATE INDEX IF NOT EXISTS traces_cached ON traces (cached, seq);
 CREATE INDEX IF NOT EXISTS traces_ts ON traces (ts);
-CREATE TABLE IF NOT EXISTS contexts (key TEXT PRIMARY KEY, ts DOUBLE PRECISION NOT NULL, body BYTEA NOT NULL);
+CREATE TABLE IF NOT EXISTS contexts (key BYTEA PRIMARY KEY, ts DOUBLE PRECISION NOT NULL, body BYTEA NOT NULL);
 CREATE TABLE IF NOT EXISTS readiness_probe (id TEXT PRIMARY KEY, ts DOUBLE PRECISION NOT NULL);
 """
 _INSERT = f"INSERT INTO traces ({', '.join(_COLUMNS)}) VALUES ({', '.join(['%s'] * len(_COLUMNS))}) ON CONFLICT (id) DO NOTHING"
 _CONTEXT = "INSERT INTO contexts (key, ts, body) VALUES (%s, %s, %s) ON CONFLICT (key) DO UPDATE SET ts = EXCLUDED.ts"
 _SELECT = "SELECT t.*, c.body AS context_body FROM traces t LEFT JOIN contexts c ON c.key = t.context"
+
+_CONTEXT_AT = _COLUMNS.index("context")
+_HEX_KEY = re.compile(r"[0-9a-f]{64}")
+
+
+def key_bytes(key: str) -> bytes:
+    """A context key as stored: a cache key (sha256 hex, as the service makes them) as its 32
+    bytes, which halves the key in `traces`, `contexts` and its index; any other text as a NUL
+    and its UTF-8, never 32 bytes long (so the two cannot be confused)."""
+    if _HEX_KEY.fullmatch(key):
+        return bytes.fromhex(key)
+    raw = b"\0" + key.encode()
+    return raw + b"\0" if len(raw) == 32 else raw
+
+
+def key_text(raw: bytes | memoryview) -> str:
+    data = bytes(raw)
+    return data.hex() if len(data) == 32 else data[1:].rstrip(b"\0").decode()
+
+
+def _stored_row(row: tuple[Any, ...]) -> tuple[Any, ...]:
+    key = row[_CONTEXT_AT]
+    return row if key is None else (*row[:_CONTEXT_AT], key_bytes(key), *row[_CONTEXT_AT + 1 :])
+
+
+def _read_row(row: dict[str, Any]) -> dict[str, Any]:
+    if row.get("context") is not None:
+        row["context"] = key_text(row["context"])
+    return row
+
 
 _Method = TypeVar("_Method", bound=Callable[..., Any])
 
@@ -331,8 +363,8 @@ class PostgresTraceStore(TraceBackend):
             with conn.transaction():
                 with conn.cursor() as cur:
                     if contexts:
-                        cur.executemany(_CONTEXT, [contexts[k] for k in sorted(contexts)])
-                    cur.executemany(_INSERT, sorted(rows, key=lambda r: r[id_at]))
+                        cur.executemany(_CONTEXT, [(key_bytes(k), ts, body) for k, ts, body in (contexts[k] for k in sorted(contexts))])
+                    cur.executemany(_INSERT, [_stored_row(r) for r in sorted(rows, key=lambda r: r[id_at])])
         except psycopg.Error as exc:  # down, restarted, slow past the timeout, deadlocked: all kept for later
             if conn is not None:
                 with contextlib.suppress(psycopg.Error):
@@ -373,7 +405,7 @@ class PostgresTraceStore(TraceBackend):
     def get(self, trace_id: str) -> Trace | None:
         self.flush()
         row = self._reader().execute(_SELECT + " WHERE t.id = %s", (trace_id,)).fetchone()
-        return None if row is None else row_to_trace(dict(row))
+        return None if row is None else row_to_trace(_read_row(dict(row)))
 
     @_reads
     def list(
@@ -402,7 +434,7 @@ class PostgresTraceStore(TraceBackend):
         rows = self._reader().execute(sql, (*args, limit + 1)).fetchall()
         more = len(rows) > limit
         rows = rows[:limit]
-        return TracePage(traces=[row_to_trace(dict(r)) for r in rows], next_cursor=encode_cursor(rows[-1]["seq"]) if more else None)
+        return TracePage(traces=[row_to_trace(_read_row(dict(r))) for r in rows], next_cursor=encode_cursor(rows[-1]["seq"]) if more else None)
 
     @_reads
     def runs(self) -> list[RunSummary]:
