@@ -47,7 +47,7 @@ def _stop(marker: str) -> None:
             time.sleep(0.2)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # stopped after its module: the nodes hold about 1 GB
 def ray_cluster() -> Iterator[str]:
     """`ray start --head` and a second `ray start --address` on loopback, one CPU each; yields the
     address and stops exactly these processes (never `ray stop`, which stops every Ray on the host)."""
