@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install browser llm llm-serve llm-measure llm-prompts llm-agents demo test bench bench-planner bench-trainer bench-latency latency-learning load-test docs-img scripted-eval coverage new-family clean
+.PHONY: install browser stores llm llm-serve llm-measure llm-prompts llm-agents demo test bench bench-planner bench-trainer bench-latency latency-learning load-test docs-img scripted-eval coverage new-family clean
 
 $(STAMP): shared/pyproject.toml services/planner/pyproject.toml services/trainer/pyproject.toml requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
@@ -54,10 +54,18 @@ LLM_BACKEND ?= local
 llm-agents: $(LLM_STAMP)
 	$(BIN)/python -m lgrl_trainer.llm_eval agents --checkpoint $(CHECKPOINT) --llm-backend $(LLM_BACKEND)
 
+# Debian's redis-server and PostgreSQL for the shared-store tests (tests/planner/test_shared_stores.py
+# starts its own servers on loopback from these binaries; without them it skips with the reason).
+stores:
+	@{ command -v redis-server >/dev/null 2>&1 && ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; } || \
+	  { command -v apt-get >/dev/null && apt-get update -q && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends redis-server postgresql; } || \
+	  echo "redis-server or postgresql not installed: the shared-store tests will skip with the reason"
+
 demo: install
 	$(BIN)/python -m lgrl_trainer.demo
 
-test: install browser llm
+test: install browser stores llm
 	$(BIN)/pytest -q tests
 
 bench: bench-planner bench-trainer

@@ -82,7 +82,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-dir", default=d.run_dir)
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--planner-url", default=None, help="planner service; without it, subgoal methods use the in-process LocalPlanner")
+    p.add_argument("--planner-url", default=None, help="planner service URL, or several replicas comma-separated (spread and failover); "
+                        "without it, subgoal methods use the in-process LocalPlanner")
     p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
     g = p.add_argument_group("planning off the critical path (with --planner-url; see lgrl_trainer.slot_planning)")
     g.add_argument("--planner-sync", action=argparse.BooleanOptionalAction, default=None,
@@ -402,6 +403,13 @@ def window_means(eps: deque[Episode]) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
+    if args.planner_url is not None:
+        from lgrl_trainer.planner_client import parse_planner_urls
+
+        try:
+            parse_planner_urls(args.planner_url)
+        except ValueError as exc:
+            raise UsageError(f"--planner-url: {exc}") from None
     if args.resume and (run_dir / "run.json").exists():
         info = read_run_file(run_dir)
         cfg = _config_from_dict(info["settings"])
