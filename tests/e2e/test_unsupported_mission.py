@@ -47,6 +47,9 @@ def test_plan_route_answers_422_unsupported_mission(planner: PlannerProcess) -> 
     assert body["detail"]["mission"] == "fly to the moon"
     assert "unknown mission" in body["detail"]["reason"]
     assert body["detail"]["known_forms"] == list(KNOWN_FORMS)
+    # Traced like any failed decision (the trace viewer shows refused missions too).
+    traces = httpx.get(f"{planner.url}/v1/traces", params={"run_id": "refusal", "episode_id": "ep-0"}, timeout=10).json()
+    assert [t["validation"] for t in traces["traces"]] == ["unsupported_mission"]
 
 
 def test_batch_refuses_the_item_and_answers_the_others(planner: PlannerProcess) -> None:

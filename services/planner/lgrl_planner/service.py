@@ -133,6 +133,11 @@ class PlannerService:
             if isinstance(request, PlanError):
                 results[i] = request
                 continue
+            refused = self._refusal(request)
+            if refused is not None:
+                results[i], record = refused
+                records.append(record)
+                continue
             item = self._prepare(request)
             if isinstance(item, PlanError):
                 results[i] = item
@@ -161,15 +166,21 @@ class PlannerService:
                 self.metrics.child(self.metrics.errors, str(result.status)).inc()
         return results  # type: ignore[return-value]  # every slot is filled above
 
-    def _prepare(self, request: PlanRequest) -> _Item | PlanError:
-        t0 = time.perf_counter()
+    def _refusal(self, request: PlanRequest) -> tuple[PlanError, TraceRecord] | None:
+        """A mission the grammar cannot read: 422 unsupported_mission before any backend or cache
+        (the same mission always gets the same answer, so there is nothing to decide and nothing
+        for a client to retry), traced like any failed decision. None for a readable mission."""
         try:
             parse_mission(request.world.mission)  # cached per mission text
         except UnsupportedMission as exc:
-            # Refused before any backend, cache or trace: the same mission always gets the same
-            # answer, so there is nothing to decide, and nothing for a client to retry.
-            log.info("run %s: unsupported mission %r: %s", request.run_id, request.world.mission, exc.reason)
-            return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc), status=422)
+            # No chain and no cache key: the refusal is made before either is chosen.
+            item = _Item(request, time.perf_counter(), world_json(request.world), describe(request.world), None, "")  # type: ignore[arg-type]
+            _, record = self._failure(item, 422, UNSUPPORTED_MISSION_ERROR, exc.reason)
+            return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc), status=422), record
+        return None
+
+    def _prepare(self, request: PlanRequest) -> _Item | PlanError:
+        t0 = time.perf_counter()
         try:
             chain = self.chain_for(request.backend)
         except (ValueError, BackendError) as exc:
@@ -307,7 +318,7 @@ class PlannerService:
         record.errors = [detail]
         # "no plan" is an answer about the world (the agent destroyed the box), traced and counted
         # in /metrics; a training run gets thousands, which at WARNING would bury real faults.
-        level = logging.INFO if error == NO_PLAN_ERROR else logging.WARNING
+        level = logging.INFO if error in (NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR) else logging.WARNING
         log.log(level, "decision for run %s episode %s failed: %s: %s", item.request.run_id, item.request.episode_id, error, detail)
         return PlanError(error=error, detail=detail, status=status), record
 
