@@ -49,8 +49,25 @@ def _candidate_objects(world: WorldState) -> list[ObjectRef]:
     return list(dict.fromkeys(refs))  # ObjectRef is frozen, hence hashable: first mention wins
 
 
-def _accepted(verb: str, ref: ObjectRef, world: WorldState) -> Subgoal | None:
-    text = canonical_text(verb, ref)
+def _texts(verb: str, ref: ObjectRef, refs: list[ObjectRef]) -> list[str]:
+    """The canonical texts of `verb` on `ref`: one, or for a verb that takes a second object
+    (a grammar with "put X next to Y") one per other candidate as that object."""
+    try:
+        return [canonical_text(verb, ref)]
+    except SubgoalParseError:
+        pass
+    texts = []
+    for target in refs:
+        if target == ref:
+            continue
+        try:
+            texts.append(canonical_text(verb, ref, target))  # type: ignore[call-arg]  # grammars with a target
+        except (SubgoalParseError, TypeError):
+            continue
+    return texts
+
+
+def _accepted(text: str, world: WorldState) -> Subgoal | None:
     try:
         parsed = parse_subgoal(text, world)
     except SubgoalParseError:
@@ -69,8 +86,9 @@ def valid_subgoals(world: WorldState, verbs: Iterable[str] | None = None) -> lis
         for ref in objects:
             if ref.type not in VERB_OBJECT_TYPES.get(verb, ()):
                 continue
-            sg = _accepted(verb, ref, world)
-            if sg is not None and sg.text not in seen:
-                seen.add(sg.text)
-                out.append(sg)
+            for text in _texts(verb, ref, objects):
+                sg = _accepted(text, world)
+                if sg is not None and sg.text not in seen:
+                    seen.add(sg.text)
+                    out.append(sg)
     return out
