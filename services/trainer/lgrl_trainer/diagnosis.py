@@ -69,6 +69,9 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
     _d("gotoobject-base-lr1e-3-film", "text", 300_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
        "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
+    _d("curr3-lgrl-film-reh0.1", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.1",
+       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
     # Lower priority: the paper's lr on GoToObject, and a smaller entropy bonus.
     _d("gotoobject-lgrl-lr1e-4", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-4",
        evals=("GoToObject", "GoToObj")),
