@@ -177,6 +177,7 @@ def test_a_delayed_answer_changes_no_reward(planner_url: str) -> None:
         assert (stats.late, stats.provisional) == (1, 1)
         for _ in range(3):
             run.step()
+        assert tracker.subgoals_done == 1  # still on the provisional subgoal: one request held
         gate.allow(1)
         gate.wait_answered(2, slots)
         gate.allow(50)  # from here on answers come when they come
@@ -201,8 +202,10 @@ def test_an_answer_after_its_subgoal_was_reached_is_dropped_and_nothing_pays_twi
         tracker = slots.trackers[0]
         run.until(lambda: tracker.subgoals_done == 1)
         run.until(lambda: tracker.subgoals_done == 2)  # the provisional subgoal done before its answer came
-        gate.allow(1)
-        gate.wait_answered(2, slots)
+        # Two requests are held now, boundary 1's and boundary 2's: both come back before the next step
+        # (one ticket would go to whichever worker thread takes it first).
+        gate.allow(2)
+        gate.wait_answered(3, slots, ready=2)
         run.step()
         assert slots.planner_stats.dropped == 1  # the answer for boundary 1: that subgoal is done
         gate.allow(50)
