@@ -180,7 +180,11 @@ class PlannerService:
             parse_mission(request.world.mission)  # cached per mission text
         except UnsupportedMission as exc:
             # No chain and no cache key: the refusal is made before either is chosen.
-            item = _Item(request, time.perf_counter(), world_json(request.world), describe(request.world), None, "")  # type: ignore[arg-type]
+            planned = planned_world_json(request.world)
+            # Its own context key (no cache key exists for a refused mission): refusals of other
+            # worlds must not share one trace context.
+            key = hashlib.sha256(("refused\0" + planned).encode()).hexdigest()
+            item = _Item(request, time.perf_counter(), world_json(request.world), describe(request.world), None, key, planned)  # type: ignore[arg-type]
             _, record = self._failure(item, 422, UNSUPPORTED_MISSION_ERROR, exc.reason)
             return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc), status=422), record
         return None
@@ -343,7 +347,9 @@ class PlannerService:
             latency_ms=latency_ms,
             world=item.world,
             description=item.description,
-            prompt_version=self.identity(request.backend or self.settings.backend, item.chain)["prompt_version"],
+            # A refused mission never reached a backend (no chain): it has no prompt version.
+            prompt_version=(self.identity(request.backend or self.settings.backend, item.chain)["prompt_version"]
+                            if item.chain is not None else None),
             cache_key=item.key,
             request_id=request.request_id,
             planned_world=item.planned_world,
