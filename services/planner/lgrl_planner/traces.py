@@ -279,6 +279,28 @@ def encode_cursor(seq: int) -> str:
     return base64.urlsafe_b64encode(f"s{seq}".encode()).decode().rstrip("=")
 
 
+def page_query(
+    select: str, mark: str, *, run_id: str | None, episode_id: str | None, backend: str | None,
+    cached: bool | None, cursor: str | None, limit: int,
+) -> tuple[str, tuple[Any, ...]]:
+    """The SQL and arguments of one page of `TraceBackend.list`, newest first, one row past the
+    page (so the caller knows whether there is another); `mark` is the driver's placeholder
+    (`?` for sqlite3, `%s` for psycopg)."""
+    where, args = [], []
+    for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
+        if value is not None:
+            where.append(f"t.{column} = {mark}")
+            args.append(value)
+    if cached is not None:
+        where.append(f"t.cached = {mark}")
+        args.append(int(cached))
+    if cursor is not None:
+        where.append(f"t.seq < {mark}")
+        args.append(decode_cursor(cursor))
+    sql = select + (" WHERE " + " AND ".join(where) if where else "") + f" ORDER BY t.seq DESC LIMIT {mark}"
+    return sql, (*args, limit + 1)
+
+
 def decode_cursor(cursor: str) -> int:
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
@@ -528,20 +550,9 @@ class TraceStore(TraceBackend):
     ) -> TracePage:
         """Newest first; `cursor` continues after the last decision of the previous page."""
         self.flush()
-        where, args = [], []
-        for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
-            if value is not None:
-                where.append(f"t.{column} = ?")
-                args.append(value)
-        if cached is not None:
-            where.append("t.cached = ?")
-            args.append(int(cached))
-        if cursor is not None:
-            where.append("t.seq < ?")
-            args.append(decode_cursor(cursor))
-        sql = _SELECT + (" WHERE " + " AND ".join(where) if where else "")
-        sql += " ORDER BY t.seq DESC LIMIT ?"
-        rows = self._reader().execute(sql, (*args, limit + 1)).fetchall()
+        sql, args = page_query(_SELECT, "?", run_id=run_id, episode_id=episode_id, backend=backend, cached=cached,
+                               cursor=cursor, limit=limit)
+        rows = self._reader().execute(sql, args).fetchall()
         more = len(rows) > limit
         rows = rows[:limit]
         return TracePage(

@@ -52,7 +52,7 @@ from lgrl_planner.traces import (
     TracePage,
     TraceRecord,
     TraceStoreUnavailable,
-    decode_cursor,
+    page_query,
     encode_cursor,
     row_to_trace,
 )
@@ -419,19 +419,9 @@ class PostgresTraceStore(TraceBackend):
         cursor: str | None = None,
     ) -> TracePage:
         self.flush()
-        where, args = [], []
-        for column, value in (("run_id", run_id), ("episode_id", episode_id), ("backend", backend)):
-            if value is not None:
-                where.append(f"t.{column} = %s")
-                args.append(value)
-        if cached is not None:
-            where.append("t.cached = %s")
-            args.append(int(cached))
-        if cursor is not None:
-            where.append("t.seq < %s")
-            args.append(decode_cursor(cursor))
-        sql = _SELECT + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY t.seq DESC LIMIT %s"
-        rows = self._reader().execute(sql, (*args, limit + 1)).fetchall()
+        sql, args = page_query(_SELECT, "%s", run_id=run_id, episode_id=episode_id, backend=backend, cached=cached,
+                               cursor=cursor, limit=limit)
+        rows = self._reader().execute(sql, args).fetchall()
         more = len(rows) > limit
         rows = rows[:limit]
         return TracePage(traces=[row_to_trace(_read_row(dict(r))) for r in rows], next_cursor=encode_cursor(rows[-1]["seq"]) if more else None)
