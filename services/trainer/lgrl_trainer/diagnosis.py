@@ -19,7 +19,7 @@ import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from lgrl_trainer.experiments import frames_to_success
@@ -84,7 +84,6 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
 class Job:
     diag: Diagnostic
     seed: int
-    procs: list[subprocess.Popen] = field(default_factory=list)
 
     @property
     def key(self) -> str:
