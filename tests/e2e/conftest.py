@@ -6,6 +6,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -66,5 +67,9 @@ def ray_cluster() -> Iterator[str]:
             assert out.returncode == 0, f"{' '.join(argv[1:3])} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
         yield address
     finally:
+        # Ray exits a driver whose cluster is gone (no traceback, exit code 1): were this process
+        # still connected, stopping the nodes would end the whole pytest run.
+        if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+            sys.modules["ray"].shutdown()
         _stop(temp)
         shutil.rmtree(temp, ignore_errors=True)

@@ -49,7 +49,8 @@ def test_an_evaluation_runs_once_its_run_is_done_and_those_of_a_failed_run_are_d
     a = _Step(tmp_path, "train-a")
     b = _Step(tmp_path, "train-b", fail=True)
     tasks = [a, _Step(tmp_path, "eval-a", after=a), b, _Step(tmp_path, "eval-b", after=b), _Step(tmp_path, "train-c")]
-    failed = RayTasks(1, address=ray_cluster).run(tasks, "http://unused")
+    with RayTasks(1, address=ray_cluster) as runner:
+        failed = runner.run(tasks, "http://unused")
     assert failed == ["train-b", "eval-b"]
     assert (tmp_path / "order.txt").read_text().split("\n")[:-1] == ["train-a", "eval-a after-done", "train-b", "train-c"]
 
@@ -57,7 +58,8 @@ def test_an_evaluation_runs_once_its_run_is_done_and_those_of_a_failed_run_are_d
     two = tmp_path / "two"
     two.mkdir()
     a, c = _Step(two, "train-a"), _Step(two, "train-c")
-    assert RayTasks(2, address=ray_cluster).run([a, _Step(two, "eval-a", after=a), c], "http://unused") == []
+    with RayTasks(2, address=ray_cluster) as runner:
+        assert runner.run([a, _Step(two, "eval-a", after=a), c], "http://unused") == []
     started = (two / "order.txt").read_text().split("\n")[:-1]
     assert sorted(started[:2]) == ["train-a", "train-c"] and started[2] == "eval-a after-done"
 

@@ -26,7 +26,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -122,17 +121,22 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _models_ready(base_url: str) -> bool:
+def _listening(host: str, port: int) -> bool:
+    """Whether the server accepts connections. llama_cpp.server loads the model before uvicorn
+    binds its port, so a listening server is a ready one. (GET /v1/models is no readiness probe:
+    it waits for the model's lock behind every completion queued, so a server restarted under
+    load, its clients' retries already in line, would look unready for minutes.)"""
     try:
-        with urllib.request.urlopen(f"{base_url}/models", timeout=2) as resp:
-            return resp.status == 200
+        with socket.create_connection((host, port), timeout=2):
+            return True
     except OSError:
         return False
 
 
 class LocalLLMServer:
     """`with LocalLLMServer(work_dir) as llm: ... llm.base_url ...`: the server as a child process
-    in its own session, ready once GET /v1/models answers 200; stopped with SIGTERM, then SIGKILL.
+    in its own session, ready once its port listens (the model is loaded by then); stopped with
+    SIGTERM, then SIGKILL.
     `kill()` and `start()` again are what the fault tests do to it."""
 
     def __init__(
@@ -174,7 +178,7 @@ class LocalLLMServer:
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise LLMServerError(f"the llama.cpp server exited with code {self.proc.returncode}; see {self.log_path}")
-            if _models_ready(self.base_url):
+            if _listening(self.host, self.port):
                 log.info("llama.cpp server (%s) ready at %s, pid %d", self.model, self.base_url, self.proc.pid)
                 return self
             time.sleep(0.2)

@@ -31,6 +31,7 @@ EVAL_EPISODES = 200
 EVAL_BATCH = 32
 SEEDS = (1, 2)
 CURRICULUM_3 = "GoToDoor,GoToObject,KeyCorridorS3R1"
+CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,9 @@ class Diagnostic:
     seeds: tuple[int, ...] = SEEDS
 
 
-def _d(name: str, question: str, frames: int, *args: str, evals: tuple[str, ...] = ()) -> Diagnostic:
-    return Diagnostic(name, question, tuple(args), frames, evals)
+def _d(name: str, question: str, frames: int, *args: str, evals: tuple[str, ...] = (),
+       seeds: tuple[int, ...] = SEEDS) -> Diagnostic:
+    return Diagnostic(name, question, tuple(args), frames, evals, seeds)
 
 
 DIAGNOSTICS: tuple[Diagnostic, ...] = (
@@ -62,21 +64,29 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Forgetting: three stages with and without rehearsal, then the first two evaluated again.
     _d("curr3-lgrl-film-reh0", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000",
-       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+       evals=CURRICULUM_EVALS),
     _d("curr3-lgrl-film-reh0.25", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.25",
-       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+       evals=CURRICULUM_EVALS),
     # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
     _d("gotoobject-base-lr1e-3-film", "text", 300_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
        "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
     _d("curr3-lgrl-film-reh0.1", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.1",
-       evals=("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")),
+       evals=CURRICULUM_EVALS),
     # Lower priority: the paper's lr on GoToObject, and a smaller entropy bonus.
     _d("gotoobject-lgrl-lr1e-4", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-4",
        evals=("GoToObject", "GoToObj")),
     _d("gotoobject-lgrl-film-ent0.001", "entropy", 500_000, "--env", "GoToObject", "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", evals=("GoToObject", "GoToObj")),
+    # The entropy bonus of 0.01 keeps `done` and `toggle` (both end a GoTo episode) likely enough
+    # to cap GoToObject near 0.85; the curriculum again with 0.001, at two rehearsal shares.
+    _d("curr3-lgrl-film-ent0.001-reh0.1", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.1", evals=CURRICULUM_EVALS, seeds=(1,)),
+    _d("curr3-lgrl-film-ent0.001-reh0.25", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.25", evals=CURRICULUM_EVALS, seeds=(1,)),
 )
 
 

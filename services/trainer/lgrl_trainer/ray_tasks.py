@@ -101,6 +101,23 @@ class RayTasks:
         self.address = address
         self.task_cpus = task_cpus
         self.dry_run = dry_run
+        self._connected = False
+
+    def __enter__(self) -> RayTasks:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        """Disconnect from Ray if this runner connected (a local instance stops with it). A process
+        that stays a driver of a cluster that is then stopped is exited by Ray itself, with no
+        traceback: callers that go on afterwards (a test process) must disconnect first."""
+        if self._connected:
+            import ray
+
+            ray.shutdown()
+            self._connected = False
 
     def _connect(self) -> Any:
         if not self.address:
@@ -109,6 +126,7 @@ class RayTasks:
 
         if ray.is_initialized():
             return ray
+        self._connected = True
         if self.address:
             log.info("Ray cluster at %s", self.address)
             ray.init(address=self.address, log_to_driver=False, configure_logging=False)
