@@ -66,3 +66,16 @@ def test_minibatches_are_whole_ordered_chunks_with_their_memory(recurrence: int,
             assert imgs.tolist() == [t0 + j + 10 * n for j in range(recurrence)]
             seen.append((n, t0))
     assert sorted(seen) == sorted((n, t) for n in range(envs) for t in range(0, steps, recurrence))
+
+
+def test_each_frame_carries_its_slots_entropy_coefficient() -> None:
+    steps, envs, recurrence = 8, 3, 4
+    buf = RolloutBuffer(steps, envs, text_len=2, memory_size=2)
+    buf.value.copy_(torch.arange(envs).float()[None, :].expand(steps, envs))  # the slot, per frame
+    coef = torch.tensor([0.001, 0.01, 0.5])
+    batches = list(buf.minibatches(recurrence, 8, epochs=1, gamma=0.99, lam=0.95,
+                                   generator=torch.Generator().manual_seed(0), entropy_coef=coef))
+    for b in batches:
+        assert torch.equal(b.entropy_coef, coef[b.old_values.long()])
+    assert sum(len(b.entropy_coef) for b in batches) == steps * envs
+    assert all(b.entropy_coef is None for b in buf.minibatches(recurrence, 8, 1, 0.99, 0.95))

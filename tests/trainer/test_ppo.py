@@ -105,3 +105,26 @@ def _first_obs(buf: RolloutBuffer):
 def test_config_rejects_inconsistent_sizes(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         TrainConfig(**kwargs)
+
+
+def test_per_slot_entropy_coefficients_weight_each_frames_entropy() -> None:
+    cfg, model, buf = _collect(ENVS[0])
+    ppo = PPO(model, cfg.ppo)
+    coef = torch.tensor([0.0, 0.0, 0.5, 0.5])  # slots 0-1 get no bonus, slots 2-3 a large one
+    plain = next(buf.minibatches(4, 32, 1, 0.99, 0.95, torch.Generator().manual_seed(0)))
+    weighted = next(buf.minibatches(4, 32, 1, 0.99, 0.95, torch.Generator().manual_seed(0), coef))
+    with torch.no_grad():
+        logits, _ = model.forward_sequence(plain.obs, plain.memory, plain.masks)
+        log_p = torch.log_softmax(logits, 1)
+        entropies = -(log_p.exp() * log_p).sum(1)
+        base_loss, info = ppo.loss(plain)
+        loss, _ = ppo.loss(weighted)
+    # The same loss but for the entropy term: cfg's coefficient on the mean against each frame's own.
+    expected = base_loss + cfg.ppo.entropy_coef * entropies.mean() - (weighted.entropy_coef * entropies).mean()
+    assert torch.allclose(loss, expected, atol=1e-6)
+    assert torch.allclose(info["entropy"], entropies.mean())
+    # Coefficients all equal to cfg's give the plain loss.
+    same = next(buf.minibatches(4, 32, 1, 0.99, 0.95, torch.Generator().manual_seed(0),
+                                torch.full((4,), cfg.ppo.entropy_coef)))
+    with torch.no_grad():
+        assert torch.allclose(ppo.loss(same)[0], base_loss, atol=1e-7)

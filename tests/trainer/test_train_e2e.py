@@ -83,11 +83,12 @@ def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Pa
     # slots keep playing it, and each stage is logged on its own window.
     run_dir = tmp_path / "rehearsal"
     common = ["--curriculum", "GoToDoor,GoToObject", "--curriculum-stage-frames", "512", "--curriculum-rehearsal", "0.5",
-              "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--no-concurrent", "--save-every", "1",
+              "--entropy-coef-env", "GoToDoor=0.001", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--no-concurrent", "--save-every", "1",
               "--run-dir", str(run_dir)]
     _train([*common, "--frames", "2048"], timeout=300)
     settings = json.loads((run_dir / "run.json").read_text())["settings"]
     assert settings["curriculum_rehearsal"] == 0.5
+    assert settings["ppo"]["entropy_coef_env"] == {"MiniGrid-GoToDoor-5x5-v0": 0.001}
     import torch
 
     assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["extra"]["curriculum_rehearsal"] == 0.5
@@ -100,13 +101,20 @@ def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Pa
     _train(["--resume", "--frames", "3072", "--run-dir", str(run_dir), "--no-concurrent"], timeout=300)
     rows = _rows(run_dir)
     assert len(rows) == 6 and int(rows[-1][door]) > int(rows[3][door])
+    assert json.loads((run_dir / "run.json").read_text())["settings"]["ppo"]["entropy_coef_env"] == {"MiniGrid-GoToDoor-5x5-v0": 0.001}
 
 
-def test_rehearsal_without_a_curriculum_is_refused_in_one_line(tmp_path: Path) -> None:
-    out = subprocess.run(TRAINER + ["--env", "GoToDoor", "--curriculum-rehearsal", "0.3", "--run-dir", str(tmp_path / "r")],
-                         capture_output=True, timeout=120)
+@pytest.mark.parametrize("flags,message", [
+    (["--env", "GoToDoor", "--curriculum-rehearsal", "0.3"], b"--curriculum-rehearsal needs a --curriculum"),
+    (["--env", "GoToDoor", "--entropy-coef-env", "GoToObject=0.001"], b"--entropy-coef-env names MiniGrid-GoToObject-6x6-N2-v0, which this run does not play"),
+    (["--env", "GoToDoor", "--entropy-coef-env", "GoToDoor"], b"expected ENV=NUMBER, got 'GoToDoor'"),
+    (["--env", "GoToDoor", "--entropy-coef-env", "GoToDoor=-1"], b"--entropy-coef-env coefficients must be >= 0"),
+])
+def test_bad_settings_are_refused_in_one_line(tmp_path: Path, flags: list[str], message: bytes) -> None:
+    out = subprocess.run(TRAINER + [*flags, "--run-dir", str(tmp_path / "r")], capture_output=True, timeout=120)
     assert out.returncode == 2
-    assert b"--curriculum-rehearsal needs a --curriculum" in out.stderr and b"Traceback" not in out.stderr
+    assert message in out.stderr and b"Traceback" not in out.stderr
+    assert not (tmp_path / "r").exists()
 
 
 def _free_port() -> int:

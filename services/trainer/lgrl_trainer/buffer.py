@@ -56,6 +56,8 @@ class Batch(NamedTuple):
     old_values: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
+    entropy_coef: torch.Tensor | None = None  # per frame; None: PPOConfig.entropy_coef for all
+
 
 
 class RolloutBuffer:
@@ -84,12 +86,14 @@ class RolloutBuffer:
         return compute_gae(self.reward, self.value, self.done, self.last_value, gamma, lam)
 
     def minibatches(
-        self, recurrence: int, batch_size: int, epochs: int, gamma: float, lam: float, generator: torch.Generator | None = None
+        self, recurrence: int, batch_size: int, epochs: int, gamma: float, lam: float, generator: torch.Generator | None = None,
+        entropy_coef: torch.Tensor | None = None,
     ) -> Iterator[Batch]:
         """`epochs` passes of minibatches in random order; each is batch_size/recurrence whole chunks.
 
         A chunk is `recurrence` consecutive steps of one env, kept in order, with the memory the
-        behaviour policy had before its first step.
+        behaviour policy had before its first step. `entropy_coef` (one per env slot) goes with
+        each frame of the slot's chunks.
         """
         adv, ret = self.advantages(gamma, lam)
         per_env = self.steps // recurrence
@@ -103,10 +107,12 @@ class RolloutBuffer:
         memory = by_chunk(self.memory)[:, 0]
         mask = by_chunk(self.mask)
         flat = [by_chunk(x) for x in (self.action, self.log_prob, self.value, adv, ret)]
+        coef = None if entropy_coef is None else by_chunk(entropy_coef.expand(self.steps, self.num_envs))
         per_batch = batch_size // recurrence
         for _ in range(epochs):
             order = torch.randperm(chunks, generator=generator)
             for start in range(0, chunks, per_batch):
                 ids = order[start : start + per_batch]
                 rows = lambda x: x[ids].reshape(-1, *x.shape[2:])  # noqa: E731
-                yield Batch(Obs(rows(image), rows(text), rows(text_id)), memory[ids], mask[ids], *(rows(x) for x in flat))
+                yield Batch(Obs(rows(image), rows(text), rows(text_id)), memory[ids], mask[ids], *(rows(x) for x in flat),
+                            None if coef is None else rows(coef))

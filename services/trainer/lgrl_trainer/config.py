@@ -111,6 +111,20 @@ class ModelConfig:
     num_actions: int = 7
 
 
+def check_entropy_by_env(by_env: dict[str, float], envs: list[str]) -> dict[str, float]:
+    """`entropy_coef_env` with its names resolved to env ids; ValueError for an env the run does
+    not play or a negative coefficient."""
+    resolved = {resolve_env_id(name): float(coef) for name, coef in by_env.items()}
+    unknown = [e for e in resolved if e not in envs]
+    if unknown:
+        raise ValueError(f"--entropy-coef-env names {', '.join(unknown)}, which this run does not play "
+                         f"(its envs: {', '.join(dict.fromkeys(envs))})")
+    negative = {e: c for e, c in resolved.items() if c < 0}
+    if negative:
+        raise ValueError(f"--entropy-coef-env coefficients must be >= 0, got {negative}")
+    return resolved
+
+
 @dataclass
 class PPOConfig:
     """PPO with GAE; the paper's values as defaults."""
@@ -125,6 +139,11 @@ class PPOConfig:
     recurrence: int = 4
     """truncated-BPTT length: minibatches are chunks of this many consecutive steps of one env."""
     entropy_coef: float = 0.01
+    entropy_coef_env: dict[str, float] = field(default_factory=dict)
+    """env id -> the entropy coefficient of that env's samples, in place of `entropy_coef`. A task
+    whose episodes end on a wrong `done` or `toggle` (the GoTo envs) wants a peaked policy, one
+    that has to find a door's `toggle` by trying (KeyCorridor) wants exploration
+    (results/keycorridor/diagnosis.md)."""
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
     adam_eps: float = 1e-8
@@ -197,6 +216,7 @@ class TrainConfig:
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
         check_rehearsal(self.curriculum_rehearsal, len(self.curriculum))
+        self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "
                              f"{self.planner_wait_ms:g}, {self.planner_max_in_flight}, {self.planner_max_lag_s:g}")

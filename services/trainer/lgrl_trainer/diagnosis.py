@@ -31,6 +31,7 @@ EVAL_EPISODES = 200
 EVAL_BATCH = 32
 SEEDS = (1, 2)
 CURRICULUM_3 = "GoToDoor,GoToObject,KeyCorridorS3R1"
+ENTROPY_GOTO = "GoToDoor=0.001,GoToObject=0.001"
 CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
@@ -87,6 +88,14 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr3-lgrl-film-ent0.001-reh0.25", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--curriculum-stage-frames", "300000",
        "--curriculum-rehearsal", "0.25", evals=CURRICULUM_EVALS, seeds=(1,)),
+    # With 0.001 everywhere S3R1 never starts (its key is behind a closed door that no subgoal
+    # names: `toggle` has to be found by trying). Entropy by env: 0.001 on the GoTo stages only.
+    _d("curr3-lgrl-film-entgoto-reh0.25", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.25", evals=CURRICULUM_EVALS, seeds=(1,)),
+    _d("curr3-lgrl-film-entgoto-reh0.1", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.1", evals=CURRICULUM_EVALS, seeds=(1,)),
 )
 
 

@@ -58,7 +58,9 @@ class PPO:
         # its arguments and normalises the logits again on every minibatch.
         all_log_probs = torch.log_softmax(logits, dim=1)
         log_probs = all_log_probs.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
-        entropy = -(all_log_probs.exp() * all_log_probs).sum(1).mean()
+        entropies = -(all_log_probs.exp() * all_log_probs).sum(1)
+        entropy = entropies.mean()
+        entropy_bonus = cfg.entropy_coef * entropy if batch.entropy_coef is None else (batch.entropy_coef * entropies).mean()
 
         adv = batch.advantages
         if cfg.norm_adv:
@@ -71,7 +73,7 @@ class PPO:
         clipped_values = batch.old_values + (values - batch.old_values).clamp(-cfg.clip, cfg.clip)
         value_loss = torch.max((values - batch.returns).pow(2), (clipped_values - batch.returns).pow(2)).mean()
 
-        loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+        loss = policy_loss + cfg.value_coef * value_loss - entropy_bonus
         with torch.no_grad():
             info = {
                 "policy_loss": policy_loss.detach(),
@@ -82,12 +84,15 @@ class PPO:
             }
         return loss, info
 
-    def update(self, buffer: RolloutBuffer) -> UpdateStats:
+    def update(self, buffer: RolloutBuffer, entropy_coef: torch.Tensor | None = None) -> UpdateStats:
+        """One PPO update on the buffer's rollout; `entropy_coef`: one coefficient per env slot in
+        place of cfg.entropy_coef (PPOConfig.entropy_coef_env)."""
         cfg = self.cfg
         sums: dict[str, torch.Tensor] = {}
         grad_norms = []
         count = 0
-        for batch in buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator):
+        batches = buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator, entropy_coef)
+        for batch in batches:
             self.optimizer.zero_grad(set_to_none=True)
             info = self._backward(batch)
             grad_norms.append(nn.utils.clip_grad_norm_(self._params, cfg.max_grad_norm, foreach=True))

@@ -62,6 +62,19 @@ def _floats(value: str) -> list[float]:
     return [float(v) for v in _csv(value)]
 
 
+def _env_floats(value: str) -> dict[str, float]:
+    out = {}
+    for item in _csv(value):
+        name, sep, number = item.partition("=")
+        try:
+            out[name.strip()] = float(number)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}") from None
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}")
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d, dp, dm = TrainConfig(), PPOConfig(), ModelConfig()
     p.add_argument("--env", type=_csv, default=d.envs, help="env id(s) or short names, comma-separated (see curriculum.py for the names)")
@@ -109,6 +122,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for name in ("epochs", "batch_size", "recurrence"):
         g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dp, name))
     g.add_argument("--norm-adv", action=argparse.BooleanOptionalAction, default=dp.norm_adv)
+    g.add_argument("--entropy-coef-env", type=_env_floats, default={}, metavar="ENV=COEF[,ENV=COEF]",
+                   help="entropy coefficient of one env's samples in place of --entropy-coef, e.g. GoToDoor=0.001")
     g = p.add_argument_group("model sizes")
     for name in ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden", "max_text_tokens"):
         g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dm, name))
@@ -301,14 +316,16 @@ class Trainer:
         env_ids = self.slot_env_ids()
         cur = 0
         collector.start(cur, env_ids)
+        played = {cur: env_ids}  # buffer -> the slots' envs of the rollout it holds
         t_start = t_last = time.perf_counter()
         while state.frames < cfg.frames:
             stats = collector.wait()
             if cfg.concurrent:
                 self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
                 collector.start(1 - cur, env_ids)
+                played[1 - cur] = env_ids
             t0 = time.perf_counter()
-            upd = self.ppo.update(self.buffers[cur])
+            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]))
             update_s = time.perf_counter() - t0
             state.update += 1
             state.frames += stats.frames
@@ -342,8 +359,16 @@ class Trainer:
                 cur = 1 - cur
             else:
                 collector.start(cur, env_ids)
+                played[cur] = env_ids
         self.save()
         return 0
+
+    def _entropy_coefs(self, env_ids: list[str]) -> torch.Tensor | None:
+        """Each slot's entropy coefficient (None: --entropy-coef for all)."""
+        by_env = self.cfg.ppo.entropy_coef_env
+        if not by_env:
+            return None
+        return torch.tensor([by_env.get(e, self.cfg.ppo.entropy_coef) for e in env_ids])
 
     def _success(self) -> float:
         return sum(e.success for e in self.recent) / len(self.recent) if self.recent else 0.0
