@@ -10,6 +10,9 @@ results/keycorridor/diagnosis.md found to hold the agents back, and nothing else
 - lr 1e-3 (the paper's 1e-4 took millions of frames to ground the text);
 - FiLM text fusion (`--text-fusion film`): with the paper's concatenation at the heads, base
   stayed near 0.2 on GoToDoor-5x5 after 300k frames; with FiLM it passed 0.9 by 200k;
+- an entropy coefficient of 0.001 on the GoTo stages' samples (`--entropy-coef-env`), 0.01 on
+  the others: with 0.01 a random `done` or `toggle` caps GoToObject near 0.85, with 0.001
+  everywhere KeyCorridorS3R1's closed doors are never tried;
 - rehearsal (`--curriculum-rehearsal 0.25`): a quarter of the slots keep playing the stages
   already left, so the GoTo stages' `done` is not forgotten on the KeyCorridor stages;
 - the paper's "S3R3 -> larger": S4R3 and S5R3 after S3R3, rooms closer to UnlockPickup's;
@@ -45,8 +48,9 @@ EXPERIMENT = "keycorridor-tuned"
 PROTOCOL = "ours (tuned)"
 STAGES = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3",
           "KeyCorridorS4R3", "KeyCorridorS5R3")
-TRAIN_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--curriculum-rehearsal", "0.25", "--text-layout", "split",
-              "--curriculum-stage-frames", "1000000", "--no-tensorboard")
+TRAIN_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", "GoToDoor=0.001,GoToObject=0.001",
+              "--curriculum-rehearsal", "0.25", "--text-layout", "split", "--curriculum-stage-frames", "1000000",
+              "--no-tensorboard")
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
 ZERO_SHOT_FAMILIES = ("BabyAI-GoToObj", "MiniGrid-UnlockPickup", "MiniGrid-BlockedUnlockPickup")
