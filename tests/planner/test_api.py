@@ -151,7 +151,10 @@ def test_no_plan_is_logged_as_information(start_planner, worlds, body) -> None:
     no_box = {**world, "objects": [o for o in world["objects"] if o["type"] != "box"]}
     with server.client() as c:
         r = c.post("/v1/plan", json=body(no_box, episode_id="destroyed"))
+        metrics = c.get("/metrics").text
     assert r.status_code == 502 and PlanError.model_validate(r.json()).error == "no plan", r.text
+    # Counted apart from failures, so a load test can tell the two 502s apart.
+    assert "lgrl_planner_no_plan_answers_total 1.0" in metrics and 'lgrl_planner_errors_total{status="502"} 1.0' in metrics
     server.stop()
     said = [ln for ln in server.log().splitlines() if "no purple box" in ln]
     assert len(said) == 2, said  # the chain's fallback and the failed decision

@@ -255,7 +255,12 @@ def test_with_a_planner_300_ms_away_episodes_start_from_planned_standbys(planner
         try:
             slots.reset_all()
             planned_starts = 0
-            for _ in range(400):
+            # Steps paced like a policy's (a few ms each), for up to 30 s of wall time: a planner 300
+            # ms away answers a batch every ~60 steps, and how many steps that is must not depend on
+            # how fast this machine steps four small envs.
+            deadline = time.monotonic() + 30
+            while slots.planner_stats.standby < 3 and time.monotonic() < deadline:
+                time.sleep(0.005)
                 before = slots.planner_stats.standby
                 res = slots.step(rng.integers(0, 7, size=4))
                 if slots.planner_stats.standby > before:

@@ -49,6 +49,7 @@ class Metrics:
     invalid_answers: Counter
     tokens: Counter
     errors: Counter
+    no_plan: Counter
     store_write_failures: Counter
 
     content_type: str = CONTENT_TYPE_LATEST
@@ -71,6 +72,8 @@ class Metrics:
             invalid_answers=Counter(p + "invalid_answers", "answers that failed validation against the world", registry=r),
             tokens=Counter(p + "tokens", "LLM tokens, by kind", ["kind"], registry=r),
             errors=Counter(p + "errors", "error answers, by status", ["status"], registry=r),
+            no_plan=Counter(p + "no_plan_answers", "error answers that say the world leaves no plan (counted in errors too; not faults)",
+                            registry=r),
             store_write_failures=Counter(
                 p + "store_write_failures", "records (answers, traces) a store could not write, by store", ["store"], registry=r
             ),

@@ -170,6 +170,8 @@ class PlannerService:
         for result in results:
             if isinstance(result, PlanError):
                 self.metrics.child(self.metrics.errors, str(result.status)).inc()
+                if result.error == NO_PLAN_ERROR:
+                    self.metrics.no_plan.inc()
         return results  # type: ignore[return-value]  # every slot is filled above
 
     def _refusal(self, request: PlanRequest) -> tuple[PlanError, TraceRecord] | None:

@@ -379,7 +379,7 @@ class TrainerWorker:
 def parse_metrics(text: str) -> dict[str, Any]:
     """The planner's counters that say whether anything failed, from its Prometheus text."""
     out: dict[str, Any] = {"errors_by_status": {}, "http_5xx": 0, "http_requests": 0, "backend_errors": 0.0,
-                           "invalid_answers": 0.0, "decisions": 0.0, "cache_hits": 0.0, "cache_misses": 0.0}  # fmt: skip
+                           "invalid_answers": 0.0, "decisions": 0.0, "cache_hits": 0.0, "cache_misses": 0.0, "no_plan_answers": 0.0}  # fmt: skip
     for line in text.splitlines():
         if not line or line.startswith("#"):
             continue
@@ -395,7 +395,8 @@ def parse_metrics(text: str) -> dict[str, Any]:
             out["http_requests"] += v
             out["http_5xx"] += v if labels_d.get("status", "").startswith("5") else 0
         elif name in ("lgrl_planner_backend_errors_total", "lgrl_planner_invalid_answers_total", "lgrl_planner_decisions_total",
-                      "lgrl_planner_cache_hits_total", "lgrl_planner_cache_misses_total"):  # fmt: skip
+                      "lgrl_planner_cache_hits_total", "lgrl_planner_cache_misses_total",
+                      "lgrl_planner_no_plan_answers_total"):  # fmt: skip
             key = name.removeprefix("lgrl_planner_").removesuffix("_total")
             out[key] += v
     return out
@@ -559,9 +560,11 @@ class Soak:
             "all_clean": all(x["clean_exit"] for x in workers),
             "per_worker": workers,
         }
-        # Every error item the planner answered is a no-plan answer one of the clients saw, or a failure.
+        # Every error item the planner answered is a no-plan answer or a failure. The planner counts
+        # its no-plan answers itself: a trainer stopped at the end of the window may not have
+        # logged the last one it got, so the clients' counts can be short by a few.
         no_plan_seen = sum(s.no_plan for s in seen.phases) + trainers["no_plan"]
-        planner_failed = sum(seen.metrics["errors_by_status"].values()) - no_plan_seen
+        planner_failed = sum(seen.metrics["errors_by_status"].values()) - seen.metrics["no_plan_answers"]
         growth = seen.rss_end - seen.rss_start
         step = max(1, len(self.rss_samples) // 10)
         planner = {
@@ -569,7 +572,7 @@ class Soak:
             "rss_anon_start_mib": seen.rss_anon_start, "rss_anon_end_mib": seen.rss_anon_end, "prefill": args.prefill,
             "rss_max_mib": max(r for _, r in self.rss_samples), "rss_bound_mib": rss_bound_mib(seen.rss_start),
             "rss_samples": [[round(t, 1), round(r, 1)] for t, r in self.rss_samples[::step]],
-            "metrics": seen.metrics, "failed_per_metrics": planner_failed,
+            "metrics": seen.metrics, "failed_per_metrics": planner_failed, "no_plan_seen_by_clients": no_plan_seen,
         }  # fmt: skip
         checks = {
             "no_failed_decisions": loadgen_failed == 0 and trainers["failed"] == 0 and planner_failed == 0,
