@@ -32,3 +32,20 @@ def test_a_no_plan_answer_is_counted_and_logged_as_information(error: str, level
     assert len(said) == 2 and {r.levelno for r in said} == {level}
     assert getattr(slots.planner_stats, counted) == 2
     slots.close()
+
+
+def test_the_in_process_planners_no_plan_is_the_services() -> None:
+    # UnlockPickup with its box gone: the rule planner has no plan. In-process, that must be the
+    # same answer the service gives (NO_PLAN_ERROR, 502), or EnvSlots counts it as a failure.
+    import gymnasium as gym
+    import minigrid  # noqa: F401  (registers the envs)
+
+    from lgrl_trainer.local_planner import LocalPlanner
+    from lgrl_trainer.world import world_state
+
+    env = gym.make("MiniGrid-UnlockPickup-v0")
+    env.reset(seed=0)
+    world = world_state(env, observability="full")
+    world = world.model_copy(update={"objects": [o for o in world.objects if o.type != "box"]})
+    [answer] = LocalPlanner().plan_batch([PlanRequest(run_id="r", episode_id="e", world=world)])
+    assert isinstance(answer, PlanError) and answer.error == NO_PLAN_ERROR and answer.status == 502

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, rule_plan
 from lgrl_shared.missions import unsupported_detail
-from lgrl_shared.schemas import UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
+from lgrl_shared.schemas import NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
 
 BACKEND = "rule"
 
@@ -42,7 +42,9 @@ class LocalPlanner:
         except UnsupportedMissionPlan as exc:
             return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc.unsupported), status=422)
         except NoPlanError as exc:
-            return PlanError(error="no_plan", detail=exc.reason, status=422)
+            # The service's answer to the same world, so EnvSlots counts it as a no-plan answer,
+            # not as a failed decision.
+            return PlanError(error=NO_PLAN_ERROR, detail=exc.reason, status=502)
         latency_ms = (time.perf_counter() - start) * 1000.0
         return PlanResponse(
             subgoal=plan[0],
