@@ -119,7 +119,7 @@ EXP := $(BIN)/python -m lgrl_trainer.experiments
 .PHONY: exp-keycorridor exp-transfer table exp-convergence exp-robustness exp-robustness-unlockpickup exp-table experiments unlockpickup-frames
 exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 and retention)
 	$(EXP) keycorridor
-# The tuned protocol (lgrl_trainer.transfer): trains into results/agents/keycorridor-tuned/ (resumable).
+# The tuned protocol (lgrl_trainer.tools.transfer): trains into results/agents/keycorridor-tuned/ (resumable).
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer
 # Re-make the tuned Table 2 rows from the published agents (eval --batch) and check the committed JSONs.

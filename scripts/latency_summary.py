@@ -16,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from frames_to_success import frames_to  # noqa: E402  (the same rule as issue 4's check)
 
-from lgrl_trainer.run_log import training_seconds  # noqa: E402
+from lgrl_trainer.runs.run_log import training_seconds  # noqa: E402
 
 LOOPBACK = Path("results/convergence/unlockpickup")
 THRESHOLD = 0.9

@@ -28,11 +28,11 @@ import gymnasium as gym
 import httpx
 import minigrid  # noqa: F401  (registers the envs)
 
-from lgrl_trainer.config import resolve_env_id
-from lgrl_trainer.episodes import run_episode
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.planner_client import HttpPlanner
-from lgrl_trainer.tracker import SubgoalTracker
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.grounding.tracker import SubgoalTracker
+from lgrl_trainer.planning.planner_client import HttpPlanner
+from lgrl_trainer.rl.config import resolve_env_id
+from lgrl_trainer.runs.episodes import run_episode
 
 log = logging.getLogger("make_screenshot")
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.planner_process import console_script, free_port
+from lgrl_trainer.planning.planner_process import console_script, free_port
 
 # Ray replaces 127.0.0.1 by the host's network address; other loopback addresses it keeps, so the
 # two nodes talk over loopback only.

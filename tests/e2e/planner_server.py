@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 
-from lgrl_trainer.planner_process import console_script, free_port  # noqa: F401  (re-exported to the tests)
+from lgrl_trainer.planning.planner_process import console_script, free_port  # noqa: F401  (re-exported to the tests)
 
 
 @dataclass

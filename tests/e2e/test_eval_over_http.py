@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 import pytest
 
-from lgrl_trainer.config import GROUNDING_ENVS
+from lgrl_trainer.rl.config import GROUNDING_ENVS
 from planner_server import PlannerProcess, console_script, running_planner  # tests/e2e helper
 
 # The grounding issue's envs (the Makefile's SCRIPTED_ENVS, its full 1000-seed scripted check) up to

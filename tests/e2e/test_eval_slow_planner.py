@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.latency_proxy import LatencyProxy
-from lgrl_trainer.planner_process import PlannerProcess
+from lgrl_trainer.planning.planner_process import PlannerProcess
+from lgrl_trainer.tools.latency_proxy import LatencyProxy
 
 EVAL = [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING", "eval"]
 DELAY_S = 1.0

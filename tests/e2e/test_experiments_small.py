@@ -1,4 +1,4 @@
-"""The experiment drivers (lgrl_trainer.experiments) on tiny budgets: the real commands, a real
+"""The experiment drivers (lgrl_trainer.tools.experiments) on tiny budgets: the real commands, a real
 planner process, real training and evaluation subprocesses; checks the plumbing, the resume /
 skip rules and the shape of what lands under results/, never the numbers."""
 
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer import experiments
-from lgrl_trainer.experiments import PAPER_TABLE2, RETENTION_ENVS, TABLE2_ENVS, ExperimentError, write_keycorridor_table
+from lgrl_trainer.tools import experiments
+from lgrl_trainer.tools.experiments import PAPER_TABLE2, RETENTION_ENVS, TABLE2_ENVS, ExperimentError, write_keycorridor_table
 
 DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
 

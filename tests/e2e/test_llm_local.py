@@ -24,7 +24,7 @@ import httpx
 import pytest
 
 from lgrl_planner.llm_server import LLMServerError, LocalLLMServer, llama_cpp_available, model_path
-from lgrl_trainer.planner_process import PlannerProcess, console_script
+from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
 
 WORLDS = json.loads((Path(__file__).parents[1] / "fixtures" / "worlds.json").read_text())["worlds"]
 DEMO_ENVS = {"MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0"}

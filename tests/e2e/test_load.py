@@ -15,9 +15,9 @@ from pathlib import Path
 
 import httpx
 from lgrl_shared.schemas import PlanError
-from lgrl_trainer.planner_process import console_script
-from lgrl_trainer.soak import LoadGenerator, LoadStats, rss_bound_mib
-from lgrl_trainer.vec_env import is_no_plan
+from lgrl_trainer.planning.planner_process import console_script
+from lgrl_trainer.rl.vec_env import is_no_plan
+from lgrl_trainer.tools.soak import LoadGenerator, LoadStats, rss_bound_mib
 from planner_server import running_planner  # tests/e2e helper
 
 DURATION_S = 30

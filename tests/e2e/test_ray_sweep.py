@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from lgrl_trainer.ray_tasks import RayTasks
+from lgrl_trainer.tools.ray_tasks import RayTasks
 
 DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
 

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from lgrl_trainer.checkpoint import CHECKPOINT_NAME, load_checkpoint
+from lgrl_trainer.runs.checkpoint import CHECKPOINT_NAME, load_checkpoint
 
 KILLS = 10
 NUM_ENVS, ROLLOUT_LEN, BATCH = 4, 16, 64

@@ -2,7 +2,7 @@
 `lgrl-trainer latency-proxy --delay-ms 300` on loopback, and `lgrl-trainer train` against the proxy.
 
 A slow planner does not stop or stall training: the run finishes on its budget with late answers
-(envs going on by lgrl_trainer.slot_planning's rules) and no planner errors. A slow planner that
+(envs going on by lgrl_trainer.rl.slot_planning's rules) and no planner errors. A slow planner that
 then goes down still follows the outage rules: collection pauses once a request is older than
 --planner-max-lag, and past --planner-deadline the run checkpoints and exits with code 3.
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.latency_proxy import LatencyProxy
-from lgrl_trainer.planner_process import PlannerProcess
+from lgrl_trainer.planning.planner_process import PlannerProcess
+from lgrl_trainer.tools.latency_proxy import LatencyProxy
 from test_trainer_planner_outage import csv_rows, spawn, spawned, tail, wait_until  # noqa: F401  (fixture)
 
 TRAINER = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--no-tensorboard", "--env", "MiniGrid-UnlockPickup-v0",

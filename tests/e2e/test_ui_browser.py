@@ -78,10 +78,10 @@ def scripted_episode(url: str) -> list[str]:
     import gymnasium as gym
     import minigrid  # noqa: F401
 
-    from lgrl_trainer.episodes import run_episode
-    from lgrl_trainer.executor import ScriptedExecutor
-    from lgrl_trainer.planner_client import HttpPlanner
-    from lgrl_trainer.tracker import SubgoalTracker
+    from lgrl_trainer.grounding.executor import ScriptedExecutor
+    from lgrl_trainer.grounding.tracker import SubgoalTracker
+    from lgrl_trainer.planning.planner_client import HttpPlanner
+    from lgrl_trainer.runs.episodes import run_episode
 
     planner = RecordingPlanner(HttpPlanner(url, run_id=RUN_ID, token=TOKEN, outage_deadline_s=10.0))
     env = gym.make(ENV_ID)

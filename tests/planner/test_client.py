@@ -12,7 +12,7 @@ import pytest
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 
-from lgrl_trainer.planner_client import HttpPlanner, PlannerRequestError, PlannerUnavailable, parse_planner_urls
+from lgrl_trainer.planning.planner_client import HttpPlanner, PlannerRequestError, PlannerUnavailable, parse_planner_urls
 
 
 def requests_for(worlds, body, n: int, *, run_id: str = "run-c") -> list[PlanRequest]:
@@ -68,7 +68,7 @@ def test_retries_across_a_planner_restart(start_planner, worlds, body, caplog) -
     server.stop()
     restarter = threading.Timer(1.0, server.start)
     restarter.start()
-    with caplog.at_level(logging.WARNING, logger="lgrl_trainer.planner_client"):
+    with caplog.at_level(logging.WARNING, logger="lgrl_trainer.planning.planner_client"):
         results = client.plan_batch(reqs)
     restarter.join()
     client.close()
@@ -104,7 +104,7 @@ def test_requests_spread_over_replicas_and_fail_over_when_one_dies(start_planner
         assert (_decisions(a.url, "run-spread"), _decisions(b.url, "run-spread")) == (4, 4)  # in turn
         a.stop()
         t0 = time.monotonic()
-        with caplog.at_level(logging.WARNING, logger="lgrl_trainer.planner_client"):
+        with caplog.at_level(logging.WARNING, logger="lgrl_trainer.planning.planner_client"):
             results = [client.plan_batch(requests_for(worlds, body, 2, run_id=f"y{i}")) for i in range(4)]
         assert time.monotonic() - t0 < 5  # no outage wait while a replica answers
         assert all(isinstance(r, PlanResponse) for batch in results for r in batch)

@@ -33,7 +33,7 @@ import pytest
 
 from lgrl_shared.grammar import parse_subgoal
 from lgrl_shared.schemas import PlanResponse, WorldState
-from lgrl_trainer.planner_process import PlannerProcess
+from lgrl_trainer.planning.planner_process import PlannerProcess
 
 from lgrl_planner.cache import CachedAnswer
 from lgrl_planner.traces import Trace

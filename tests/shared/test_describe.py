@@ -92,7 +92,7 @@ def test_order_of_objects_does_not_matter() -> None:
 
 gym = pytest.importorskip("gymnasium")
 pytest.importorskip("minigrid")
-world_mod = pytest.importorskip("lgrl_trainer.world")
+world_mod = pytest.importorskip("lgrl_trainer.grounding.world")
 
 
 def _env_world(env_id: str, seed: int, observability: str):

@@ -171,7 +171,7 @@ def test_overlong_text_rejected() -> None:
 
 gym = pytest.importorskip("gymnasium")
 pytest.importorskip("minigrid")
-world_mod = pytest.importorskip("lgrl_trainer.world")
+world_mod = pytest.importorskip("lgrl_trainer.grounding.world")
 
 
 def _env_world(env_id: str, seed: int, observability: str = "full"):

@@ -7,7 +7,7 @@ import pytest
 from lgrl_shared.grammar import COLORED_TYPES, VERB_OBJECT_TYPES, canonical_text
 from lgrl_shared.schemas import COLORS, OBJECT_TYPES, VERBS, ObjectRef
 from lgrl_shared.vocab import PAD_ID, UNK_ID, VOCAB, VOCAB_VERSION, WORDS, Vocabulary, tokenize
-from lgrl_trainer.config import GROUNDING_ENVS
+from lgrl_trainer.rl.config import GROUNDING_ENVS
 
 MISSION_ENVS = sorted({*GROUNDING_ENVS, "MiniGrid-DoorKey-5x5-v0"})
 

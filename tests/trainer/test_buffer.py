@@ -7,7 +7,7 @@ import torch
 
 torch.set_num_threads(1)  # two shared cores: more threads only contend
 
-from lgrl_trainer.buffer import RolloutBuffer, compute_gae
+from lgrl_trainer.rl.buffer import RolloutBuffer, compute_gae
 
 
 def test_gae_matches_hand_computed_values() -> None:

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from lgrl_trainer.checkpoint import CHECKPOINT_NAME, TrainState, load_checkpoint, save_checkpoint
-from lgrl_trainer.config import TrainConfig
-from lgrl_trainer.train import Trainer, build_model
-from lgrl_trainer.ppo import PPO
+from lgrl_trainer.rl.config import TrainConfig
+from lgrl_trainer.rl.ppo import PPO
+from lgrl_trainer.runs.checkpoint import CHECKPOINT_NAME, TrainState, load_checkpoint, save_checkpoint
+from lgrl_trainer.runs.train import Trainer, build_model
 
 torch.set_num_threads(1)
 
@@ -82,8 +82,8 @@ def test_stopped_run_resumes_from_its_last_checkpoint(tmp_path: Path, sig: signa
         assert state.update == int(_rows(run_dir)[-1]["update"])
 
     # The resumed trainer starts from exactly the saved weights, counters and stage.
-    from lgrl_trainer.train import _config_from_dict
-    from lgrl_trainer.checkpoint import read_run_file
+    from lgrl_trainer.runs.checkpoint import read_run_file
+    from lgrl_trainer.runs.train import _config_from_dict
 
     info = read_run_file(run_dir)
     trainer = Trainer(_config_from_dict(info["settings"]), info["run_id"], resume=True, tensorboard=False)
@@ -129,8 +129,8 @@ def test_run_from_before_text_layouts_loads_as_joint(tmp_path: Path) -> None:
     # the joint layout's (one GRU state), and resume and eval must rebuild exactly that model.
     from dataclasses import asdict
 
-    from lgrl_trainer.config import ModelConfig
-    from lgrl_trainer.train import _config_from_dict
+    from lgrl_trainer.rl.config import ModelConfig
+    from lgrl_trainer.runs.train import _config_from_dict
 
     old = TrainConfig(model=ModelConfig(text_layout="joint"), run_dir=str(tmp_path))
     model = build_model(old)

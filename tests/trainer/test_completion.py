@@ -10,8 +10,8 @@ from minigrid.core.actions import Actions
 from minigrid.core.world_object import Ball, Box, Door, Goal, Key
 
 from lgrl_shared.grammar import make_subgoal
-from lgrl_trainer.completion import CompletionCheck, current_view, is_complete
-from lgrl_trainer.world import visible_mask
+from lgrl_trainer.grounding.completion import CompletionCheck, current_view, is_complete
+from lgrl_trainer.grounding.world import visible_mask
 
 ENVS = [
     "MiniGrid-UnlockPickup-v0",

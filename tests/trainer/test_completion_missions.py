@@ -12,10 +12,10 @@ from minigrid.core.world_object import Ball, Box, Key
 
 from lgrl_shared.grammar import subgoal_of
 from lgrl_shared.schemas import ObjectRef
-from lgrl_trainer.completion import CompletionCheck
-from lgrl_trainer.executor import DROP, PICKUP, TOGGLE
-from lgrl_trainer.locations import StartLocations
-from lgrl_trainer.tracker import SubgoalTracker
+from lgrl_trainer.grounding.completion import CompletionCheck
+from lgrl_trainer.grounding.executor import DROP, PICKUP, TOGGLE
+from lgrl_trainer.grounding.locations import StartLocations
+from lgrl_trainer.grounding.tracker import SubgoalTracker
 
 
 def room(mission: str = "get to the green goal square"):

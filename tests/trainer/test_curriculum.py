@@ -8,9 +8,9 @@ import gymnasium as gym
 import minigrid  # noqa: F401
 import pytest
 
-from lgrl_trainer.config import ENV_ALIASES, resolve_env_id
-from lgrl_trainer.curriculum import Curriculum
-from lgrl_trainer.vec_env import Episode, assign_env_ids
+from lgrl_trainer.rl.config import ENV_ALIASES, resolve_env_id
+from lgrl_trainer.rl.vec_env import Episode, assign_env_ids
+from lgrl_trainer.runs.curriculum import Curriculum
 
 
 def _eps(env_id: str, successes: list[bool]) -> list[Episode]:

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer import evaluate
 from lgrl_trainer.cli import main
-from lgrl_trainer.local_planner import LocalPlanner
-from lgrl_trainer.policy_agent import PolicyAgent
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.runs.policy_agent import PolicyAgent
+from lgrl_trainer.tools import evaluate
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def test_policy_eval_is_the_same_with_the_fast_observation(trained_run: Path, en
 
 @pytest.mark.parametrize("greedy", [False, True])
 def test_batched_eval_does_not_depend_on_the_batch(trained_run: Path, greedy: bool) -> None:
-    from lgrl_trainer.policy_agent import BatchedPolicy
+    from lgrl_trainer.runs.policy_agent import BatchedPolicy
 
     # GoToObject ends an episode on the first toggle or done, so a barely trained policy's
     # episode lengths show every sampled action.

@@ -7,9 +7,9 @@ import minigrid  # noqa: F401
 import pytest
 
 from lgrl_shared.grammar import make_subgoal
-from lgrl_trainer.completion import is_complete
-from lgrl_trainer.executor import DONE, TOGGLE, ScriptedExecutor
-from lgrl_trainer.world import SeenMap, visible_mask
+from lgrl_trainer.grounding.completion import is_complete
+from lgrl_trainer.grounding.executor import DONE, TOGGLE, ScriptedExecutor
+from lgrl_trainer.grounding.world import SeenMap, visible_mask
 
 
 def drive(env, executor, subgoal, plan=(), limit=200):

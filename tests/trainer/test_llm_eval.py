@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.llm_eval import build_parser, decision_stats, percentile, prompt_summary
+from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, percentile, prompt_summary
 
 
 def _trace(i: int, *, cached: bool = False, valid: bool = True, backend: str = "local", first_bad: bool = False,

@@ -10,9 +10,9 @@ import torch
 torch.set_num_threads(1)  # two shared cores: more threads only contend
 
 from lgrl_shared.vocab import VOCAB
-from lgrl_trainer.config import ModelConfig
-from lgrl_trainer.model import ACModel, Obs
-from lgrl_trainer.text_layout import TextLayout, encode_text
+from lgrl_trainer.rl.config import ModelConfig
+from lgrl_trainer.rl.model import ACModel, Obs
+from lgrl_trainer.rl.text_layout import TextLayout, encode_text
 
 LAYOUTS = ["split", "joint"]
 

@@ -8,7 +8,7 @@ import gymnasium as gym
 import minigrid  # noqa: F401
 import numpy as np
 import pytest
-from lgrl_trainer.observation import egocentric_obs, install_fast_obs, view_table
+from lgrl_trainer.grounding.observation import egocentric_obs, install_fast_obs, view_table
 from minigrid.minigrid_env import MiniGridEnv
 
 ENVS = [

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from lgrl_trainer.cli import main
-from lgrl_trainer.plot import Curve, PlotError, aggregate, metric_label, parse_run_spec, read_curve, smooth
-from lgrl_trainer.run_log import COLUMNS, per_env_columns
+from lgrl_trainer.runs.run_log import COLUMNS, per_env_columns
+from lgrl_trainer.tools.plot import Curve, PlotError, aggregate, metric_label, parse_run_spec, read_curve, smooth
 
 
 def write_log(run_dir: Path, frames: list[int], returns: list[float], success: list[float] | None = None,

@@ -8,11 +8,11 @@ import torch
 
 torch.set_num_threads(1)  # two shared cores: more threads only contend
 
-from lgrl_trainer.buffer import RolloutBuffer
-from lgrl_trainer.config import PPOConfig, TrainConfig
-from lgrl_trainer.rollout import Collector, CollectorSpec
-from lgrl_trainer.ppo import PPO
-from lgrl_trainer.train import build_model
+from lgrl_trainer.rl.buffer import RolloutBuffer
+from lgrl_trainer.rl.config import PPOConfig, TrainConfig
+from lgrl_trainer.rl.ppo import PPO
+from lgrl_trainer.rl.rollout import Collector, CollectorSpec
+from lgrl_trainer.runs.train import build_model
 
 ENVS = ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-UnlockPickup-v0"]
 
@@ -80,7 +80,7 @@ def test_parallel_branches_give_the_same_update(env_id: str) -> None:
 
 
 def test_parallel_branches_is_a_no_op_without_text() -> None:
-    from lgrl_trainer.model import ACModel
+    from lgrl_trainer.rl.model import ACModel
 
     cfg, model, _ = _collect(ENVS[0], n=1, steps=32)
     blind = ACModel(model.cfg, use_text=False)
@@ -88,7 +88,7 @@ def test_parallel_branches_is_a_no_op_without_text() -> None:
 
 
 def _first_obs(buf: RolloutBuffer):
-    from lgrl_trainer.model import Obs
+    from lgrl_trainer.rl.model import Obs
 
     return Obs(buf.image[0], buf.text[0])
 

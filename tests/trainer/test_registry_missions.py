@@ -15,10 +15,10 @@ import pytest
 
 from lgrl_shared.missions import UnsupportedMission, parse_mission
 from lgrl_shared.vocab import VOCAB
-from lgrl_trainer.coverage import refusal, registry_envs
-from lgrl_trainer.evaluate import evaluate_env
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.local_planner import LocalPlanner
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.tools.coverage import refusal, registry_envs
+from lgrl_trainer.tools.evaluate import evaluate_env
 
 REFUSED = {"MiniGrid-Playground-v0"} | {e for e in registry_envs() if e.startswith("MiniGrid-WFC-")}
 

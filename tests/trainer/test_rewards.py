@@ -7,7 +7,7 @@ import minigrid  # noqa: F401  (registers the envs)
 import pytest
 from minigrid.core.actions import Actions
 
-from lgrl_trainer.rewards import (
+from lgrl_trainer.grounding.rewards import (
     RewardConfig,
     minigrid_reward,
     mission_reward,

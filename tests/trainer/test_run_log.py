@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from lgrl_trainer.run_log import training_seconds
+from lgrl_trainer.runs.run_log import training_seconds
 
 
 def _rows(*elapsed: float) -> list[dict[str, str]]:
@@ -25,7 +25,7 @@ def test_training_seconds_adds_each_invocation(elapsed: tuple[float, ...], expec
 
 
 def test_resume_drops_a_half_written_last_row(tmp_path) -> None:
-    from lgrl_trainer.run_log import COLUMNS, RunLog, read_rows
+    from lgrl_trainer.runs.run_log import COLUMNS, RunLog, read_rows
 
     run = RunLog(tmp_path, tensorboard=False)
     for update in (1, 2):
@@ -40,7 +40,7 @@ def test_resume_drops_a_half_written_last_row(tmp_path) -> None:
 
 
 def test_a_new_log_has_the_extra_columns_and_a_resumed_one_keeps_its_own_header(tmp_path) -> None:
-    from lgrl_trainer.run_log import COLUMNS, RunLog, per_env_columns, read_rows
+    from lgrl_trainer.runs.run_log import COLUMNS, RunLog, per_env_columns, read_rows
 
     extra = per_env_columns(["A", "B"])
     assert extra == ("env/A/episodes", "env/A/success_rate", "env/A/return", "env/A/episode_length",

@@ -11,10 +11,10 @@ import json
 import pytest
 
 from lgrl_trainer.cli import main
-from lgrl_trainer.config import GROUNDING_ENVS
-from lgrl_trainer.evaluate import evaluate_env, wilson_interval
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.local_planner import LocalPlanner
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.rl.config import GROUNDING_ENVS
+from lgrl_trainer.tools.evaluate import evaluate_env, wilson_interval
 
 ENVS = list(GROUNDING_ENVS)
 EPISODES = 40  # per env and observability: 26 runs stay within the suite's time budget

@@ -1,4 +1,4 @@
-"""Planning off the critical path (lgrl_trainer.slot_planning), against a real `lgrl-planner serve`
+"""Planning off the critical path (lgrl_trainer.rl.slot_planning), against a real `lgrl-planner serve`
 on 127.0.0.1: on loopback it gives the synchronous run step for step; with answers held back it
 keeps the tracker's rewards exact (a delayed answer, one that comes after its subgoal was reached,
 one that comes after its episode ended), and with a planner 300 ms away episodes start planned.
@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.latency_proxy import LatencyProxy
-from lgrl_trainer.planner_client import HttpPlanner
-from lgrl_trainer.planner_process import PlannerProcess
-from lgrl_trainer.rewards import subgoal_reward
-from lgrl_trainer.slot_planning import AsyncPlanning
-from lgrl_trainer.vec_env import EnvSlots
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.grounding.rewards import subgoal_reward
+from lgrl_trainer.planning.planner_client import HttpPlanner
+from lgrl_trainer.planning.planner_process import PlannerProcess
+from lgrl_trainer.rl.slot_planning import AsyncPlanning
+from lgrl_trainer.rl.vec_env import EnvSlots
+from lgrl_trainer.tools.latency_proxy import LatencyProxy
 
 ENV = "MiniGrid-UnlockPickup-v0"
 

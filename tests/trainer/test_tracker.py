@@ -9,8 +9,8 @@ import pytest
 from minigrid.core.actions import Actions as A
 
 from lgrl_shared.grammar import make_subgoal
-from lgrl_trainer.rewards import minigrid_reward
-from lgrl_trainer.tracker import SubgoalTracker
+from lgrl_trainer.grounding.rewards import minigrid_reward
+from lgrl_trainer.grounding.tracker import SubgoalTracker
 
 EXACT = {"abs": 1e-12}
 
@@ -316,10 +316,10 @@ def test_a_repeated_subgoal_pays_only_once() -> None:
 def test_a_subgoal_equal_to_a_done_mission_is_paid_with_the_mission(env_id: str) -> None:
     """GoToDoor's one subgoal is its mission; it pays on `done`, with the mission, not on arrival
     (paid on arrival, the agent learned to collect it and never press `done`)."""
-    from lgrl_trainer.episodes import run_episode
-    from lgrl_trainer.executor import ScriptedExecutor
-    from lgrl_trainer.local_planner import LocalPlanner
-    from lgrl_trainer.rewards import mission_reward, subgoal_reward
+    from lgrl_trainer.grounding.executor import ScriptedExecutor
+    from lgrl_trainer.grounding.rewards import mission_reward, subgoal_reward
+    from lgrl_trainer.planning.local_planner import LocalPlanner
+    from lgrl_trainer.runs.episodes import run_episode
 
     env = gym.make(env_id)
     checked = 0

@@ -1,4 +1,4 @@
-"""The tuned KeyCorridor protocol (lgrl_trainer.transfer): zero-shot guard, seed summaries,
+"""The tuned KeyCorridor protocol (lgrl_trainer.tools.transfer): zero-shot guard, seed summaries,
 the published agents' slim checkpoints."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from lgrl_trainer import transfer
-from lgrl_trainer.evaluate import wilson_interval
-from lgrl_trainer.experiments import PAPER_TABLE2
+from lgrl_trainer.tools import transfer
+from lgrl_trainer.tools.evaluate import wilson_interval
+from lgrl_trainer.tools.experiments import PAPER_TABLE2
 
 TRAINER = [sys.executable, "-m", "lgrl_trainer.cli"]
 

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import pytest
 
 from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest
-from lgrl_trainer.vec_env import EnvSlots
+from lgrl_trainer.rl.vec_env import EnvSlots
 
 
 class _Refusing:
@@ -26,7 +26,7 @@ class _Refusing:
 def test_a_no_plan_answer_is_counted_and_logged_as_information(error: str, level: int, counted: str,
                                                                caplog: pytest.LogCaptureFixture) -> None:
     slots = EnvSlots(["MiniGrid-UnlockPickup-v0"] * 2, method="lgrl", planner=_Refusing(error))
-    with caplog.at_level(logging.DEBUG, logger="lgrl_trainer.vec_env"):
+    with caplog.at_level(logging.DEBUG, logger="lgrl_trainer.rl.vec_env"):
         slots.reset_all()
     said = [r for r in caplog.records if "planner error for env slot" in r.getMessage()]
     assert len(said) == 2 and {r.levelno for r in said} == {level}
@@ -40,8 +40,8 @@ def test_the_in_process_planners_no_plan_is_the_services() -> None:
     import gymnasium as gym
     import minigrid  # noqa: F401  (registers the envs)
 
-    from lgrl_trainer.local_planner import LocalPlanner
-    from lgrl_trainer.world import world_state
+    from lgrl_trainer.grounding.world import world_state
+    from lgrl_trainer.planning.local_planner import LocalPlanner
 
     env = gym.make("MiniGrid-UnlockPickup-v0")
     env.reset(seed=0)

@@ -12,9 +12,9 @@ from PIL import Image
 
 from lgrl_shared.grammar import make_subgoal
 from lgrl_trainer.cli import main
-from lgrl_trainer.executor import ScriptedExecutor
-from lgrl_trainer.local_planner import LocalPlanner
-from lgrl_trainer.visualize import MIN_WIDTH, Film, film_episode, make_env
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.tools.visualize import MIN_WIDTH, Film, film_episode, make_env
 
 
 def frames_of(path: Path) -> list[np.ndarray]:
@@ -59,7 +59,7 @@ def test_caption_shows_the_subgoal() -> None:
 
 def test_cli_writes_a_solved_keycorridor_gif(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "kc.gif"
-    caplog.set_level(logging.INFO, logger="lgrl_trainer.visualize")
+    caplog.set_level(logging.INFO, logger="lgrl_trainer.tools.visualize")
     rc = main(["visualize", "--agent", "scripted", "--env", "KeyCorridorS3R1", "--seed", "0",
                "--out", str(out), "--tile-size", "16", "--require-success"])  # fmt: skip
     assert rc == 0
@@ -90,7 +90,7 @@ def test_cli_checkpoint_that_is_not_a_run_dir(tmp_path: Path, caplog: pytest.Log
     rc = main(["visualize", "--checkpoint", str(tmp_path / "no-such-run"), "--env", "KeyCorridorS3R1",
                "--out", str(tmp_path / "x.gif")])  # fmt: skip
     assert rc == 2
-    if importlib.util.find_spec("lgrl_trainer.policy_agent") is None:
+    if importlib.util.find_spec("lgrl_trainer.runs.policy_agent") is None:
         assert "use --agent scripted" in caplog.text
     else:
         assert "no such run dir" in caplog.text

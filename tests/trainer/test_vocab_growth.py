@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from lgrl_shared.vocab import UNK_ID, VOCAB
-from lgrl_trainer import evaluate
-from lgrl_trainer.checkpoint import CHECKPOINT_NAME, EMBEDDING_KEY, check_vocab, load_checkpoint
 from lgrl_trainer.cli import main
-from lgrl_trainer.local_planner import LocalPlanner
-from lgrl_trainer.policy_agent import PolicyAgent
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.runs.checkpoint import CHECKPOINT_NAME, EMBEDDING_KEY, check_vocab, load_checkpoint
+from lgrl_trainer.runs.policy_agent import PolicyAgent
+from lgrl_trainer.tools import evaluate
 
 NEWER = 4  # the last four words (matching, at, end, hallway: Memory's mission) "came later"
 

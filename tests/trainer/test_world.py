@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from minigrid.core.actions import Actions as A
 
-from lgrl_trainer.world import SeenMap, decode_cell, view_cells, visible_mask, world_state
+from lgrl_trainer.grounding.world import SeenMap, decode_cell, view_cells, visible_mask, world_state
 
 ENVS = [
     "MiniGrid-UnlockPickup-v0",

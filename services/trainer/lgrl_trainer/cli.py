@@ -6,18 +6,19 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 
+from lgrl_trainer.logging_setup import configure_logging
+
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("lgrl_trainer.train", "train an agent (PPO) with subgoals from the planner"),
-    "eval": ("lgrl_trainer.evaluate", "evaluate an agent or the planner alone (--agent scripted)"),
-    "bench": ("lgrl_trainer.bench", "throughput figures: env, rollout, training, planner"),
-    "visualize": ("lgrl_trainer.visualize", "one episode as a GIF, the mission and the current subgoal on each frame"),
-    "plot": ("lgrl_trainer.plot", "learning curves (mean and spread over seeds against frames) as PNG + CSV"),
-    "latency-proxy": ("lgrl_trainer.latency_proxy", "a forwarding proxy that delays each planner request (bench, tests)"),
-    "coverage": ("lgrl_trainer.coverage", "rule planner + scripted executor on every MiniGrid-/BabyAI- env: results/coverage/"),
-    "soak": ("lgrl_trainer.soak", "load test: one planner, N trainer workers and a load generator; failures, latency, planner RSS"),
+    "train": ("lgrl_trainer.runs.train", "train an agent (PPO) with subgoals from the planner"),
+    "eval": ("lgrl_trainer.tools.evaluate", "evaluate an agent or the planner alone (--agent scripted)"),
+    "bench": ("lgrl_trainer.tools.bench", "throughput figures: env, rollout, training, planner"),
+    "visualize": ("lgrl_trainer.tools.visualize", "one episode as a GIF, the mission and the current subgoal on each frame"),
+    "plot": ("lgrl_trainer.tools.plot", "learning curves (mean and spread over seeds against frames) as PNG + CSV"),
+    "latency-proxy": ("lgrl_trainer.tools.latency_proxy", "a forwarding proxy that delays each planner request (bench, tests)"),
+    "coverage": ("lgrl_trainer.tools.coverage", "rule planner + scripted executor on every MiniGrid-/BabyAI- env: results/coverage/"),
+    "soak": ("lgrl_trainer.tools.soak", "load test: one planner, N trainer workers and a load generator; failures, latency, planner RSS"),
 }
 
 
@@ -49,20 +50,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s{process}: %(message)s"
-
-
-def configure_logging(level: str | int, process: str = "") -> None:
-    """The trainer's log format; httpx's one line per request (INFO) only at DEBUG, since the
-    planner statistics in every update's log row already count the calls."""
-    logging.basicConfig(level=level.upper() if isinstance(level, str) else level,
-                        format=LOG_FORMAT.format(process=f"[{process}]" if process else ""))
-    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
-        logging.getLogger("httpx").setLevel(logging.WARNING)
-
-
 def main(argv: list[str] | None = None) -> int:
-    from lgrl_trainer.usage import EXIT_USAGE, UsageError
+    from lgrl_trainer.runs.usage import EXIT_USAGE, UsageError
 
     args = build_parser(argv).parse_args(argv)
     try:

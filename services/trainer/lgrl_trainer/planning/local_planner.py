@@ -1,0 +1,59 @@
+"""The rule-based planner in-process: the Planner interface without the planner service.
+
+Same answers as the service's `rule` backend (both call lgrl_planner.backends.rule.rule_plan),
+without HTTP, cache or traces; for scripted evaluation and for training runs that need no
+service. A request naming another backend fails as its own item, as the service would.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Sequence
+
+from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, rule_plan
+from lgrl_shared.missions import unsupported_detail
+from lgrl_shared.schemas import NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
+
+BACKEND = "rule"
+
+
+class LocalPlanner:
+    """lgrl_trainer.planning.interface.Planner over rule_plan; counts the requests it answered."""
+
+    def __init__(self) -> None:
+        self.requests = 0
+
+    def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResponse | PlanError]:
+        return [self._plan_one(req) for req in requests]
+
+    def _plan_one(self, req: PlanRequest) -> PlanResponse | PlanError:
+        self.requests += 1
+        if req.backend not in (None, BACKEND):
+            return PlanError(
+                error="unknown_backend",
+                detail=f"the in-process planner has only the {BACKEND!r} backend, not {req.backend!r}; "
+                "use --planner-url for the service's other backends",
+                status=400,
+            )
+        start = time.perf_counter()
+        try:
+            plan = rule_plan(req.world, req.history)
+        except UnsupportedMissionPlan as exc:
+            return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc.unsupported), status=422)
+        except NoPlanError as exc:
+            # The service's answer to the same world, so EnvSlots counts it as a no-plan answer,
+            # not as a failed decision.
+            return PlanError(error=NO_PLAN_ERROR, detail=exc.reason, status=502)
+        latency_ms = (time.perf_counter() - start) * 1000.0
+        return PlanResponse(
+            subgoal=plan[0],
+            plan=plan,
+            backend=BACKEND,
+            cached=False,
+            trace_id=uuid.uuid4().hex,
+            latency_ms=latency_ms,
+        )
+
+    def close(self) -> None:
+        """Nothing to release; here for the Planner interface."""

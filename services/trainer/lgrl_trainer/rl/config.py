@@ -1,0 +1,240 @@
+"""The trainer's settings: one dataclass per concern, parsed once from the command line.
+
+Defaults are the paper's (Yang, Liu, Li 2025: lr 1e-4, batch 256, gamma 0.99, lambda 0.95,
+clip 0.2) and rl-starter-files' model sizes; derived sizes (frames per update, minibatches)
+are computed once in `TrainConfig.__post_init__`, never again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+Method = Literal["base", "reasoning-only", "lgrl", "no-guidance"]
+METHODS: tuple[str, ...] = ("base", "reasoning-only", "lgrl", "no-guidance")
+
+# Short names of the paper's curriculum stages and tasks; `--env` and `--curriculum` accept
+# either these or full gymnasium ids.
+ENV_ALIASES: dict[str, str] = {
+    "GoToDoor": "MiniGrid-GoToDoor-5x5-v0",
+    "GoToObject": "MiniGrid-GoToObject-6x6-N2-v0",
+    "KeyCorridorS3R1": "MiniGrid-KeyCorridorS3R1-v0",
+    "KeyCorridorS3R2": "MiniGrid-KeyCorridorS3R2-v0",
+    "KeyCorridorS3R3": "MiniGrid-KeyCorridorS3R3-v0",
+    "KeyCorridorS4R3": "MiniGrid-KeyCorridorS4R3-v0",
+    "KeyCorridorS5R3": "MiniGrid-KeyCorridorS5R3-v0",
+    "KeyCorridorS6R3": "MiniGrid-KeyCorridorS6R3-v0",
+    "UnlockPickup": "MiniGrid-UnlockPickup-v0",
+    "DoorKey5x5": "MiniGrid-DoorKey-5x5-v0",
+    "GoToObj": "BabyAI-GoToObj-v0",
+}
+
+
+# The envs of the grounding issue's scripted check (`make scripted-eval`, tests/trainer/test_scripted_eval.py).
+GROUNDING_ENVS: tuple[str, ...] = (
+    "MiniGrid-GoToDoor-8x8-v0",
+    "MiniGrid-GoToObject-8x8-N2-v0",
+    "BabyAI-GoToObj-v0",
+    "MiniGrid-KeyCorridorS3R1-v0",
+    "MiniGrid-KeyCorridorS3R2-v0",
+    "MiniGrid-KeyCorridorS3R3-v0",
+    "MiniGrid-KeyCorridorS4R3-v0",
+    "MiniGrid-KeyCorridorS5R3-v0",
+    "MiniGrid-KeyCorridorS6R3-v0",
+    "MiniGrid-UnlockPickup-v0",
+    "MiniGrid-BlockedUnlockPickup-v0",
+    "MiniGrid-DoorKey-8x8-v0",
+    "MiniGrid-Unlock-v0",
+)
+
+
+def resolve_env_id(name: str) -> str:
+    """Full gymnasium id of a short name from ENV_ALIASES; full ids pass through."""
+    return ENV_ALIASES.get(name.strip(), name.strip())
+
+
+def uses_subgoals(method: str) -> bool:
+    """Methods that ask the planner (lgrl and no-guidance for the reward, reasoning-only for the text)."""
+    return method in ("reasoning-only", "lgrl", "no-guidance")
+
+
+def policy_sees_subgoal(method: str) -> bool:
+    return method in ("reasoning-only", "lgrl")
+
+
+def uses_lgrl_reward(method: str) -> bool:
+    return method in ("lgrl", "no-guidance")
+
+
+def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -> None:
+    """The curriculum's settings. TrainConfig checks them before a run dir is written (so a bad
+    value refuses the run instead of leaving a run.json behind), and Curriculum checks them again."""
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"curriculum threshold must be in (0, 1], got {threshold}")
+    if window < 1:
+        raise ValueError(f"curriculum window must be >= 1, got {window}")
+    if stage_frames < 0:
+        raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
+
+
+def check_rehearsal(share: float, stages: int) -> None:
+    """The rehearsal share needs a curriculum, and leaves the current stage at least some slots."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"curriculum rehearsal share must be in [0, 1), got {share}")
+    if share > 0 and stages < 2:
+        raise ValueError("--curriculum-rehearsal needs a --curriculum of at least two stages")
+
+
+@dataclass
+class ModelConfig:
+    """Sizes of the actor-critic (rl-starter-files' defaults, which the paper builds on)."""
+
+    word_embedding: int = 32
+    """size of a word embedding."""
+    text_hidden: int = 128
+    """hidden size of the text GRU."""
+    image_embedding: int = 64
+    """output channels of the ConvNet (its flattened output for a 7x7 view)."""
+    memory_hidden: int = 64
+    """hidden size of the LSTM memory; the memory vector is (h, c), twice this."""
+    head_hidden: int = 64
+    """hidden layer of the actor and critic heads."""
+    max_text_tokens: int = 24
+    """token ids per observation (mission and subgoal together), padded with PAD_ID."""
+    text_layout: str = "split"
+    """`split`: mission and subgoal each read by the GRU, states concatenated; `joint`: one
+    sentence, one state (runs made before `split`). See lgrl_trainer.rl.text_layout."""
+    text_fusion: str = "concat"
+    """`concat` (the paper's) or `film`: see lgrl_trainer.rl.model.TEXT_FUSIONS."""
+    vocab_size: int = 0
+    """set from lgrl_shared.vocab at build time."""
+    num_actions: int = 7
+
+
+def check_entropy_by_env(by_env: dict[str, float], envs: list[str]) -> dict[str, float]:
+    """`entropy_coef_env` with its names resolved to env ids; ValueError for an env the run does
+    not play or a negative coefficient."""
+    resolved = {resolve_env_id(name): float(coef) for name, coef in by_env.items()}
+    unknown = [e for e in resolved if e not in envs]
+    if unknown:
+        raise ValueError(f"--entropy-coef-env names {', '.join(unknown)}, which this run does not play "
+                         f"(its envs: {', '.join(dict.fromkeys(envs))})")
+    negative = {e: c for e, c in resolved.items() if c < 0}
+    if negative:
+        raise ValueError(f"--entropy-coef-env coefficients must be >= 0, got {negative}")
+    return resolved
+
+
+@dataclass
+class PPOConfig:
+    """PPO with GAE; the paper's values as defaults."""
+
+    lr: float = 1e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 4
+    batch_size: int = 256
+    """frames per minibatch (a multiple of recurrence)."""
+    recurrence: int = 4
+    """truncated-BPTT length: minibatches are chunks of this many consecutive steps of one env."""
+    entropy_coef: float = 0.01
+    entropy_coef_env: dict[str, float] = field(default_factory=dict)
+    """env id -> the entropy coefficient of that env's samples, in place of `entropy_coef`. A task
+    whose episodes end on a wrong `done` or `toggle` (the GoTo envs) wants a peaked policy, one
+    that has to find a door's `toggle` by trying (KeyCorridor) wants exploration
+    (results/keycorridor/diagnosis.md)."""
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-8
+    norm_adv: bool = True
+    """normalise advantages per minibatch (CleanRL); speeds learning at lr 1e-4."""
+
+
+@dataclass
+class TrainConfig:
+    envs: list[str] = field(default_factory=lambda: ["MiniGrid-DoorKey-5x5-v0"])
+    env_weights: list[float] = field(default_factory=list)
+    curriculum: list[str] = field(default_factory=list)
+    curriculum_threshold: float = 0.9
+    """rolling success rate that promotes to the next curriculum stage."""
+    curriculum_window: int = 200
+    """episodes in the rolling success window of the curriculum and of the logged success rate."""
+    curriculum_stage_frames: int = 0
+    """frames after which a stage is promoted even below the threshold (0: never; the last
+    stage is never left)."""
+    curriculum_rehearsal: float = 0.0
+    """share of the vector slots that keep playing the earlier stages after a promotion, spread
+    evenly over them (0: every slot plays the current stage). Without it the agent forgets a
+    stage once it leaves it: the GoTo stages end on `done`, which no KeyCorridor stage uses."""
+    method: Method = "base"
+    subgoals: Literal["full", "partial"] = "full"
+    frames: int = 300_000
+    num_envs: int = 64
+    """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""
+    rollout_len: int = 32
+    """steps per env per update; frames per update = num_envs * rollout_len (2,048 by default, as
+    rl-starter-files' 16 x 128, with the same 8 minibatches x 4 epochs per update)."""
+    seed: int = 1
+    run_dir: str = "runs/default"
+    planner_url: str | None = None
+    planner_deadline_s: float = 120.0
+    """how long the trainer keeps retrying an unreachable planner before it checkpoints and exits."""
+    planner_sync: bool = False
+    """wait for every planner answer before the next step (the path before planning went off the
+    critical path); otherwise lgrl_trainer.rl.slot_planning's rules, with the three settings below."""
+    planner_wait_ms: float = 50.0
+    """how long a vector step waits for its answers while the planner's round trips fit in it."""
+    planner_max_in_flight: int = 8
+    """planner batches in flight at once per collector."""
+    planner_max_lag_s: float = 10.0
+    """a planner request unanswered this long pauses collection until the answers come."""
+    save_every: int = 10
+    """checkpoint every this many updates."""
+    target_success: float | None = None
+    """stop once the rolling success rate reaches this (with at least `curriculum_window` episodes)."""
+    concurrent: bool = True
+    """collect the next rollout in a subprocess while the learner updates on the last one."""
+    threads: int = 1
+    """torch threads per process."""
+    parallel_branches: bool = False
+    """the PPO update runs the text branch on a second thread (lgrl_trainer.rl.ppo): same gradients.
+    Off by default: since the split text layout made the text branch cheap, the thread mostly
+    competes with the collector for the second core (docs/performance.md, seven bench pairs)."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    frames_per_update: int = 0
+    num_updates: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        self.envs = [resolve_env_id(e) for e in self.envs]
+        self.curriculum = [resolve_env_id(e) for e in self.curriculum]
+        if self.env_weights and len(self.env_weights) != len(self.envs):
+            raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
+        check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
+        check_rehearsal(self.curriculum_rehearsal, len(self.curriculum))
+        self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
+        if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
+            raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "
+                             f"{self.planner_wait_ms:g}, {self.planner_max_in_flight}, {self.planner_max_lag_s:g}")
+        from lgrl_trainer.rl.text_layout import TextLayout
+
+        TextLayout(self.model.text_layout, self.model.max_text_tokens)  # raises on a bad layout or length
+        if self.parallel_branches and self.model.text_fusion == "film":
+            raise ValueError("--parallel-branches needs independent text and image branches; --text-fusion film joins them")
+        if self.rollout_len % self.ppo.recurrence:
+            raise ValueError(f"rollout_len {self.rollout_len} is not a multiple of recurrence {self.ppo.recurrence}")
+        if self.ppo.batch_size % self.ppo.recurrence:
+            raise ValueError(f"batch_size {self.ppo.batch_size} is not a multiple of recurrence {self.ppo.recurrence}")
+        self.frames_per_update = self.num_envs * self.rollout_len
+        if self.frames_per_update % self.ppo.batch_size:
+            raise ValueError(
+                f"frames per update {self.frames_per_update} (num_envs x rollout_len) is not a multiple of batch {self.ppo.batch_size}"
+            )
+        self.num_updates = -(-self.frames // self.frames_per_update)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

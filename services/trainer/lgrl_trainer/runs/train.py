@@ -1,0 +1,466 @@
+"""`lgrl-trainer train`: subgoal-conditioned recurrent PPO on Minigrid, the worker command.
+
+    lgrl-trainer train --env MiniGrid-UnlockPickup-v0 --method lgrl --frames 2000000 \\
+        --planner-url http://127.0.0.1:8000 --run-dir runs/unlock-lgrl [--resume]
+
+The loop, top to bottom: collect a rollout (planner asked at subgoal boundaries only), PPO
+update on it, curriculum, log, checkpoint. With `--concurrent` (the default) the next rollout
+is collected in a subprocess while the learner updates on the last one.
+
+Exit codes: 0 done; 3 planner unreachable past its deadline (checkpoint saved, rerun with
+--resume once the planner is back); 130/143 stopped by SIGINT/SIGTERM (checkpoint saved).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import logging
+import random
+import signal
+import time
+from collections import deque
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lgrl_trainer.rl.buffer import RolloutBuffer
+from lgrl_trainer.rl.config import METHODS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
+from lgrl_trainer.rl.model import TEXT_FUSIONS, ACModel
+from lgrl_trainer.rl.ppo import PPO
+from lgrl_trainer.rl.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
+from lgrl_trainer.rl.slot_planning import AsyncPlanning
+from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
+from lgrl_trainer.rl.vec_env import Episode, assign_env_ids, vocab_size
+from lgrl_trainer.runs.checkpoint import (
+    CHECKPOINT_NAME,
+    TrainState,
+    check_vocab,
+    load_checkpoint,
+    new_run_id,
+    read_run_file,
+    save_checkpoint,
+    set_rng_states,
+    write_run_file,
+)
+from lgrl_trainer.runs.curriculum import Curriculum
+from lgrl_trainer.runs.run_log import PER_ENV_METRICS, RunLog, per_env_columns
+from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable
+
+log = logging.getLogger(__name__)
+
+EXIT_PLANNER_DOWN = 3
+
+
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _floats(value: str) -> list[float]:
+    return [float(v) for v in _csv(value)]
+
+
+def _env_floats(value: str) -> dict[str, float]:
+    out = {}
+    for item in _csv(value):
+        name, sep, number = item.partition("=")
+        try:
+            out[name.strip()] = float(number)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}") from None
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}")
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d, dp, dm = TrainConfig(), PPOConfig(), ModelConfig()
+    p.add_argument("--env", type=_csv, default=d.envs, help="env id(s) or short names, comma-separated (see curriculum.py for the names)")
+    p.add_argument("--env-weights", type=_floats, default=[], help="share of vector slots per --env, e.g. 1,3")
+    p.add_argument("--curriculum", type=_csv, default=[], help="stages, e.g. GoToDoor,GoToObject,KeyCorridorS3R1 (replaces --env)")
+    p.add_argument("--curriculum-threshold", type=float, default=d.curriculum_threshold)
+    p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
+    p.add_argument("--curriculum-stage-frames", type=int, default=None,
+                   help="promote a stage after this many frames on it even below the threshold (default 0: never; "
+                        "on --resume, the run's own unless given)")
+    p.add_argument("--curriculum-rehearsal", type=float, default=d.curriculum_rehearsal, metavar="SHARE",
+                   help="share of the vector slots that keep playing the earlier stages after a promotion (default 0)")
+    p.add_argument("--method", choices=METHODS, default=d.method)
+    p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
+    p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
+    p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
+    p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
+    p.add_argument("--run-dir", default=d.run_dir)
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--planner-url", default=None, help="planner service URL, or several replicas comma-separated (spread and failover); "
+                        "without it, subgoal methods use the in-process LocalPlanner")
+    p.add_argument("--planner-deadline", type=float, default=d.planner_deadline_s, help="seconds of planner outage before checkpoint + exit")
+    g = p.add_argument_group("planning off the critical path (with --planner-url; see lgrl_trainer.rl.slot_planning)")
+    g.add_argument("--planner-sync", action=argparse.BooleanOptionalAction, default=None,
+                   help="wait for every planner answer before the next step (default: off, envs go on while it answers)")
+    g.add_argument("--planner-wait-ms", type=float, default=None,
+                   help=f"a vector step waits this long for its answers while the planner's round trips fit in it "
+                        f"(default {d.planner_wait_ms:g}: a planner on loopback answers in time, as if synchronous)")
+    g.add_argument("--planner-max-in-flight", type=int, default=None,
+                   help=f"planner batches in flight at once (default {d.planner_max_in_flight})")
+    g.add_argument("--planner-max-lag", type=float, default=None,
+                   help=f"seconds a request may stay unanswered before collection waits for it (default {d.planner_max_lag_s:g})")
+    p.add_argument("--save-every", type=int, default=d.save_every, help="checkpoint every this many updates")
+    p.add_argument("--target-success", type=float, default=None, help="stop once the rolling success rate reaches this")
+    p.add_argument("--concurrent", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"collect in a subprocess during updates (default {d.concurrent})")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
+    p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"PPO update: text branch on a second thread, same gradients (default {d.parallel_branches})")
+    p.add_argument("--no-tensorboard", action="store_true")
+    g = p.add_argument_group("PPO (paper defaults)")
+    for name in ("lr", "gamma", "gae_lambda", "clip", "entropy_coef", "value_coef", "max_grad_norm"):
+        g.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(dp, name))
+    for name in ("epochs", "batch_size", "recurrence"):
+        g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dp, name))
+    g.add_argument("--norm-adv", action=argparse.BooleanOptionalAction, default=dp.norm_adv)
+    g.add_argument("--entropy-coef-env", type=_env_floats, default={}, metavar="ENV=COEF[,ENV=COEF]",
+                   help="entropy coefficient of one env's samples in place of --entropy-coef, e.g. GoToDoor=0.001")
+    g = p.add_argument_group("model sizes")
+    for name in ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden", "max_text_tokens"):
+        g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dm, name))
+    g.add_argument("--text-fusion", choices=TEXT_FUSIONS, default=dm.text_fusion,
+                   help=f"how text and image meet (default {dm.text_fusion}, the paper's; see lgrl_trainer.rl.model)")
+    g.add_argument("--text-layout", choices=TEXT_LAYOUTS, default=dm.text_layout,
+                   help=f"how the GRU reads mission and subgoal (default {dm.text_layout}; see lgrl_trainer.rl.text_layout)")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    ppo = PPOConfig(**{k: getattr(args, k) for k in PPOConfig.__dataclass_fields__ if hasattr(args, k)})
+    model = ModelConfig(**{k: getattr(args, k) for k in ModelConfig.__dataclass_fields__ if k not in ("vocab_size", "num_actions")})
+    return TrainConfig(
+        envs=args.env,
+        env_weights=args.env_weights,
+        curriculum=args.curriculum,
+        curriculum_threshold=args.curriculum_threshold,
+        curriculum_window=args.curriculum_window,
+        curriculum_stage_frames=args.curriculum_stage_frames or 0,
+        curriculum_rehearsal=args.curriculum_rehearsal,
+        method=args.method,
+        subgoals=args.subgoals,
+        frames=args.frames if args.frames is not None else TrainConfig.frames,
+        num_envs=args.num_envs,
+        rollout_len=args.rollout_len,
+        seed=args.seed,
+        run_dir=args.run_dir,
+        planner_url=args.planner_url,
+        planner_deadline_s=args.planner_deadline,
+        **planner_options(args),
+        save_every=args.save_every,
+        target_success=args.target_success,
+        concurrent=args.concurrent if args.concurrent is not None else TrainConfig.concurrent,
+        threads=args.threads,
+        parallel_branches=args.parallel_branches if args.parallel_branches is not None else TrainConfig.parallel_branches,
+        model=model,
+        ppo=ppo,
+    )
+
+
+PLANNER_OPTIONS = {"planner_sync": "planner_sync", "planner_wait_ms": "planner_wait_ms",
+                   "planner_max_in_flight": "planner_max_in_flight", "planner_max_lag": "planner_max_lag_s"}
+
+
+def planner_options(args: argparse.Namespace) -> dict:
+    """The planning options given on the command line, as TrainConfig fields (absent: not given)."""
+    return {field: getattr(args, arg) for arg, field in PLANNER_OPTIONS.items() if getattr(args, arg, None) is not None}
+
+
+def _config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    model, ppo = ModelConfig(**{"text_layout": LEGACY_TEXT_LAYOUT, **d.pop("model")}), PPOConfig(**d.pop("ppo"))
+    d.pop("frames_per_update", None), d.pop("num_updates", None)
+    return TrainConfig(model=model, ppo=ppo, **d)
+
+
+def check_up_front(cfg: TrainConfig) -> None:
+    """Before a run dir is written: the envs exist, and with a subgoal method the planner reads
+    their missions (UsageError naming the env and why otherwise)."""
+    envs = list(dict.fromkeys([*cfg.envs, *cfg.curriculum]))
+    check_env_ids(envs)
+    if uses_subgoals(cfg.method):
+        check_plannable(envs)
+
+
+def build_model(cfg: TrainConfig) -> ACModel:
+    return ACModel(replace(cfg.model, vocab_size=vocab_size()))
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM set the flag; the loop checkpoints and exits after the current update."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt  # a second signal: stop now
+        self.signum = signum
+        log.warning("got %s: finishing this update, saving a checkpoint and stopping", signal.Signals(signum).name)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_id: str, resume: bool, tensorboard: bool = True) -> None:
+        self.cfg = cfg
+        self.run_id = run_id
+        self.run_dir = Path(cfg.run_dir)
+        torch.set_num_threads(cfg.threads)
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(cfg)
+        self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches)
+        self.state = TrainState()
+        if resume and not (self.run_dir / CHECKPOINT_NAME).exists():
+            # Stopped before its first checkpoint (run.json is written first): nothing to load,
+            # so the run starts again from update 0 under its own id and settings.
+            log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
+        elif resume:
+            ckpt = load_checkpoint(self.run_dir)
+            check_vocab(ckpt, self.run_dir, allow_growth=False)
+            if "optimizer" not in ckpt:
+                raise ValueError(f"{self.run_dir} holds a published agent (no optimizer state): it can be evaluated, "
+                                 "not resumed; train a new run instead")
+            self.model.load_state_dict(ckpt["model"])
+            self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
+            self.state = ckpt["state"]
+            set_rng_states(ckpt["rng"])
+            if "ppo_generator" in ckpt["extra"]:
+                self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
+            log.info("resumed %s at update %d, %d frames, stage %d", run_id, self.state.update, self.state.frames, self.state.stage)
+        self.curriculum = (
+            Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage,
+                       cfg.curriculum_stage_frames, self.state.stage_start_frames)
+            if cfg.curriculum
+            else None
+        )
+        self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
+        # A mixed run's overall window is mostly its shortest env's episodes, and a curriculum's
+        # holds the previous stage's (and rehearsal's) episodes: each env gets its own window too,
+        # so the log says what the agent does on each.
+        envs = list(dict.fromkeys(cfg.curriculum or cfg.envs))
+        per_env = envs if len(envs) > 1 else []
+        self.recent_by_env: dict[str, deque[Episode]] = {e: deque(maxlen=cfg.curriculum_window) for e in per_env}
+        # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
+        self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None,
+                             extra_columns=per_env_columns(per_env))
+
+    def slot_env_ids(self) -> list[str]:
+        if self.curriculum is not None:
+            return self.curriculum.slot_env_ids(self.cfg.num_envs, self.cfg.curriculum_rehearsal)
+        return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
+
+    def _collector(self):
+        cfg = self.cfg
+        planner = None
+        if uses_subgoals(cfg.method):
+            asynchronous = None if cfg.planner_sync else AsyncPlanning(
+                cfg.planner_wait_ms, cfg.planner_max_in_flight, cfg.planner_max_lag_s)
+            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous)
+            if cfg.planner_url:
+                log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
+            else:
+                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend)", cfg.method)
+        # A different env seed stream per resume, so a resumed run does not replay its episodes.
+        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner)
+        shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)
+        if cfg.concurrent:
+            self.buffers = [RolloutBuffer(*shape, shared=True) for _ in range(2)]
+            self.acting_model = copy.deepcopy(self.model).share_memory()
+            return CollectorProcess(self.acting_model, spec, self.buffers, cfg.threads)
+        self.buffers = [RolloutBuffer(*shape)]
+        self.acting_model = self.model
+        return InlineCollector(self.model, spec, self.buffers)
+
+    def save(self) -> None:
+        if self.curriculum is not None:
+            self.state.stage = self.curriculum.stage
+        save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
+                         "curriculum_rehearsal": self.cfg.curriculum_rehearsal})
+
+    def run(self) -> int:
+        cfg = self.cfg
+        stop = _StopFlag()
+        collector = self._collector()
+        try:
+            return self._loop(collector, stop)
+        except Exception as exc:
+            if not is_planner_outage(exc):
+                raise
+            self.save()
+            log.error(
+                "the planner at %s stayed unreachable past the %.0f s deadline (%s). A checkpoint is saved in %s. "
+                "Start the planner (lgrl-planner serve ...) and rerun the same command with --resume.",
+                cfg.planner_url or "(in-process)", cfg.planner_deadline_s, exc, self.run_dir,
+            )
+            return EXIT_PLANNER_DOWN
+        finally:
+            stop.restore()
+            collector.close()
+            self.runlog.close()
+
+    def _loop(self, collector, stop: _StopFlag) -> int:
+        cfg, state = self.cfg, self.state
+        env_ids = self.slot_env_ids()
+        cur = 0
+        collector.start(cur, env_ids)
+        played = {cur: env_ids}  # buffer -> the slots' envs of the rollout it holds
+        t_start = t_last = time.perf_counter()
+        while state.frames < cfg.frames:
+            stats = collector.wait()
+            if cfg.concurrent:
+                self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
+                collector.start(1 - cur, env_ids)
+                played[1 - cur] = env_ids
+            t0 = time.perf_counter()
+            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]))
+            update_s = time.perf_counter() - t0
+            state.update += 1
+            state.frames += stats.frames
+            state.episodes += len(stats.episodes)
+            self.recent.extend(stats.episodes)
+            for e in stats.episodes:
+                if e.env_id in self.recent_by_env:
+                    self.recent_by_env[e.env_id].append(e)
+                    state.env_episodes[e.env_id] = state.env_episodes.get(e.env_id, 0) + 1
+            if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
+                state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
+                env_ids = self.slot_env_ids()
+                log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s", state.stage,
+                         self.curriculum.env_id, state.frames, self.curriculum.promoted_by)
+            now = time.perf_counter()
+            self.runlog.write(self._row(stats, upd, update_s, now - t_last, now - t_start), cfg.frames)
+            t_last = now
+            if state.update % cfg.save_every == 0:
+                self.save()
+            if stop.signum is not None:
+                self.save()
+                log.info("stopped at update %d (%d frames); resume with --resume", state.update, state.frames)
+                return 128 + stop.signum
+            if self._target_reached():
+                log.info("rolling success %.3f >= target %.3f at %d frames", self._success(), cfg.target_success, state.frames)
+                break
+            if self.curriculum is not None and self.curriculum.finished:
+                log.info("curriculum finished at %d frames", state.frames)
+                break
+            if cfg.concurrent:
+                cur = 1 - cur
+            else:
+                collector.start(cur, env_ids)
+                played[cur] = env_ids
+        self.save()
+        return 0
+
+    def _entropy_coefs(self, env_ids: list[str]) -> torch.Tensor | None:
+        """Each slot's entropy coefficient (None: --entropy-coef for all)."""
+        by_env = self.cfg.ppo.entropy_coef_env
+        if not by_env:
+            return None
+        return torch.tensor([by_env.get(e, self.cfg.ppo.entropy_coef) for e in env_ids])
+
+    def _success(self) -> float:
+        return sum(e.success for e in self.recent) / len(self.recent) if self.recent else 0.0
+
+    def _target_reached(self) -> bool:
+        t = self.cfg.target_success
+        return t is not None and len(self.recent) == self.recent.maxlen and self._success() >= t
+
+    def _row(self, stats: RolloutStats, upd, update_s: float, wall_s: float, elapsed_s: float) -> dict:
+        ps = stats.planner
+        return {
+            "update": self.state.update,
+            "frames": self.state.frames,
+            "charts/stage": self.state.stage,
+            "charts/env": self.curriculum.env_id if self.curriculum else ",".join(self.cfg.envs),
+            "charts/episodes": self.state.episodes,
+            **{f"charts/{k}": v for k, v in window_means(self.recent).items()},
+            "planner/calls": ps.calls,
+            "planner/requests": ps.requests,
+            "planner/errors": ps.errors,
+            "planner/no_plan": ps.no_plan,
+            "planner/latency_ms": 1000 * ps.latency_s / ps.answered if ps.answered else 0.0,
+            "planner/requests_per_vector_step": ps.calls / ps.vector_steps if ps.vector_steps else 0.0,
+            "planner/late": ps.late,
+            "planner/provisional": ps.provisional,
+            "planner/dropped": ps.dropped,
+            "planner/standby": ps.standby,
+            "losses/policy_loss": upd.policy_loss,
+            "losses/value_loss": upd.value_loss,
+            "losses/entropy": upd.entropy,
+            "losses/approx_kl": upd.approx_kl,
+            "losses/clip_fraction": upd.clip_fraction,
+            "losses/grad_norm": upd.grad_norm,
+            "time/fps": stats.frames / wall_s,
+            "time/collect_s": stats.collect_s,
+            "time/update_s": update_s,
+            "time/elapsed_s": elapsed_s,
+        } | self._per_env_row()
+
+    def _per_env_row(self) -> dict[str, float]:
+        row = {}
+        for env_id, eps in self.recent_by_env.items():
+            means = window_means(eps) | {"episodes": self.state.env_episodes.get(env_id, 0)}
+            row |= {f"env/{env_id}/{m}": means[m] for m in PER_ENV_METRICS}
+        return row
+
+
+def window_means(eps: deque[Episode]) -> dict[str, float]:
+    """Return, success rate, length and subgoals, averaged over a rolling window of episodes
+    (0.0 for an empty one)."""
+    n = len(eps) or 1
+    return {"return": sum(e.ret for e in eps) / n,
+            "success_rate": sum(float(e.success) for e in eps) / n,
+            "episode_length": sum(e.length for e in eps) / n,
+            "subgoals_per_episode": sum(e.subgoals for e in eps) / n}
+
+
+def run(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run_dir)
+    if args.planner_url is not None:
+        from lgrl_trainer.planning.planner_client import parse_planner_urls
+
+        try:
+            parse_planner_urls(args.planner_url)
+        except ValueError as exc:
+            raise UsageError(f"--planner-url: {exc}") from None
+    if args.resume and (run_dir / "run.json").exists():
+        info = read_run_file(run_dir)
+        cfg = _config_from_dict(info["settings"])
+        # What may change on resume, when given: the budget, the stop rules (target, stage budget),
+        # where the planner is, the process layout. Everything else is the run's own.
+        given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
+                 "concurrent": args.concurrent, "parallel_branches": args.parallel_branches,
+                 "curriculum_stage_frames": args.curriculum_stage_frames}
+        cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None}, **planner_options(args))
+        run_id = info["run_id"]
+    elif args.resume:
+        raise UsageError(f"--resume: {run_dir} is not a run directory (no run.json); train without --resume first")
+    else:
+        if (run_dir / "checkpoint.pt").exists() or (run_dir / "run.json").exists():
+            raise UsageError(f"{run_dir} already holds a run: pass --resume to continue it, or choose another --run-dir")
+        try:
+            cfg = config_from_args(args)
+        except ValueError as exc:  # settings that do not fit together: say which, no traceback
+            raise UsageError(str(exc)) from None
+        check_up_front(cfg)
+        run_id = new_run_id()
+        write_run_file(run_dir, run_id, cfg.to_dict())
+    log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
+             run_id, run_dir, cfg.method, cfg.curriculum or cfg.envs, cfg.frames, cfg.num_envs, cfg.rollout_len)
+    try:
+        trainer = Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard)
+    except ValueError as exc:  # a checkpoint that cannot be resumed (vocabulary, published agent): say why
+        raise UsageError(str(exc)) from None
+    return trainer.run()

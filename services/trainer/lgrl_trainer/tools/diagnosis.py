@@ -1,0 +1,231 @@
+"""Short diagnostic runs for the transfer problem (results/keycorridor/diagnosis.md).
+
+    python -m lgrl_trainer.diagnosis run [--only NAME,...] [--jobs 2]   # train + evaluate, resumable
+    python -m lgrl_trainer.diagnosis table                             # rewrite the summary only
+    python -m lgrl_trainer.diagnosis list                              # the runs and their commands
+
+Each diagnostic is a few hundred thousand frames on one question (learning rate, rehearsal,
+entropy, the GoToObject stage, the text path), 2 seeds, subgoals from the in-process rule planner
+(the same answers as the service's `rule` backend). After training, each run is evaluated on the
+envs its question needs (`eval --batch`, seeds 0.., rule subgoals). A rerun skips finished
+trainings and evaluations and resumes unfinished ones. Runs live under runs/diagnosis/ (not
+committed); the summary goes to results/keycorridor/diagnosis.{json,md-table}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from lgrl_trainer.runs.run_log import read_rows
+from lgrl_trainer.tools.experiments import frames_to_success
+
+RUNS = Path("runs/diagnosis")
+RESULTS = Path("results/keycorridor")
+EVAL_EPISODES = 200
+EVAL_BATCH = 32
+SEEDS = (1, 2)
+CURRICULUM_3 = "GoToDoor,GoToObject,KeyCorridorS3R1"
+ENTROPY_GOTO = "GoToDoor=0.001,GoToObject=0.001"
+CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
+
+
+@dataclass(frozen=True)
+class Diagnostic:
+    name: str
+    question: str
+    args: tuple[str, ...]
+    frames: int
+    evals: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = SEEDS
+
+
+def _d(name: str, question: str, frames: int, *args: str, evals: tuple[str, ...] = (),
+       seeds: tuple[int, ...] = SEEDS) -> Diagnostic:
+    return Diagnostic(name, question, tuple(args), frames, evals, seeds)
+
+
+DIAGNOSTICS: tuple[Diagnostic, ...] = (
+    # Learning rate: the paper's 1e-4 against rl-starter-files' 1e-3, on the first stage.
+    _d("gotodoor-base-lr1e-4", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-4"),
+    _d("gotodoor-base-lr1e-3", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-3"),
+    # Text fusion: the paper's concatenation at the heads against FiLM in the ConvNet. GoToDoor
+    # and GoToObject ask "which of the objects in view", a product of text and image.
+    _d("gotodoor-base-lr1e-3-film", "fusion", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-3",
+       "--text-fusion", "film"),
+    _d("gotoobject-lgrl-lr1e-3", "fusion", 300_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
+       evals=("GoToObject", "GoToObj")),
+    _d("gotoobject-lgrl-lr1e-3-film", "fusion", 300_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3",
+       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
+    # Forgetting: three stages with and without rehearsal, then the first two evaluated again.
+    _d("curr3-lgrl-film-reh0", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000",
+       evals=CURRICULUM_EVALS),
+    _d("curr3-lgrl-film-reh0.25", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.25",
+       evals=CURRICULUM_EVALS),
+    # The text path: GoToObject has two objects, so above 0.5 the policy reads which one.
+    _d("gotoobject-base-lr1e-3-film", "text", 300_000, "--env", "GoToObject", "--method", "base", "--lr", "1e-3",
+       "--text-fusion", "film", evals=("GoToObject", "GoToObj")),
+    _d("curr3-lgrl-film-reh0.1", "rehearsal", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--curriculum-stage-frames", "300000", "--curriculum-rehearsal", "0.1",
+       evals=CURRICULUM_EVALS),
+    # Lower priority: the paper's lr on GoToObject, and a smaller entropy bonus.
+    _d("gotoobject-lgrl-lr1e-4", "lr", 500_000, "--env", "GoToObject", "--method", "lgrl", "--lr", "1e-4",
+       evals=("GoToObject", "GoToObj")),
+    _d("gotoobject-lgrl-film-ent0.001", "entropy", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", evals=("GoToObject", "GoToObj")),
+    # The entropy bonus of 0.01 keeps `done` and `toggle` (both end a GoTo episode) likely enough
+    # to cap GoToObject near 0.85; the curriculum again with 0.001, at two rehearsal shares.
+    _d("curr3-lgrl-film-ent0.001-reh0.1", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.1", evals=CURRICULUM_EVALS, seeds=(1,)),
+    _d("curr3-lgrl-film-ent0.001-reh0.25", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.25", evals=CURRICULUM_EVALS, seeds=(1,)),
+    # With 0.001 everywhere S3R1 never starts (its key is behind a closed door that no subgoal
+    # names: `toggle` has to be found by trying). Entropy by env: 0.001 on the GoTo stages only.
+    _d("curr3-lgrl-film-entgoto-reh0.25", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.25", evals=CURRICULUM_EVALS, seeds=(1,)),
+    _d("curr3-lgrl-film-entgoto-reh0.1", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "300000",
+       "--curriculum-rehearsal", "0.1", evals=CURRICULUM_EVALS, seeds=(1,)),
+)
+
+
+@dataclass
+class Job:
+    diag: Diagnostic
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.diag.name}-s{self.seed}"
+
+    @property
+    def run_dir(self) -> Path:
+        return RUNS / self.key
+
+    @property
+    def log_file(self) -> Path:
+        return RUNS / f"{self.key}.log"
+
+    def trained(self) -> bool:
+        return (self.run_dir / "done.json").exists()
+
+    def eval_json(self, env: str) -> Path:
+        return self.run_dir / f"eval_{env}.json"
+
+    def train_argv(self) -> list[str]:
+        resume = ["--resume"] if (self.run_dir / "run.json").exists() else []
+        return [*_trainer(), "train", "--run-dir", str(self.run_dir), "--seed", str(self.seed),
+                "--frames", str(self.diag.frames), "--no-tensorboard", *resume, *self.diag.args]
+
+    def eval_argv(self, env: str) -> list[str]:
+        return [*_trainer(), "eval", "--checkpoint", str(self.run_dir), "--env", env, "--episodes", str(EVAL_EPISODES),
+                "--batch", str(EVAL_BATCH), "--seed", "0", "--json", str(self.eval_json(env))]
+
+
+def _trainer() -> list[str]:
+    return [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING"]
+
+
+def _run(argv: list[str], log_file: Path) -> int:
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_file, "a") as out:
+        return subprocess.call(argv, stdout=out, stderr=subprocess.STDOUT)
+
+
+def run_job(job: Job) -> str:
+    """Train (or resume) the job's run, then evaluate it; the status line."""
+    t0 = time.time()
+    if not job.trained():
+        code = _run(job.train_argv(), job.log_file)
+        if code != 0:
+            return f"{job.key}: train exited {code}"
+        (job.run_dir / "done.json").write_text(json.dumps({"frames": job.diag.frames, "wall_s": time.time() - t0}))
+    for env in job.diag.evals:
+        if not job.eval_json(env).exists():
+            code = _run(job.eval_argv(env), job.log_file)
+            if code != 0:
+                return f"{job.key}: eval {env} exited {code}"
+    return f"{job.key}: done in {time.time() - t0:.0f} s"
+
+
+def run_all(jobs: list[Job], parallel: int) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(parallel) as pool:
+        for line in pool.map(run_job, jobs):
+            print(line, flush=True)
+            write_table(all_jobs())
+
+
+def all_jobs(only: set[str] | None = None) -> list[Job]:
+    """Every question's first seed before any second seed: a partial pass still answers each."""
+    jobs = [Job(d, s) for d in DIAGNOSTICS if not only or d.name in only for s in d.seeds]
+    return sorted(jobs, key=lambda j: j.diag.seeds.index(j.seed))
+
+
+def job_summary(job: Job) -> dict:
+    log = job.run_dir / "log.csv"
+    rows = read_rows(log) if log.exists() else []
+    last = rows[-1] if rows else {}
+    evals = {}
+    for env in job.diag.evals:
+        if job.eval_json(env).exists():
+            e = json.loads(job.eval_json(env).read_text())
+            evals[env] = {"success_rate": e["success_rate"], "avg_steps": e["avg_steps"], "ci95": e["ci95"]}
+    return {
+        "name": job.diag.name, "question": job.diag.question, "seed": job.seed, "args": list(job.diag.args),
+        "frames": int(last.get("frames", 0) or 0), "budget": job.diag.frames, "done": job.trained(),
+        "final_rolling_success": float(last.get("charts/success_rate", 0) or 0),
+        "frames_to_0.5": frames_to_success(rows, 0.5), "frames_to_0.9": frames_to_success(rows, 0.9),
+        "evals": evals,
+    }
+
+
+def write_table(jobs: list[Job]) -> None:
+    rows = [job_summary(j) for j in jobs]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "diagnosis.json").write_text(json.dumps({"eval_episodes": EVAL_EPISODES, "runs": rows}, indent=2) + "\n")
+    lines = ["| run | seed | frames | final rolling success | frames to 0.5 / 0.9 | evaluations (success / steps) |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        ev = "; ".join(f"{k} {v['success_rate']:.3f} / {v['avg_steps']:.1f}" for k, v in r["evals"].items()) or "-"
+        reach = f"{r['frames_to_0.5'] or '-'} / {r['frames_to_0.9'] or '-'}"
+        state = "" if r["done"] else " (training)" if r["frames"] else " (not started)"
+        frames = f"{r['frames']:,}{state}"
+        lines.append(f"| {r['name']} | {r['seed']} | {frames} | {r['final_rolling_success']:.3f} | {reach} | {ev} |")
+    (RESULTS / "diagnosis_table.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m lgrl_trainer.diagnosis", description=__doc__.splitlines()[0])
+    p.add_argument("command", choices=("run", "table", "list"))
+    p.add_argument("--only", default="", help="comma-separated diagnostic names (default: all)")
+    p.add_argument("--jobs", type=int, default=1, help="runs at a time (default 1)")
+    args = p.parse_args(argv)
+    only = {n for n in args.only.split(",") if n} or None
+    unknown = (only or set()) - {d.name for d in DIAGNOSTICS}
+    if unknown:
+        print(f"unknown diagnostic(s): {', '.join(sorted(unknown))}", file=sys.stderr)
+        return 2
+    jobs = all_jobs(only)
+    if args.command == "list":
+        for j in jobs:
+            print(f"{j.key}: {' '.join(j.train_argv()[2:])}")
+    elif args.command == "run":
+        run_all(jobs, args.jobs)
+    write_table(all_jobs())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

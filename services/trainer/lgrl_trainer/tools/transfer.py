@@ -1,0 +1,214 @@
+"""The KeyCorridor experiment under our tuned protocol, for agents that transfer.
+
+    python -m lgrl_trainer.experiments transfer [--methods ...] [--jobs 2]   # train + evaluate, resumable
+    python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
+    python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
+
+The paper-protocol rows (`experiments keycorridor`) stay as they are. This protocol changes what
+results/keycorridor/diagnosis.md found to hold the agents back, and nothing else:
+
+- lr 1e-3 (the paper's 1e-4 took millions of frames to ground the text);
+- FiLM text fusion (`--text-fusion film`): with the paper's concatenation at the heads, base
+  stayed near 0.2 on GoToDoor-5x5 after 300k frames; with FiLM it passed 0.9 by 200k;
+- an entropy coefficient of 0.001 on the GoTo stages' samples (`--entropy-coef-env`), 0.01 on
+  the others: with 0.01 a random `done` or `toggle` caps GoToObject near 0.85, with 0.001
+  everywhere KeyCorridorS3R1's closed doors are never tried;
+- rehearsal (`--curriculum-rehearsal 0.25`): a quarter of the slots keep playing the stages
+  already left, so the GoTo stages' `done` is not forgotten on the KeyCorridor stages;
+- the paper's "S3R3 -> larger": S4R3 and S5R3 after S3R3, rooms closer to UnlockPickup's;
+- the split text layout (the trainer's default) and a 1M-frame stage budget.
+
+Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
+rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
+<method>-s<seed>/` (run.json, checkpoint.pt, log.csv): while a run trains, its checkpoint holds
+the optimizer so that a later invocation resumes it; once done, the checkpoint is rewritten
+without it (model, vocabulary and counters: what `lgrl-trainer eval --checkpoint` reads).
+Evaluations are the paper-protocol ones (1000 episodes, seeds 0-999, rule and noisy-rule 0.2,
+retention on GoToDoor and GoToObject), run with `eval --batch 32`, whose draws do not depend on
+the batch size, so `--check` re-makes every figure exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from lgrl_trainer.rl.config import METHODS, resolve_env_id
+from lgrl_trainer.tools.evaluate import wilson_interval
+
+log = logging.getLogger(__name__)
+
+EXPERIMENT = "keycorridor-tuned"
+PROTOCOL = "ours (tuned)"
+STAGES = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3",
+          "KeyCorridorS4R3", "KeyCorridorS5R3")
+TRAIN_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", "GoToDoor=0.001,GoToObject=0.001",
+              "--curriculum-rehearsal", "0.25", "--text-layout", "split", "--curriculum-stage-frames", "1000000",
+              "--no-tensorboard")
+SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
+EVAL_BATCH = 32
+ZERO_SHOT_FAMILIES = ("BabyAI-GoToObj", "MiniGrid-UnlockPickup", "MiniGrid-BlockedUnlockPickup")
+# The issue's targets for the lgrl mean over seeds (rule subgoals): (min success, max avg steps).
+TARGETS: dict[str, tuple[float, float]] = {
+    "KeyCorridorS3R3": (0.99, 70.0), "GoToObj": (0.99, 6.0), "UnlockPickup": (0.90, 35.0),
+    "GoToDoor": (0.95, math.inf), "GoToObject": (0.95, math.inf),
+}
+
+
+def check_zero_shot(stages: tuple[str, ...] = STAGES) -> None:
+    """No stage (nor, with rehearsal, any env played) is of a zero-shot evaluation's family."""
+    for stage in stages:
+        env = resolve_env_id(stage)
+        if env.startswith(ZERO_SHOT_FAMILIES):
+            raise ValueError(f"curriculum stage {env} is of a zero-shot evaluation family {ZERO_SHOT_FAMILIES}")
+
+
+@dataclass(frozen=True)
+class Agent:
+    method: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.method}-s{self.seed}"
+
+
+def agents(methods: list[str]) -> list[Agent]:
+    """lgrl's seeds first, then one seed of each other method (the order runs are trained in)."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+    return [Agent(m, s) for m in sorted(methods, key=lambda m: m != "lgrl") for s in SEEDS[m]]
+
+
+def slim_checkpoint(run_dir: Path) -> bool:
+    """Rewrite a finished run's checkpoint without the optimizer and RNG state (a third of the
+    size, no resume); True when it changed."""
+    path = run_dir / "checkpoint.pt"
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if "optimizer" not in payload:
+        return False
+    slim = {k: v for k, v in payload.items() if k not in ("optimizer", "rng")}
+    slim["extra"] = {k: v for k, v in payload.get("extra", {}).items() if k != "ppo_generator"}
+    tmp = path.with_name(".checkpoint.pt.slim")
+    torch.save(slim, tmp)
+    tmp.replace(path)
+    return True
+
+
+# --- the table ----------------------------------------------------------------------------------
+
+
+def summarize_seeds(cells: list[dict]) -> dict:
+    """Mean, min and max over seeds of success and steps, and the Wilson interval of all their
+    episodes pooled."""
+    succ = [c["success_rate"] for c in cells]
+    steps = [c["avg_steps"] for c in cells]
+    episodes = sum(c["episodes"] for c in cells)
+    wins = round(sum(c["success_rate"] * c["episodes"] for c in cells))
+    lo, hi = wilson_interval(wins, episodes)
+    return {"seeds": [c["seed"] for c in cells], "success_mean": sum(succ) / len(succ), "success_min": min(succ),
+            "success_max": max(succ), "steps_mean": sum(steps) / len(steps), "steps_min": min(steps),
+            "steps_max": max(steps), "pooled_ci95": [round(lo, 4), round(hi, 4)], "episodes": episodes}
+
+
+def read_cells(eval_dir: Path) -> dict[tuple[str, str, str], list[dict]]:
+    """(method, env short name, backend) -> the per-seed evaluation JSONs, seed order."""
+    cells: dict[tuple[str, str, str], list[dict]] = {}
+    for path in sorted(eval_dir.glob("*.json")):
+        agent, env, backend = path.stem.split("_")
+        method, seed = agent.rsplit("-s", 1)
+        data = json.loads(path.read_text()) | {"seed": int(seed)}
+        cells.setdefault((method, env, backend), []).append(data)
+    return cells
+
+
+def tuned_table(eval_dir: Path, paper_rows: list[dict]) -> dict:
+    """table.json's content: per cell the seeds' figures and their summary; the paper's and the
+    paper-protocol figures beside them; the lgrl targets met or not."""
+    cells = read_cells(eval_dir)
+    rows = [{"method": m, "env": e, "backend": b, "per_seed": [
+        {"seed": c["seed"], "success_rate": c["success_rate"], "avg_steps": c["avg_steps"], "ci95": c.get("ci95")}
+        for c in cs], **summarize_seeds(cs)} for (m, e, b), cs in sorted(cells.items())]
+    targets = []
+    for env, (min_success, max_steps) in TARGETS.items():
+        row = next((r for r in rows if (r["method"], r["env"], r["backend"]) == ("lgrl", env, "rule")), None)
+        met = None if row is None else row["success_mean"] >= min_success and row["steps_mean"] <= max_steps
+        targets.append({"env": env, "min_success": min_success, "max_avg_steps": None if math.isinf(max_steps) else max_steps,
+                        "lgrl_success_mean": row and row["success_mean"], "lgrl_steps_mean": row and row["steps_mean"],
+                        "met": met})
+    return {"protocol": PROTOCOL, "stages": list(STAGES), "train_args": list(TRAIN_ARGS), "rows": rows,
+            "targets": targets, "paper_protocol": paper_rows}
+
+
+def _cell(row: dict | None) -> str:
+    if row is None:
+        return "-"
+    text = f"{row['success_mean']:.3f} / {row['steps_mean']:.2f}"
+    if len(row["seeds"]) > 1:
+        text += f" ({row['success_min']:.3f}-{row['success_max']:.3f}, CI {row['pooled_ci95'][0]:.3f}-{row['pooled_ci95'][1]:.3f})"
+    return text
+
+
+def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]]) -> str:
+    by = {(r["method"], r["env"], r["backend"]): r for r in table["rows"]}
+    old = {(r["method"], r["env"], r["backend"]): r for r in table["paper_protocol"]}
+    envs = ("KeyCorridorS3R3", "GoToObj", "UnlockPickup")
+    lines = [f"# KeyCorridor, {PROTOCOL} against the paper and the paper's protocol", "",
+             "Success rate / average steps over 1000 episodes (seeds 0-999), rule subgoals unless said. "
+             f"{PROTOCOL}: curriculum {' -> '.join(table['stages'])}, `{' '.join(table['train_args'])}`; lgrl is the mean "
+             "over its seeds (min-max over seeds, Wilson 95% interval of the pooled episodes).", "",
+             "| method | protocol | " + " | ".join(envs) + f" | S3R3 noisy-rule 0.2 |", "|---|---|" + "---|" * (len(envs) + 1)]
+    for method in METHODS:
+        lines.append(f"| {method} | paper | " + " | ".join(f"{paper[e][method][0]:.3f} / {paper[e][method][1]:.2f}" for e in envs) + " | - |")
+        p = [old.get((method, e, "rule")) for e in envs] + [old.get((method, "KeyCorridorS3R3", "noisy-rule"))]
+        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(
+            "-" if c is None else f"{c['success_rate']:.3f} / {c['avg_steps']:.2f}" for c in p) + " |")
+        t = [by.get((method, e, "rule")) for e in envs] + [by.get((method, "KeyCorridorS3R3", "noisy-rule"))]
+        lines.append(f"| {method} | {PROTOCOL} | " + " | ".join(_cell(c) for c in t) + " |")
+    lines += ["", "Retention: the first two stages evaluated after the whole curriculum (rule subgoals):", "",
+              "| method | protocol | GoToDoor | GoToObject |", "|---|---|---|---|"]
+    for method in METHODS:
+        p = [old.get((method, e, "rule")) for e in ("GoToDoor", "GoToObject")]
+        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(
+            "-" if c is None else f"{c['success_rate']:.3f} / {c['avg_steps']:.2f}" for c in p) + " |")
+        t = [by.get((method, e, "rule")) for e in ("GoToDoor", "GoToObject")]
+        lines.append(f"| {method} | {PROTOCOL} | " + " | ".join(_cell(c) for c in t) + " |")
+    lines += ["", "lgrl targets (mean over seeds, rule subgoals):", "", "| env | target | lgrl | met |", "|---|---|---|---|"]
+    for t in table["targets"]:
+        target = f">= {t['min_success']:.2f}" + (f" / <= {t['max_avg_steps']:g}" if t["max_avg_steps"] else "")
+        got = "-" if t["lgrl_success_mean"] is None else f"{t['lgrl_success_mean']:.3f} / {t['lgrl_steps_mean']:.2f}"
+        lines.append(f"| {t['env']} | {target} | {got} | {'-' if t['met'] is None else 'yes' if t['met'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+# --- re-evaluation of the published agents (make table) ----------------------------------------
+
+
+def check_published(eval_dir: Path, trainer_cmd: list[str], planner_url: str, tolerance: float = 0.0) -> list[str]:
+    """Re-evaluate every committed evaluation JSON's agent with the same env, backend, seeds and
+    batch; the differences found (empty: every figure re-made)."""
+    problems = []
+    for path in sorted(eval_dir.glob("*.json")):
+        want = json.loads(path.read_text())
+        out = path.with_name(f".check-{path.name}")
+        argv = [*trainer_cmd, "eval", "--checkpoint", want["checkpoint"], "--env", want["env"], "--episodes",
+                str(want["episodes"]), "--seed", str(want["seed"]), "--planner-url", planner_url,
+                "--backend", want["backend"], "--batch", str(want["batch"]), "--json", str(out)]
+        code = subprocess.call(argv, stdout=subprocess.DEVNULL)
+        if code != 0:
+            problems.append(f"{path.name}: eval exited {code}")
+            continue
+        got = json.loads(out.read_text())
+        out.unlink()
+        for key in ("success_rate", "avg_steps"):
+            if abs(got[key] - want[key]) > tolerance:
+                problems.append(f"{path.name}: {key} {got[key]} against the committed {want[key]}")
+        print(f"{path.name}: {got['success_rate']:.3f} / {got['avg_steps']:.2f}", flush=True)
+    return problems
