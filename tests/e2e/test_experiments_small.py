@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.tools import experiments
-from lgrl_trainer.tools.experiments import PAPER_TABLE2, RETENTION_ENVS, TABLE2_ENVS, ExperimentError, write_keycorridor_table
+from lgrl_trainer.tools.experiments import command, convergence
+from lgrl_trainer.tools.experiments.keycorridor import stage_summary, write_keycorridor_table
+from lgrl_trainer.tools.experiments.settings import PAPER_TABLE2, RETENTION_ENVS, TABLE2_ENVS, ExperimentError
 
 DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
 
@@ -98,7 +99,7 @@ def test_robustness_needs_the_keycorridor_agent(tmp_path: Path) -> None:
 
 def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     # An empty runs dir: the repository's own runs/ may hold finished runs, which a plan skips.
-    assert experiments.main(["convergence", "--dry-run", "--methods", "base,lgrl", "--runs-dir", str(tmp_path)]) == 0
+    assert command.main(["convergence", "--dry-run", "--methods", "base,lgrl", "--runs-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     cmds = [c for c in out if " train " in c]
     assert len(cmds) == 2 * 2 * 3  # tasks x methods x default seeds
@@ -116,10 +117,10 @@ def test_convergence_plans_every_task_method_and_seed(capsys: pytest.CaptureFixt
 def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) -> None:
     res = tmp_path / "results" / "convergence" / "mixed"
     _drive(tmp_path, "convergence", "--tasks", "mixed", "--methods", "lgrl", "--seeds", "1", "--frames", "256", "--episodes", "2")
-    for short, env_id in experiments.MIXED_EVAL_ENVS.items():
+    for short, env_id in convergence.MIXED_EVAL_ENVS.items():
         e = _json(res / "eval" / f"lgrl_seed1_{short}.json")
         assert (e["env"], e["episodes"], e["backend"], e["task"], e["train_seed"], e["frames_trained"], e["batch"]) == (
-            env_id, 2, "rule", "mixed", "seed1", 256, experiments.MIXED_EVAL_BATCH)
+            env_id, 2, "rule", "mixed", "seed1", 256, convergence.MIXED_EVAL_BATCH)
     run = _json(res / "summary.json")["methods"]["lgrl"]["runs"][0]
     assert set(run["eval"]) == {"UnlockPickup", "GoToObject"} and run["eval"]["GoToObject"]["episodes"] == 2
     assert _json(res / "summary.json")["methods"]["lgrl"]["mean_eval"]["GoToObject"]["seeds"] == 1
@@ -131,8 +132,8 @@ def test_mixed_convergence_evaluates_each_run_on_each_env_alone(tmp_path: Path) 
 
 def test_success_at_reads_the_last_update_at_or_before_the_frames() -> None:
     rows = [{"frames": str(f), "charts/success_rate": str(v)} for f, v in [(2048, 0.1), (4096, 0.4), (6144, 0.7)]]
-    assert [experiments.success_at(rows, f) for f in (2047, 2048, 5000, 6144, 6145)] == [None, 0.1, 0.4, 0.7, None]
-    assert experiments.success_at([], 1) is None
+    assert [convergence.success_at(rows, f) for f in (2047, 2048, 5000, 6144, 6145)] == [None, 0.1, 0.4, 0.7, None]
+    assert convergence.success_at([], 1) is None
 
 
 def test_mean_evals_average_each_env_over_the_seeds_evaluated_on_it() -> None:
@@ -140,14 +141,14 @@ def test_mean_evals_average_each_env_over_the_seeds_evaluated_on_it() -> None:
                       "GoToObject": {"success_rate": 0.5, "avg_steps": 10.0}}},
             {"eval": {"GoToObject": {"success_rate": 1.0, "avg_steps": 4.0}}},
             {}]  # not evaluated yet
-    assert experiments.mean_evals(runs) == {
+    assert convergence.mean_evals(runs) == {
         "UnlockPickup": {"seeds": 1, "success_rate": 0.25, "avg_steps": 200.0},
         "GoToObject": {"seeds": 2, "success_rate": 0.75, "avg_steps": 7.0}}
-    assert experiments.mean_evals([{}]) == {}
+    assert convergence.mean_evals([{}]) == {}
 
 
 def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    assert experiments.main(["keycorridor", "--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]) == 0
+    assert command.main(["keycorridor", "--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]) == 0
     cmds = [c for c in capsys.readouterr().out.strip().splitlines() if " train " in c]
     assert len(cmds) == 4  # one curriculum run per method
     for c in cmds:
@@ -157,13 +158,13 @@ def test_keycorridor_plans_the_curriculum_with_its_stage_budget(capsys: pytest.C
 
 def test_eval_batch_reaches_every_evaluation(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     args = ["--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]
-    assert experiments.main(["keycorridor", *args]) == 0
+    assert command.main(["keycorridor", *args]) == 0
     evals = [c for c in capsys.readouterr().out.splitlines() if " eval " in c]
     assert len(evals) == 4 * 3 and not any("--batch" in c for c in evals)  # Table 2's: one episode at a time
-    assert experiments.main(["keycorridor", *args, "--eval-batch", "16"]) == 0
+    assert command.main(["keycorridor", *args, "--eval-batch", "16"]) == 0
     evals = [c for c in capsys.readouterr().out.splitlines() if " eval " in c]
     assert len(evals) == 4 * 3 and all(c.endswith("--batch 16") for c in evals)
-    assert experiments.main(["keycorridor", *args, "--eval-batch", "0"]) == 2
+    assert command.main(["keycorridor", *args, "--eval-batch", "0"]) == 2
     assert "--eval-batch must be at least 1" in capsys.readouterr().err
 
 
@@ -213,10 +214,10 @@ def test_frames_to_success_waits_for_a_full_window() -> None:
     rows = [_log_row(2048, 1, 1.0), _log_row(4096, 150, 0.6), _log_row(6144, 200, 0.55), _log_row(8192, 260, 0.92),
             _log_row(10240, 300, 0.85)]
     # 1.0 on one episode does not count; the first full-window crossing does, and is not undone.
-    assert experiments.frames_to_success(rows, 0.5) == 6144
-    assert experiments.frames_to_success(rows, 0.9) == 8192
-    assert experiments.frames_to_success(rows, 0.95) is None
-    assert experiments.frames_to_success(rows, 0.5, window=100) == 4096
+    assert convergence.frames_to_success(rows, 0.5) == 6144
+    assert convergence.frames_to_success(rows, 0.9) == 8192
+    assert convergence.frames_to_success(rows, 0.95) is None
+    assert convergence.frames_to_success(rows, 0.5, window=100) == 4096
 
 
 def test_stage_summary_counts_a_stage_once_the_window_is_its_own() -> None:
@@ -233,7 +234,7 @@ def test_stage_summary_counts_a_stage_once_the_window_is_its_own() -> None:
         row("B", 90, 20, 0.5, 1.5),
         row("C", 100, 22, 0.95, 2.5),  # promoted by the threshold
     ]
-    stages = experiments.stage_summary(rows, threshold=0.9, window=2)
+    stages = stage_summary(rows, threshold=0.9, window=2)
     assert stages == [
         {"env": "A", "first_frames": 10, "last_frames": 30, "best_success": 1.0, "final_success": 0.5, "left_by": "stage budget"},
         {"env": "B", "first_frames": 40, "last_frames": 90, "best_success": 0.5, "final_success": 0.5, "left_by": "threshold"},
@@ -275,7 +276,7 @@ def test_publish_only_is_refused_where_there_is_nothing_to_publish(tmp_path: Pat
 
 def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     args = ["transfer", "--dry-run", "--runs-dir", str(tmp_path), "--results-dir", str(tmp_path / "r")]
-    assert experiments.main(args) == 0
+    assert command.main(args) == 0
     out = capsys.readouterr().out.splitlines()
     trains = [c for c in out if " train " in c]
     agents = tmp_path / "r" / "agents" / "keycorridor-tuned"

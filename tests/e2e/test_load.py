@@ -17,7 +17,8 @@ import httpx
 from lgrl_shared.schemas import PlanError
 from lgrl_trainer.planning.planner_process import console_script
 from lgrl_trainer.rl.vec_env import is_no_plan
-from lgrl_trainer.tools.soak import LoadGenerator, LoadStats, rss_bound_mib
+from lgrl_trainer.tools.soak.loadgen import LoadGenerator, LoadStats
+from lgrl_trainer.tools.soak.report import rss_bound_mib
 from planner_server import running_planner  # tests/e2e helper
 
 DURATION_S = 30

@@ -29,7 +29,7 @@ ALLOWED: dict[str, set[str]] = {
 }
 SHARED = {"logging_setup"}  # top-level modules every layer may import
 TOP_MODULES = {"__init__.py", "cli.py", "logging_setup.py"}
-ENTRY_PACKAGES = {"experiments": "tools.experiments", "diagnosis": "tools.diagnosis",
+ENTRY_PACKAGES = {"experiments": "tools.experiments.command", "diagnosis": "tools.diagnosis",
                   "llm_eval": "tools.llm_eval", "demo": "tools.demo"}
 
 

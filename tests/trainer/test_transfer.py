@@ -13,7 +13,7 @@ import torch
 
 from lgrl_trainer.tools import transfer
 from lgrl_trainer.tools.evaluate import wilson_interval
-from lgrl_trainer.tools.experiments import PAPER_TABLE2
+from lgrl_trainer.tools.experiments.settings import PAPER_TABLE2
 
 TRAINER = [sys.executable, "-m", "lgrl_trainer.cli"]
 

@@ -18,7 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("lgrl_trainer.tools.plot", "learning curves (mean and spread over seeds against frames) as PNG + CSV"),
     "latency-proxy": ("lgrl_trainer.tools.latency_proxy", "a forwarding proxy that delays each planner request (bench, tests)"),
     "coverage": ("lgrl_trainer.tools.coverage", "rule planner + scripted executor on every MiniGrid-/BabyAI- env: results/coverage/"),
-    "soak": ("lgrl_trainer.tools.soak", "load test: one planner, N trainer workers and a load generator; failures, latency, planner RSS"),
+    "soak": ("lgrl_trainer.tools.soak.command", "load test: one planner, N trainer workers and a load generator; failures, latency, planner RSS"),
 }
 
 

@@ -1,5 +1,5 @@
 import sys
 
-from lgrl_trainer.tools.experiments import main
+from lgrl_trainer.tools.experiments.command import main
 
 sys.exit(main())

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lgrl_trainer.runs.run_log import read_rows
-from lgrl_trainer.tools.experiments import frames_to_success
+from lgrl_trainer.tools.experiments.convergence import frames_to_success
 
 RUNS = Path("runs/diagnosis")
 RESULTS = Path("results/keycorridor")

@@ -1,0 +1,91 @@
+"""`experiments transfer`: the keycorridor experiment under the tuned protocol, whose settings and
+tables live in lgrl_trainer.tools.transfer; this module drives its runs and evaluations."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from lgrl_trainer.tools.experiments.keycorridor import keycorridor_rows
+from lgrl_trainer.tools.experiments.publish import _finish, _plot_curves
+from lgrl_trainer.tools.experiments.settings import (
+    BACKENDS,
+    PAPER_TABLE2,
+    RETENTION_ENVS,
+    SMALL_TRAIN_ARGS,
+    TABLE2_ENVS,
+    Settings,
+)
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _trainer_cmd, _write_json, planner_for
+
+log = logging.getLogger(__name__)
+
+
+
+def transfer_runs(s: Settings) -> list[TrainRun]:
+    from lgrl_trainer.tools import transfer
+
+    transfer.check_zero_shot()
+    agents_dir = s.results / "agents" / transfer.EXPERIMENT
+    return [
+        TrainRun(f"{transfer.EXPERIMENT}/{a.name}", agents_dir / a.name,
+                 ["--curriculum", ",".join(transfer.STAGES), "--curriculum-threshold", str(s.curriculum_threshold),
+                  "--method", a.method, "--seed", str(a.seed), "--threads", "1", *transfer.TRAIN_ARGS,
+                  *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
+        for a in transfer.agents(s.methods)
+    ]
+
+
+def transfer_evals(s: Settings, run: TrainRun) -> list[EvalBatch]:
+    from lgrl_trainer.tools import transfer
+
+    out = s.results / "keycorridor" / "tuned" / "eval"
+    name = run.run_dir.name
+    extra = {"method": name.rsplit("-s", 1)[0], "experiment": transfer.EXPERIMENT, "protocol": transfer.PROTOCOL}
+    batch = s.eval_batch or transfer.EVAL_BATCH
+    batches = []
+    for backend in BACKENDS:
+        envs = {str(out / f"{name}_{short}_{backend}.json"): env for short, env in TABLE2_ENVS.items()}
+        noisy = {"noisy_error_rate": s.noisy_error_rate} if backend == "noisy-rule" else {}
+        batches.append(EvalBatch(f"eval/{name}/{backend}", run.run_dir, envs, backend, s.episodes, extra | noisy,
+                                 after=run, batch=batch))
+    kept = {str(out / f"{name}_{short}_rule.json"): env for short, env in RETENTION_ENVS.items()}
+    batches.append(EvalBatch(f"eval/{name}/retention", run.run_dir, kept, "rule", s.episodes, extra | {"retention": True},
+                             after=run, batch=batch))
+    return batches
+
+
+def run_transfer(s: Settings, check: bool = False) -> int:
+    from lgrl_trainer.tools import transfer
+
+    runs = transfer_runs(s)
+    results = s.results / "keycorridor" / "tuned"
+    if check:
+        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate) as url:
+            problems = transfer.check_published(results / "eval", _trainer_cmd(), url)
+        for p in problems:
+            log.error("%s", p)
+        log.info("re-evaluated the published agents: %s", "every figure re-made" if not problems else f"{len(problems)} differences")
+        return 1 if problems else 0
+    tasks = [t for run in runs for t in (run, *transfer_evals(s, run))]
+    failed: list[str] = []
+    if not s.publish_only:
+        needed = any(not t.done for t in tasks)
+        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate, needed) as url:
+            failed = s.tasks_runner().run(tasks, url)
+    if s.dry_run:
+        return 0
+    for run in runs:
+        if run.done and transfer.slim_checkpoint(run.run_dir):
+            log.info("%s: published without its optimizer state", run.run_dir)
+    logs = {r.run_dir.name: r.run_dir / "log.csv" for r in runs if (r.run_dir / "log.csv").exists()}
+    curves: dict[str, list[Path]] = {}
+    for name, path in logs.items():
+        curves.setdefault(name.rsplit("-s", 1)[0], []).append(path)
+    if curves:
+        _plot_curves(results, curves, f"KeyCorridor curriculum, {transfer.PROTOCOL}", s.plot_min_episodes)
+    paper_rows = keycorridor_rows(s.results / "keycorridor") + keycorridor_rows(s.results / "keycorridor", tuple(RETENTION_ENVS), ("rule",))
+    table = transfer.tuned_table(results / "eval", paper_rows) | {"runs": [r.status() for r in runs]}
+    _write_json(results / "table.json", table)
+    (results / "table.md").write_text(transfer.tuned_markdown(table, PAPER_TABLE2))
+    return _finish(transfer.EXPERIMENT, failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
