@@ -73,7 +73,7 @@ def test_a_flat_layout_run_resumes(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     shutil.copytree(FLAT_RUN, run_dir)
     result = subprocess.run([TRAINER, "--log-level", "WARNING", "train", "--resume", "--run-dir", str(run_dir),
-                             "--frames", "768", "--no-tensorboard"],
+                             "--frames", "768", "--no-tensorboard", "--no-progress"],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     state = load_checkpoint(run_dir)["state"]

@@ -1,5 +1,6 @@
-"""Per-update logs: `log.csv` (one row per update), TensorBoard scalars under `tb/`, and a
-progress line: redrawn in place on a terminal, one plain log line per update otherwise.
+"""Per-update logs: `log.csv` (one row per update), TensorBoard scalars under `tb/`, and the
+progress: a live bar on a terminal (lgrl_trainer.runs.progress; `--progress` / `--no-progress`
+choose), one plain log line per update otherwise.
 
 Metric names are hierarchical (`charts/success_rate`, `losses/value_loss`, `time/fps`); the CSV
 uses the same names as its columns.
@@ -12,6 +13,8 @@ import io
 import logging
 import sys
 from pathlib import Path
+
+from lgrl_trainer.runs.progress import ProgressBar, wanted
 
 log = logging.getLogger(__name__)
 
@@ -91,11 +94,12 @@ def _header(path: Path) -> list[str] | None:
 
 class RunLog:
     def __init__(self, run_dir: Path, tensorboard: bool = True, stream=None, resume_update: int | None = None,
-                 extra_columns: tuple[str, ...] = ()) -> None:
+                 extra_columns: tuple[str, ...] = (), progress: bool | None = None) -> None:
         """`resume_update`: the checkpoint's update when resuming; rows logged after it (by a run
         killed before its next checkpoint) are dropped, since those updates will run again.
         `extra_columns` follow COLUMNS in a new log; a log being resumed keeps its own header, so
-        its rows line up whichever version of the trainer began it."""
+        its rows line up whichever version of the trainer began it. `progress`: the live bar on
+        `stream` (stderr) instead of a log line per update; None: when the stream is a terminal."""
         self.path = run_dir / "log.csv"
         new = not self.path.exists() or self.path.stat().st_size == 0
         self.columns = (*COLUMNS, *extra_columns) if new else tuple(_header(self.path) or COLUMNS)
@@ -111,7 +115,8 @@ class RunLog:
 
             self._tb = SummaryWriter(str(run_dir / "tb"))
         self._stream = stream or sys.stderr
-        self._tty = self._stream.isatty()
+        self._show_bar = wanted(progress, self._stream)
+        self._bar: ProgressBar | None = None
 
     def _truncate(self, last_update: int) -> None:
         # Complete rows only: a run killed while writing its last row left part of one behind.
@@ -140,17 +145,19 @@ class RunLog:
             f"fps {row['time/fps']:.0f} return {row['charts/return']:.3f} success {row['charts/success_rate']:.3f} "
             f"len {row['charts/episode_length']:.1f} stage {row['charts/stage']}"
         )
-        if self._tty:
-            width = 30
-            filled = int(width * min(frames / max(total_frames, 1), 1.0))
-            self._stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {text}\x1b[K")
-            self._stream.flush()
-        else:
+        if not self._show_bar:
             log.info(text)
+            return
+        if self._bar is None:  # drawn from the first update on (rich's rate leaves out its first step: a resume's frames)
+            self._bar = ProgressBar(total_frames, "frames", "fps", description="train", stream=self._stream)
+        self._bar.update(frames, info=(f"update {row['update']} return {row['charts/return']:.3f} "
+                                       f"success {row['charts/success_rate']:.3f} len {row['charts/episode_length']:.1f} "
+                                       f"stage {row['charts/stage']}"))
 
     def close(self) -> None:
-        if self._tty:
-            self._stream.write("\n")
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
         self._file.close()
         if self._tb is not None:
             self._tb.close()

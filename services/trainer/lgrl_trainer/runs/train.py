@@ -46,6 +46,7 @@ from lgrl_trainer.runs.checkpoint import (
     write_run_file,
 )
 from lgrl_trainer.runs.curriculum import Curriculum
+from lgrl_trainer.runs.progress import add_progress_argument
 from lgrl_trainer.runs.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable
 
@@ -116,6 +117,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parallel-branches", action=argparse.BooleanOptionalAction, default=None,
                    help=f"PPO update: text branch on a second thread, same gradients (default {d.parallel_branches})")
     p.add_argument("--no-tensorboard", action="store_true")
+    add_progress_argument(p)
     g = p.add_argument_group("PPO (paper defaults)")
     for name in ("lr", "gamma", "gae_lambda", "clip", "entropy_coef", "value_coef", "max_grad_norm"):
         g.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(dp, name))
@@ -212,7 +214,8 @@ class _StopFlag:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, run_id: str, resume: bool, tensorboard: bool = True) -> None:
+    def __init__(self, cfg: TrainConfig, run_id: str, resume: bool, tensorboard: bool = True,
+                 progress: bool | None = None) -> None:
         self.cfg = cfg
         self.run_id = run_id
         self.run_dir = Path(cfg.run_dir)
@@ -255,7 +258,7 @@ class Trainer:
         self.recent_by_env: dict[str, deque[Episode]] = {e: deque(maxlen=cfg.curriculum_window) for e in per_env}
         # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
         self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None,
-                             extra_columns=per_env_columns(per_env))
+                             extra_columns=per_env_columns(per_env), progress=progress)
 
     def slot_env_ids(self) -> list[str]:
         if self.curriculum is not None:
@@ -460,7 +463,7 @@ def run(args: argparse.Namespace) -> int:
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",
              run_id, run_dir, cfg.method, cfg.curriculum or cfg.envs, cfg.frames, cfg.num_envs, cfg.rollout_len)
     try:
-        trainer = Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard)
+        trainer = Trainer(cfg, run_id, args.resume, tensorboard=not args.no_tensorboard, progress=args.progress)
     except ValueError as exc:  # a checkpoint that cannot be resumed (vocabulary, published agent): say why
         raise UsageError(str(exc)) from None
     return trainer.run()

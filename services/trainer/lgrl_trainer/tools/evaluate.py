@@ -52,6 +52,7 @@ from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.async_planning import PlanPipe
 from lgrl_trainer.planning.interface import Planner
 from lgrl_trainer.runs.episodes import ActionRequest, Agent, EpisodeResult, episode_steps, run_episode
+from lgrl_trainer.runs.progress import ProgressBar, add_progress_argument, wanted
 from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable, check_run_dir
 
 log = logging.getLogger(__name__)
@@ -99,6 +100,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--greedy", dest="greedy", action="store_true", default=False, help="policy: most likely action")
     mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions as in training (default)")
+    add_progress_argument(parser)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -146,11 +148,13 @@ def drive_lanes(
     lanes: int,
     pipe: PlanPipe,
     act: Callable[[list[tuple[int, ActionRequest]]], list[int]],
+    on_episode: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
     """Episodes in `lanes` at once (`begin(lane, seed)` gives an episode_steps generator; a lane
     whose episode ends begins the next seed). Every episode that has its answer acts, all of them
     in one `act` call; the requests of the others go to the planner in one batch per round; the
-    loop waits on the planner only when no episode can act. Results in seed order."""
+    loop waits on the planner only when no episode can act. Results in seed order; `on_episode`
+    is called with each as it ends."""
     gens: dict[int, Generator] = {}
     items: dict[int, object] = {}  # lane -> the ActionRequest or PlanRequest its episode waits on
     unsent: list[int] = []
@@ -172,6 +176,8 @@ def drive_lanes(
             put(lane, gens[lane].send(value))
         except StopIteration as end:
             results.append(end.value)
+            if on_episode is not None:
+                on_episode(end.value)
             start(lane)
 
     for lane in range(lanes):
@@ -210,21 +216,24 @@ def evaluate_env(
     lanes: int = 1,
     agent_factory: Callable[[], Agent] | None = None,
     pipe: PlanPipe | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
 ) -> EvalSummary:
     """Episodes seed .. seed+episodes-1 one at a time, or with `lanes` > 1 that many at once
-    (`agent_factory` gives each lane its agent; `pipe` takes the planner requests)."""
+    (`agent_factory` gives each lane its agent; `pipe` takes the planner requests). `on_episode`
+    is called with each episode's result as it ends (the progress bar)."""
     start = time.perf_counter()
     if lanes > 1:
         if agent_factory is None or pipe is None:
             raise ValueError("lanes > 1 needs an agent_factory (one agent per lane) and a PlanPipe")
-        results = _lanes_of_agents(env_id, episodes, seed, observability, agent_factory, pipe, backend, lanes)
+        results = _lanes_of_agents(env_id, episodes, seed, observability, agent_factory, pipe, backend, lanes, on_episode)
     else:
         env, tracker = _episode_env(env_id, observability)
         try:
-            results = [
-                run_episode(env, s, agent, tracker, planner, run_id=f"eval-{observability}", backend=backend)
-                for s in range(seed, seed + episodes)
-            ]
+            results = []
+            for s in range(seed, seed + episodes):
+                results.append(run_episode(env, s, agent, tracker, planner, run_id=f"eval-{observability}", backend=backend))
+                if on_episode is not None:
+                    on_episode(results[-1])
         finally:
             env.close()
     wall = time.perf_counter() - start
@@ -232,7 +241,8 @@ def evaluate_env(
 
 
 def _lanes_of_agents(env_id: str, episodes: int, seed: int, observability: str, agent_factory: Callable[[], Agent],
-                     pipe: PlanPipe, backend: str | None, lanes: int) -> list[EpisodeResult]:
+                     pipe: PlanPipe, backend: str | None, lanes: int,
+                     on_episode: Callable[[EpisodeResult], None] | None = None) -> list[EpisodeResult]:
     n = min(lanes, episodes)
     envs, trackers = map(list, zip(*(_episode_env(env_id, observability) for _ in range(n))))
     agents = [agent_factory() for _ in range(n)]
@@ -245,7 +255,7 @@ def _lanes_of_agents(env_id: str, episodes: int, seed: int, observability: str, 
         return [agents[lane].act(envs[lane], *item) for lane, item in acting]
 
     try:
-        return drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act)
+        return drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act, on_episode)
     finally:
         for env in envs:
             env.close()
@@ -260,6 +270,7 @@ def evaluate_env_batched(
     planner: Planner | PlanPipe,
     backend: str | None = None,
     slots: int = 32,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
 ) -> EvalSummary:
     """`evaluate_env` for a BatchedPolicy: `slots` episodes at once, one policy forward per
     round for all that have their subgoals (drive_lanes); a slot whose episode ends starts the
@@ -280,7 +291,7 @@ def evaluate_env_batched(
 
     start_t = time.perf_counter()
     try:
-        results = drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act)
+        results = drive_lanes(begin, iter(range(seed, seed + episodes)), n, pipe, act, on_episode)
     finally:
         if pipe is not planner:
             pipe.close()
@@ -365,27 +376,50 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
     return env_ids, lanes
 
 
+class _EpisodeBar:
+    """The eval's progress bar: episodes of all envs; the current env and its success so far."""
+
+    def __init__(self, total: int) -> None:
+        self.bar = ProgressBar(total, "episodes", "episodes/s", description="eval")
+        self.env_id, self.done, self.wins = "", 0, 0
+
+    def start_env(self, env_id: str) -> None:
+        self.env_id, self.done, self.wins = env_id, 0, 0
+        self.bar.advance(0, info=env_id)
+
+    def episode(self, result: EpisodeResult) -> None:
+        self.done, self.wins = self.done + 1, self.wins + result.success
+        self.bar.advance(1, info=f"{self.env_id} success {self.wins / self.done:.3f}")
+
+
 def run(args: argparse.Namespace) -> int:
     env_ids, lanes = check_args(args)
     planner = make_planner(args.planner_url)
     pipe = make_pipe(args.planner_url) if (lanes > 1 or args.batch > 1) else None
+    bar = _EpisodeBar(len(env_ids) * args.episodes) if wanted(getattr(args, "progress", None)) else None
+    on_episode = bar.episode if bar is not None else None
     summaries = []
     try:
         for env_id in env_ids:
+            if bar is not None:
+                bar.start_env(env_id)
             if args.batch > 1:
                 from lgrl_trainer.runs.policy_agent import BatchedPolicy
 
                 policy = BatchedPolicy(args.checkpoint, min(args.batch, args.episodes), greedy=args.greedy, seed=args.seed)
                 summary = evaluate_env_batched(env_id, args.episodes, args.seed, args.observability, policy, pipe,
-                                               backend=args.backend, slots=args.batch)
+                                               backend=args.backend, slots=args.batch, on_episode=on_episode)
             else:
                 agent = make_agent(args, args.observability)
                 summary = evaluate_env(env_id, args.episodes, args.seed, args.observability, agent, planner,
                                        backend=args.backend, agent_name="policy" if args.checkpoint else args.agent,
-                                       lanes=lanes, agent_factory=lambda: make_agent(args, args.observability), pipe=pipe)
+                                       lanes=lanes, agent_factory=lambda: make_agent(args, args.observability), pipe=pipe,
+                                       on_episode=on_episode)
             log.info("%s %s: success %.3f, avg steps %.2f", env_id, args.observability, summary.success_rate, summary.avg_steps)
             summaries.append(summary)
     finally:
+        if bar is not None:
+            bar.bar.close()
         planner.close()
         if pipe is not None:
             pipe.close()
