@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from lgrl_trainer.tools.ray_tasks import RayTasks
@@ -84,3 +86,48 @@ def test_a_small_sweep_on_the_cluster_lands_in_the_same_layout_and_resumes(tmp_p
 
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "done, skipped" in again.stderr and "Ray cluster at" not in again.stderr
+
+
+_DRIVER_SCRIPT = """
+import sys, time
+from pathlib import Path
+from lgrl_trainer.tools.ray_tasks import RayTasks
+
+tmp = Path(sys.argv[2])
+
+class Long:
+    label, done, ready, log_file = "long", False, True, tmp / "long.log"
+    def prepare(self): pass
+    def finished(self, returncode, wall_s): (tmp / "finished").write_text(str(returncode))
+    def argv(self, planner_url):
+        # Stands in for a trainer: runs for minutes, and on SIGTERM notes it and exits 143.
+        code = ("import signal, sys, time, pathlib; p = pathlib.Path(sys.argv[1]); "
+                "signal.signal(signal.SIGTERM, lambda *a: (p.joinpath('got-sigterm').write_text('x'), sys.exit(143))); "
+                "p.joinpath('started').write_text('x'); time.sleep(600)")
+        return [sys.executable, "-c", code, str(tmp)]
+
+with RayTasks(1, address=sys.argv[1]) as runner:
+    runner.run([Long()], "http://unused")
+"""
+
+
+def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path, ray_cluster: str) -> None:
+    script = tmp_path / "driver.py"
+    script.write_text(_DRIVER_SCRIPT)
+    driver = subprocess.Popen([sys.executable, str(script), ray_cluster, str(tmp_path)], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "started").exists():
+            assert driver.poll() is None and time.monotonic() < deadline, driver.stderr.read() if driver.poll() is not None else "no start"
+            time.sleep(0.2)
+        driver.send_signal(signal.SIGTERM)
+        # The task's command gets SIGTERM at once (a trainer then checkpoints), not when it ends.
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "got-sigterm").exists():
+            assert time.monotonic() < deadline, "the running command never got SIGTERM"
+            time.sleep(0.2)
+        assert driver.wait(timeout=60) != 0
+        assert (tmp_path / "finished").read_text() == "130"
+    finally:
+        if driver.poll() is None:
+            driver.kill()

@@ -65,6 +65,18 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+def _wait_interruptibly(proc: subprocess.Popen) -> int:
+    """proc.wait() in short slices. Ray's cancel raises KeyboardInterrupt in the task's thread as
+    an asynchronous exception, which Python delivers only between bytecodes: a thread blocked in
+    one waitpid() for a training of hours would never see it, and the cancel would wait for the
+    whole run."""
+    while True:
+        try:
+            return proc.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def run_command(argv: list[str], log_file: str, cwd: str) -> tuple[int, float]:
     """Run one command to its end, output appended to log_file: (exit code, wall seconds).
 
@@ -78,7 +90,7 @@ def run_command(argv: list[str], log_file: str, cwd: str) -> tuple[int, float]:
         out.flush()
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, preexec_fn=_die_with_parent)
     try:
-        return proc.wait(), time.monotonic() - t0
+        return _wait_interruptibly(proc), time.monotonic() - t0
     except KeyboardInterrupt:
         proc.send_signal(signal.SIGTERM)
         try:
