@@ -129,9 +129,9 @@ exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 2
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
 	$(EXP) robustness
-# The same on UnlockPickup with the agent of `make unlockpickup-frames` (runs/unlockpickup/lgrl).
+# The same on UnlockPickup with the agent of `make unlockpickup-frames` (results/agents/unlockpickup/lgrl-s1).
 exp-robustness-unlockpickup: install   # 4 x 1000 episodes on UnlockPickup
-	$(EXP) robustness --checkpoint runs/unlockpickup/lgrl --env UnlockPickup
+	$(EXP) robustness --checkpoint results/agents/unlockpickup/lgrl-s1 --env UnlockPickup
 exp-table: install
 	$(EXP) table
 experiments: exp-keycorridor exp-robustness exp-convergence
