@@ -283,7 +283,7 @@ def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pyt
     assert [c.split("--run-dir ")[1].split()[0] for c in trains] == [
         str(agents / n) for n in ("lgrl-s1", "lgrl-s2", "lgrl-s3", "base-s1", "reasoning-only-s1", "no-guidance-s1")]
     for c in trains:
-        assert "--curriculum GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3,KeyCorridorS4R3,KeyCorridorS5R3" in c
+        assert "--curriculum GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3 " in c
         assert "--lr 1e-3 --text-fusion film --entropy-coef-env GoToDoor=0.001,GoToObject=0.001 --curriculum-rehearsal 0.25" in c
         assert "UnlockPickup" not in c and "GoToObj " not in c
     evals = [c for c in out if " eval " in c]

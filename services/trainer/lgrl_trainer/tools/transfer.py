@@ -15,7 +15,8 @@ results/keycorridor/diagnosis.md found to hold the agents back, and nothing else
   everywhere KeyCorridorS3R1's closed doors are never tried;
 - rehearsal (`--curriculum-rehearsal 0.25`): a quarter of the slots keep playing the stages
   already left, so the GoTo stages' `done` is not forgotten on the KeyCorridor stages;
-- the paper's "S3R3 -> larger": S4R3 and S5R3 after S3R3, rooms closer to UnlockPickup's;
+- the paper's curriculum as it is: S4R3 and S5R3 after S3R3 were tried, learned nothing in 1M
+  frames on S4R3 and took S3R3 from 0.94 down to 0.35 and 0.09 (results/keycorridor/diagnosis.md);
 - the split text layout (the trainer's default) and a 1M-frame stage budget.
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
@@ -46,8 +47,7 @@ log = logging.getLogger(__name__)
 
 EXPERIMENT = "keycorridor-tuned"
 PROTOCOL = "ours (tuned)"
-STAGES = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3",
-          "KeyCorridorS4R3", "KeyCorridorS5R3")
+STAGES = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3")
 TRAIN_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", "GoToDoor=0.001,GoToObject=0.001",
               "--curriculum-rehearsal", "0.25", "--text-layout", "split", "--curriculum-stage-frames", "1000000",
               "--no-tensorboard")
