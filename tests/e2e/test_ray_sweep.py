@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from lgrl_trainer.tools.ray_tasks import RayTasks
 
 DRIVER = [sys.executable, "-m", "lgrl_trainer.experiments", "--log-level", "INFO"]
@@ -106,15 +108,17 @@ class Long:
                 "p.joinpath('started').write_text('x'); time.sleep(600)")
         return [sys.executable, "-c", code, str(tmp)]
 
-with RayTasks(1, address=sys.argv[1]) as runner:
+with RayTasks(1, address=sys.argv[1] or None) as runner:
     runner.run([Long()], "http://unused")
 """
 
 
-def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path, ray_cluster: str) -> None:
+@pytest.mark.parametrize("where", ["cluster", "local"])
+def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path, ray_cluster: str, where: str) -> None:
     script = tmp_path / "driver.py"
     script.write_text(_DRIVER_SCRIPT)
-    driver = subprocess.Popen([sys.executable, str(script), ray_cluster, str(tmp_path)], stderr=subprocess.PIPE, text=True)
+    address = ray_cluster if where == "cluster" else ""  # local: the driver's own Ray instance
+    driver = subprocess.Popen([sys.executable, str(script), address, str(tmp_path)], stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
         while not (tmp_path / "started").exists():
@@ -131,3 +135,4 @@ def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path,
     finally:
         if driver.poll() is None:
             driver.kill()
+

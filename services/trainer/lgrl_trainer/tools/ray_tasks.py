@@ -198,9 +198,7 @@ class RayTasks:
                         log.info("%s finished in %.0f s", task.label, wall_s)
         except KeyboardInterrupt:
             log.warning("interrupted: stopping %d running task(s); rerun the same command to resume", len(running))
-            for ref in running:
-                ray.cancel(ref)
-            ray.wait(list(running), num_returns=len(running), timeout=STOP_GRACE_S + 15)
+            self._cancel(ray, list(running))
             for ref, (task, t0) in running.items():
                 task.finished(130, time.monotonic() - t0)
             raise
@@ -209,6 +207,13 @@ class RayTasks:
             # rate); ray.init's own exit hook stops a local instance when the driver exits.
             signal.signal(signal.SIGTERM, previous)
         return failed
+
+    def _cancel(self, ray: Any, refs: list[Any]) -> None:
+        """Ray's cancel, which run_command turns into one SIGTERM to its command (a trainer then
+        checkpoints) and a wait for the command's exit."""
+        for ref in refs:
+            ray.cancel(ref)
+        ray.wait(refs, num_returns=len(refs), timeout=STOP_GRACE_S + 15)
 
     def _submit(self, remote: Any, task: Task, planner_url: str) -> Any:
         task.prepare()
