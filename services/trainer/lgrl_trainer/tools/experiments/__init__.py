@@ -12,7 +12,7 @@ whose JSON exists are skipped. Each command starts its own `lgrl-planner serve` 
 free port, data under the runs dir) and stops it at the end. Weights and logs of the runs live
 under `runs/<experiment>/` (not committed); what is published goes to `results/<experiment>/`.
 `--publish-only` (keycorridor, convergence) publishes the runs as they stand, finished or not,
-without training or evaluating: interim results of an experiment that spans sessions.
+without training or evaluating: interim results of an experiment that runs for days.
 
 Trainings and evaluations run as Ray tasks (lgrl_trainer.tools.ray_tasks): a local Ray instance, or a
 running cluster with `--ray-address ADDRESS` (then `--planner-url` names a planner the cluster's

@@ -22,7 +22,7 @@ def convergence_runs(s: Settings) -> list[TrainRun]:
 # The mixed task's envs, each evaluated on its own once a run is trained: the log's rolling
 # success is over the episodes of both, most of them GoToObject's (3 envs in 4, shorter episodes).
 MIXED_EVAL_ENVS: dict[str, str] = {"UnlockPickup": resolve_env_id("UnlockPickup"), "GoToObject": resolve_env_id("GoToObject")}
-# They are new with the fifth session, so they use the batched evaluator from the start (its
+# They came after the Table 2 evaluations, so they use the batched evaluator from the start (its
 # figures do not depend on the batch; the Table 2 ones were made one episode at a time).
 MIXED_EVAL_BATCH = 32
 
