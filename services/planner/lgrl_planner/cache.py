@@ -282,6 +282,7 @@ class AnswerCache(AnswerStore):
         retry_s: float = 5.0,
         health: StoreHealth | None = None,
     ) -> None:
+        super().__init__()
         self.directory = directory
         self.ttl_s = ttl_s
         self.size_limit_bytes = size_limit_bytes
@@ -296,11 +297,9 @@ class AnswerCache(AnswerStore):
         self._disk()
         self._memory = _MemoryTier(memory_entries)
         self._writer = _DiskWriter(self._write_batch)
-        self._inflight: dict[str, asyncio.Future[CachedAnswer | None]] = {}
         self._owner = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.hits = 0
         self.misses = 0
-        self.singleflight_waits = 0
 
     def _expiry(self) -> float | None:
         return None if self.ttl_s is None else time.time() + self.ttl_s
@@ -415,45 +414,7 @@ class AnswerCache(AnswerStore):
     async def aclose(self) -> None:
         self.close()
 
-    async def single_flight(
-        self,
-        key: str,
-        compute: Callable[[], Awaitable[CachedAnswer | None]],
-        *,
-        deadline: float,
-        across_processes: bool = True,
-    ) -> tuple[CachedAnswer | None, bool]:
-        """(answer, shared): compute once per key across callers and (with `across_processes`)
-        processes.
-
-        `compute` returns the answer to share, or None when it has none worth caching (its
-        caller then answers from its own result). `shared` is True when this caller reused
-        another's answer. `deadline` is a time.monotonic() value.
-        """
-        pending = self._inflight.get(key)
-        if pending is not None:
-            self.singleflight_waits += 1
-            answer = await asyncio.shield(pending)
-            if answer is not None:
-                return answer, True
-            # the owner had nothing cacheable: this caller computes its own.
-            return await compute(), False
-        future: asyncio.Future[CachedAnswer | None] = asyncio.get_running_loop().create_future()
-        self._inflight[key] = future
-        try:
-            if across_processes:
-                answer, shared = await self._across_processes(key, compute, deadline)
-            else:
-                answer, shared = await compute(), False
-            future.set_result(answer)
-            return answer, shared
-        except BaseException:
-            future.set_result(None)  # waiters fall back to their own call
-            raise
-        finally:
-            del self._inflight[key]
-
-    async def _across_processes(
+    async def _single_flight_across(
         self, key: str, compute: Callable[[], Awaitable[CachedAnswer | None]], deadline: float
     ) -> tuple[CachedAnswer | None, bool]:
         cache = self._disk()

@@ -301,6 +301,19 @@ def page_query(
     return sql, (*args, limit + 1)
 
 
+def page_of(rows: Sequence[Any], limit: int, to_trace: Callable[[Any], Trace]) -> TracePage:
+    """The TracePage of `page_query`'s rows: the first `limit` of them, and a cursor when the
+    extra row says there is another page."""
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return TracePage(traces=[to_trace(r) for r in rows], next_cursor=encode_cursor(rows[-1]["seq"]) if more else None)
+
+
+# `TraceBackend.runs`, the same SQL for SQLite and Postgres.
+RUNS_SQL = ("SELECT run_id, COUNT(*) AS decisions, SUM(cached) AS cached, COUNT(DISTINCT episode_id) AS episodes,"
+            " MIN(ts) AS first_seen, MAX(ts) AS last_seen FROM traces GROUP BY run_id ORDER BY last_seen DESC")
+
+
 def decode_cursor(cursor: str) -> int:
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
@@ -552,22 +565,12 @@ class TraceStore(TraceBackend):
         self.flush()
         sql, args = page_query(_SELECT, "?", run_id=run_id, episode_id=episode_id, backend=backend, cached=cached,
                                cursor=cursor, limit=limit)
-        rows = self._reader().execute(sql, args).fetchall()
-        more = len(rows) > limit
-        rows = rows[:limit]
-        return TracePage(
-            traces=[self._to_trace(r) for r in rows],
-            next_cursor=encode_cursor(rows[-1]["seq"]) if more else None,
-        )
+        return page_of(self._reader().execute(sql, args).fetchall(), limit, self._to_trace)
 
     @_reads
     def runs(self) -> list[RunSummary]:
         self.flush()
-        rows = self._reader().execute(
-            "SELECT run_id, COUNT(*) AS decisions, SUM(cached) AS cached, COUNT(DISTINCT episode_id) AS episodes,"
-            " MIN(ts) AS first_seen, MAX(ts) AS last_seen FROM traces GROUP BY run_id ORDER BY last_seen DESC"
-        ).fetchall()
-        return [RunSummary(**dict(r)) for r in rows]
+        return [RunSummary(**dict(r)) for r in self._reader().execute(RUNS_SQL).fetchall()]
 
     @_reads
     def count(self) -> int:

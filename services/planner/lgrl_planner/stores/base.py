@@ -14,6 +14,7 @@ The caller gets one from stores.open_cache / stores.open_traces and never import
 from __future__ import annotations
 
 import abc
+import asyncio
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import Future
 from typing import TYPE_CHECKING
@@ -42,7 +43,10 @@ class AnswerStore(abc.ABC):
         """Cache an answer. durable: readable by every process and replica when this returns
         (what the single-flight lease needs); else within milliseconds, in the background."""
 
-    @abc.abstractmethod
+    def __init__(self) -> None:
+        self._inflight: dict[str, asyncio.Future[CachedAnswer | None]] = {}
+        self.singleflight_waits = 0
+
     async def single_flight(
         self,
         key: str,
@@ -52,7 +56,40 @@ class AnswerStore(abc.ABC):
         across_processes: bool = True,
     ) -> tuple[CachedAnswer | None, bool]:
         """(answer, shared): compute once per key across callers and, with across_processes,
-        every process sharing the store. deadline: a time.monotonic() value."""
+        every process sharing the store. deadline: a time.monotonic() value.
+
+        `compute` returns the answer to share, or None when it has none worth caching (its
+        caller then answers from its own result). `shared` is True when this caller reused
+        another's answer. Callers in this process wait on one future per key; the first of
+        them goes on to `_single_flight_across`, the store's own lease between processes."""
+        pending = self._inflight.get(key)
+        if pending is not None:
+            self.singleflight_waits += 1
+            answer = await asyncio.shield(pending)
+            if answer is not None:
+                return answer, True
+            return await compute(), False  # the owner had nothing cacheable: compute our own
+        future: asyncio.Future[CachedAnswer | None] = asyncio.get_running_loop().create_future()
+        self._inflight[key] = future
+        try:
+            if across_processes:
+                answer, shared = await self._single_flight_across(key, compute, deadline)
+            else:
+                answer, shared = await compute(), False
+            future.set_result(answer)
+            return answer, shared
+        except BaseException:
+            future.set_result(None)  # waiters fall back to their own call
+            raise
+        finally:
+            del self._inflight[key]
+
+    @abc.abstractmethod
+    async def _single_flight_across(
+        self, key: str, compute: Callable[[], Awaitable[CachedAnswer | None]], deadline: float
+    ) -> tuple[CachedAnswer | None, bool]:
+        """One caller per key among the processes (or replicas) sharing the store computes;
+        the others wait for its stored answer until `deadline` (SingleFlightTimeout past it)."""
 
     @abc.abstractmethod
     async def astats(self) -> CacheStats: ...

@@ -47,13 +47,14 @@ from lgrl_planner.trace_codec import KnownContexts
 from lgrl_planner.traces import (
     _COLUMNS,
     CONTEXT_MARGIN_S,
+    RUNS_SQL,
     RunSummary,
     Trace,
     TracePage,
     TraceRecord,
     TraceStoreUnavailable,
+    page_of,
     page_query,
-    encode_cursor,
     row_to_trace,
 )
 
@@ -421,19 +422,12 @@ class PostgresTraceStore(TraceBackend):
         self.flush()
         sql, args = page_query(_SELECT, "%s", run_id=run_id, episode_id=episode_id, backend=backend, cached=cached,
                                cursor=cursor, limit=limit)
-        rows = self._reader().execute(sql, args).fetchall()
-        more = len(rows) > limit
-        rows = rows[:limit]
-        return TracePage(traces=[row_to_trace(_read_row(dict(r))) for r in rows], next_cursor=encode_cursor(rows[-1]["seq"]) if more else None)
+        return page_of(self._reader().execute(sql, args).fetchall(), limit, lambda r: row_to_trace(_read_row(dict(r))))
 
     @_reads
     def runs(self) -> list[RunSummary]:
         self.flush()
-        rows = self._reader().execute(
-            "SELECT run_id, COUNT(*) AS decisions, SUM(cached) AS cached, COUNT(DISTINCT episode_id) AS episodes,"
-            " MIN(ts) AS first_seen, MAX(ts) AS last_seen FROM traces GROUP BY run_id ORDER BY last_seen DESC"
-        ).fetchall()
-        return [RunSummary(**r) for r in rows]
+        return [RunSummary(**r) for r in self._reader().execute(RUNS_SQL).fetchall()]
 
     @_reads
     def count(self) -> int:

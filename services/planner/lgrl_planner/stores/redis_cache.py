@@ -66,6 +66,7 @@ _WRITE_QUEUE_MAX = 10_000  # background writes waiting for Redis; past it they a
 
 class RedisAnswerCache(AnswerStore):
     def __init__(self, url: str, settings: Settings, *, health: StoreHealth | None = None) -> None:
+        super().__init__()
         self.url = url
         self.display_url = redact_url(url)
         self.ttl_s = settings.cache_ttl_s
@@ -84,7 +85,6 @@ class RedisAnswerCache(AnswerStore):
         )
         self._release = self._redis.register_script(_RELEASE)
         self._memory = _MemoryTier(settings.cache_memory_entries)
-        self._inflight: dict[str, asyncio.Future[CachedAnswer | None]] = {}
         self._owner = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self._down_until = 0.0
         self._schema_checked = False
@@ -93,7 +93,6 @@ class RedisAnswerCache(AnswerStore):
         self._since_trim = 0
         self.hits = 0
         self.misses = 0
-        self.singleflight_waits = 0
 
     # --- the connection ---------------------------------------------------------------------
     def _up(self) -> bool:
@@ -227,37 +226,7 @@ class RedisAnswerCache(AnswerStore):
             await self._writes.join()
 
     # --- single-flight ----------------------------------------------------------------------
-    async def single_flight(
-        self,
-        key: str,
-        compute: Callable[[], Awaitable[CachedAnswer | None]],
-        *,
-        deadline: float,
-        across_processes: bool = True,
-    ) -> tuple[CachedAnswer | None, bool]:
-        pending = self._inflight.get(key)
-        if pending is not None:
-            self.singleflight_waits += 1
-            answer = await asyncio.shield(pending)
-            if answer is not None:
-                return answer, True
-            return await compute(), False  # the owner had nothing cacheable: compute our own
-        future: asyncio.Future[CachedAnswer | None] = asyncio.get_running_loop().create_future()
-        self._inflight[key] = future
-        try:
-            if across_processes:
-                answer, shared = await self._across_replicas(key, compute, deadline)
-            else:
-                answer, shared = await compute(), False
-            future.set_result(answer)
-            return answer, shared
-        except BaseException:
-            future.set_result(None)  # waiters fall back to their own call
-            raise
-        finally:
-            del self._inflight[key]
-
-    async def _across_replicas(
+    async def _single_flight_across(
         self, key: str, compute: Callable[[], Awaitable[CachedAnswer | None]], deadline: float
     ) -> tuple[CachedAnswer | None, bool]:
         lease, token = _LEASE + key, f"{self._owner}-{uuid.uuid4().hex[:8]}"
