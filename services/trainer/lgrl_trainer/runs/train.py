@@ -66,13 +66,13 @@ def _floats(value: str) -> list[float]:
 def _env_floats(value: str) -> dict[str, float]:
     out = {}
     for item in _csv(value):
-        name, sep, number = item.partition("=")
+        name, _, number = (part.strip() for part in item.partition("="))
         try:
-            out[name.strip()] = float(number)
+            if not name:
+                raise ValueError
+            out[name] = float(number)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}") from None
-        if not sep or not name.strip():
-            raise argparse.ArgumentTypeError(f"expected ENV=NUMBER, got {item!r}")
     return out
 
 
