@@ -75,7 +75,13 @@ def main() -> int:
         lines.append(f"| +{args.delay_ms} ms | {s} | {v['frames_trained']:,} | {fmt(v['frames_to_0.9'])} | "
                      f"{v['final_rolling_success']:.3f} | {v['planner_late']:,} / {v['planner_requests']:,} | {v['planner_standby_episodes']:,} |")
     lines += ["", f"Loopback spread {lo:,}-{hi:,} frames. Every delayed run within it (at or below {hi:,}): "
-              f"{'yes' if summary['passes'] else 'no'}{'' if done else ' (runs not finished yet)'}.", ""]
+              f"{'yes' if summary['passes'] else 'no'}.", ""]
+    if not done:  # frames to 0.9 is the first crossing: training on cannot move a run that has one
+        reached = all(v["frames_to_0.9"] is not None for v in delayed.values())
+        lines += [f"The delayed runs stopped before their 2M-frame budget "
+                  f"({min(v['frames_trained'] for v in delayed.values()):,}-{max(v['frames_trained'] for v in delayed.values()):,} frames)"
+                  + (f", each after it had reached {THRESHOLD}; frames to {THRESHOLD} is the first crossing, so more "
+                     "training cannot change the check." if reached else "; a run that has not reached 0.9 yet is undecided."), ""]
     (args.out / "summary.md").write_text("\n".join(lines))
     for metric, name in (("charts/success_rate", "success"), ("charts/return", "return")):
         subprocess.run([sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING", "plot",
