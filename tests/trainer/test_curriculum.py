@@ -8,9 +8,9 @@ import gymnasium as gym
 import minigrid  # noqa: F401
 import pytest
 
-from lgrl_trainer.rl.config import ENV_ALIASES, resolve_env_id
+from lgrl_trainer.rl.config import ENV_ALIASES, TrainConfig, resolve_env_id
 from lgrl_trainer.rl.vec_env import Episode, assign_env_ids
-from lgrl_trainer.runs.curriculum import Curriculum
+from lgrl_trainer.runs.curriculum import DEFICIT_FLOOR, Curriculum
 
 
 def _eps(env_id: str, successes: list[bool]) -> list[Episode]:
@@ -102,6 +102,35 @@ def test_rehearsal_spreads_its_share_over_the_stages_already_left() -> None:
     assert cur.slot_env_ids(64, 0.0) == [resolve_env_id("KeyCorridorS3R1")] * 64
 
 
+def test_deficit_weights_are_the_distance_below_the_threshold_with_a_floor() -> None:
+    stages = ["GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3"]
+    cur = Curriculum(stages, threshold=0.95, window=1, stage=4)
+    door, obj, r1, r2 = (resolve_env_id(s) for s in stages[:4])
+    weights = cur.deficit_weights({door: 0.99, obj: 0.6, r1: 1.0, r2: 0.9, cur.env_id: 0.5})
+    assert weights == pytest.approx({door: DEFICIT_FLOOR, obj: 0.35, r1: DEFICIT_FLOOR, r2: 0.05})
+    # 16 rehearsal slots of 64 in proportion to 0.02 : 0.35 : 0.02 : 0.05: exact shares 0.727,
+    # 12.727, 0.727, 1.818 and 48 for the stage itself; floors 0, 12, 0, 1, 48, each stage at least
+    # one (63 slots), and the last slot to the largest remainder (S3R2's 0.818).
+    counts = Counter(cur.slot_env_ids(64, 0.25, weights))
+    assert counts == {door: 1, obj: 12, r1: 1, r2: 2, cur.env_id: 48}
+
+
+def test_deficit_weights_of_stages_without_a_rate_are_even() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject", "KeyCorridorS3R1"], threshold=0.9, stage=2)
+    weights = cur.deficit_weights({})  # a resumed run: every window empty
+    assert weights == {resolve_env_id("GoToDoor"): 0.9, resolve_env_id("GoToObject"): 0.9}
+    assert cur.slot_env_ids(64, 0.25, weights) == cur.slot_env_ids(64, 0.25)
+
+
+@pytest.mark.parametrize("share,weighting,message", [
+    (0.25, "by-need", "weighting must be one of even, deficit"),
+    (0.0, "deficit", "needs a --curriculum-rehearsal share above 0"),
+])
+def test_bad_rehearsal_weightings_are_rejected(share: float, weighting: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(curriculum=["GoToDoor", "GoToObject"], curriculum_rehearsal=share, curriculum_rehearsal_weighting=weighting)
+
+
 def test_rehearsal_episodes_never_promote_a_stage() -> None:
     cur = Curriculum(["GoToDoor", "GoToObject", "KeyCorridorS3R1"], threshold=0.5, window=2)
     cur.record(_eps(cur.env_id, [True, True]))
@@ -115,3 +144,27 @@ def test_bad_rehearsal_shares_are_rejected(share: float) -> None:
     cur = Curriculum(["GoToDoor", "GoToObject"])
     with pytest.raises(ValueError, match="rehearsal share"):
         cur.slot_env_ids(8, share)
+
+
+def test_the_trainer_reweighs_deficit_rehearsal_every_fifty_updates(tmp_path) -> None:
+    from lgrl_trainer.runs import train
+
+    stages = ["GoToDoor", "GoToObject", "KeyCorridorS3R1"]
+    cfg = TrainConfig(curriculum=stages, curriculum_threshold=0.9, curriculum_rehearsal=0.5,
+                      curriculum_rehearsal_weighting="deficit", num_envs=8, rollout_len=32, run_dir=str(tmp_path / "run"))
+    (tmp_path / "run").mkdir()
+    trainer = train.Trainer(cfg, "run-test", resume=False, tensorboard=False, progress=False)
+    try:
+        trainer.curriculum.stage = 2
+        door, obj, r1 = (resolve_env_id(s) for s in stages)
+        even = trainer.slot_env_ids()  # no window holds enough episodes yet: 2 and 2
+        assert Counter(even) == {door: 2, obj: 2, r1: 4}
+        trainer.recent_by_env[door].extend(_eps(door, [True] * train.MIN_EPISODES_TO_WEIGH))
+        trainer.recent_by_env[obj].extend(_eps(obj, [False] * train.MIN_EPISODES_TO_WEIGH))
+        trainer.state.update = train.REWEIGH_EVERY_UPDATES - 1
+        assert trainer._reweigh(even) is even  # not due yet
+        trainer.state.update = train.REWEIGH_EVERY_UPDATES
+        # weights 0.02 : 0.9 for 4 slots: GoToDoor keeps its one, GoToObject takes the other three
+        assert Counter(trainer._reweigh(even)) == {door: 1, obj: 3, r1: 4}
+    finally:
+        trainer.runlog.close()

@@ -78,20 +78,25 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
     assert b"success" in ev.stdout
 
 
-def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("weighting", ["even", "deficit"])
+def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Path, weighting: str) -> None:
     # The stage budget promotes GoToDoor after the first update; from then on half of the 8
-    # slots keep playing it, and each stage is logged on its own window.
+    # slots keep playing it (with one stage left, both weightings give it all of them), and each
+    # stage is logged on its own window.
     run_dir = tmp_path / "rehearsal"
     common = ["--curriculum", "GoToDoor,GoToObject", "--curriculum-stage-frames", "512", "--curriculum-rehearsal", "0.5",
+              "--curriculum-rehearsal-weighting", weighting,
               "--entropy-coef-env", "GoToDoor=0.001", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--no-concurrent", "--save-every", "1",
               "--run-dir", str(run_dir)]
-    _train([*common, "--frames", "2048"], timeout=300)
+    out = _train([*common, "--frames", "2048"], timeout=300)
+    assert b"by frames; slots MiniGrid-GoToDoor-5x5-v0 4, MiniGrid-GoToObject-6x6-N2-v0 4" in out.stderr
     settings = json.loads((run_dir / "run.json").read_text())["settings"]
-    assert settings["curriculum_rehearsal"] == 0.5
+    assert (settings["curriculum_rehearsal"], settings["curriculum_rehearsal_weighting"]) == (0.5, weighting)
     assert settings["ppo"]["entropy_coef_env"] == {"MiniGrid-GoToDoor-5x5-v0": 0.001}
     import torch
 
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["extra"]["curriculum_rehearsal"] == 0.5
+    extra = torch.load(run_dir / "checkpoint.pt", weights_only=False)["extra"]
+    assert (extra["curriculum_rehearsal"], extra["curriculum_rehearsal_weighting"]) == (0.5, weighting)
     door, obj = "env/MiniGrid-GoToDoor-5x5-v0/episodes", "env/MiniGrid-GoToObject-6x6-N2-v0/episodes"
     rows = _rows(run_dir)
     assert [int(r["charts/stage"]) for r in rows] == [1, 1, 1, 1]
@@ -106,6 +111,8 @@ def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Pa
 
 @pytest.mark.parametrize("flags,message", [
     (["--env", "GoToDoor", "--curriculum-rehearsal", "0.3"], b"--curriculum-rehearsal needs a --curriculum"),
+    (["--curriculum", "GoToDoor,GoToObject", "--curriculum-rehearsal-weighting", "deficit"],
+     b"--curriculum-rehearsal-weighting deficit needs a --curriculum-rehearsal share above 0"),
     (["--env", "GoToDoor", "--entropy-coef-env", "GoToObject=0.001"], b"--entropy-coef-env names MiniGrid-GoToObject-6x6-N2-v0, which this run does not play"),
     (["--env", "GoToDoor", "--entropy-coef-env", "GoToDoor"], b"expected ENV=NUMBER, got 'GoToDoor'"),
     (["--env", "GoToDoor", "--entropy-coef-env", "GoToDoor=-1"], b"--entropy-coef-env coefficients must be >= 0"),

@@ -77,12 +77,19 @@ def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -
         raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
 
 
-def check_rehearsal(share: float, stages: int) -> None:
+REHEARSAL_WEIGHTINGS = ("even", "deficit")
+
+
+def check_rehearsal(share: float, stages: int, weighting: str = "even") -> None:
     """The rehearsal share needs a curriculum, and leaves the current stage at least some slots."""
     if not 0.0 <= share < 1.0:
         raise ValueError(f"curriculum rehearsal share must be in [0, 1), got {share}")
     if share > 0 and stages < 2:
         raise ValueError("--curriculum-rehearsal needs a --curriculum of at least two stages")
+    if weighting not in REHEARSAL_WEIGHTINGS:
+        raise ValueError(f"curriculum rehearsal weighting must be one of {', '.join(REHEARSAL_WEIGHTINGS)}, got {weighting!r}")
+    if weighting != "even" and share == 0:
+        raise ValueError(f"--curriculum-rehearsal-weighting {weighting} needs a --curriculum-rehearsal share above 0")
 
 
 @dataclass
@@ -167,6 +174,10 @@ class TrainConfig:
     """share of the vector slots that keep playing the earlier stages after a promotion, spread
     evenly over them (0: every slot plays the current stage). Without it the agent forgets a
     stage once it leaves it: the GoTo stages end on `done`, which no KeyCorridor stage uses."""
+    curriculum_rehearsal_weighting: str = "even"
+    """how the rehearsal slots are shared among the stages left: "even", or "deficit": in
+    proportion to how far each stage's rolling success is below the threshold, re-weighed as the
+    run goes (lgrl_trainer.runs.curriculum.deficit_weights)."""
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
     frames: int = 300_000
@@ -215,7 +226,7 @@ class TrainConfig:
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
-        check_rehearsal(self.curriculum_rehearsal, len(self.curriculum))
+        check_rehearsal(self.curriculum_rehearsal, len(self.curriculum), self.curriculum_rehearsal_weighting)
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

@@ -12,10 +12,14 @@ GoToObj = BabyAI-GoToObj-v0, DoorKey5x5 = MiniGrid-DoorKey-5x5-v0. Full ids pass
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 from lgrl_trainer.rl.config import check_curriculum_numbers, check_rehearsal, resolve_env_id
 from lgrl_trainer.rl.vec_env import Episode, assign_env_ids
+
+
+DEFICIT_FLOOR = 0.02
+"""the smallest rehearsal weight of a stage under the "deficit" weighting (a stage at or above the threshold)."""
 
 
 class Curriculum:
@@ -43,9 +47,10 @@ class Curriculum:
     def env_id(self) -> str:
         return self.stages[self.stage]
 
-    def slot_env_ids(self, num_envs: int, rehearsal: float = 0.0) -> list[str]:
+    def slot_env_ids(self, num_envs: int, rehearsal: float = 0.0, stage_weights: Mapping[str, float] | None = None) -> list[str]:
         """Env id of every vector slot: the current stage, and with `rehearsal` that share of the
-        slots spread evenly over the stages already left (each of them at least one slot).
+        slots over the stages already left (each of them at least one slot): evenly, or in
+        proportion to `stage_weights` (env id -> weight > 0; see `deficit_weights`).
 
         Only the current stage's episodes count towards promotion (`record`), so rehearsal never
         promotes or holds back a stage; it keeps the earlier stages' skills in the gradient.
@@ -54,8 +59,17 @@ class Curriculum:
         if rehearsal == 0.0 or self.stage == 0:
             return [self.env_id] * num_envs
         earlier = self.stages[: self.stage]
-        weights = [rehearsal / len(earlier)] * len(earlier) + [1.0 - rehearsal]
+        w = [stage_weights[e] for e in earlier] if stage_weights is not None else [1.0] * len(earlier)
+        weights = [rehearsal * x / sum(w) for x in w] + [1.0 - rehearsal]
         return assign_env_ids(earlier + [self.env_id], weights, num_envs)
+
+    def deficit_weights(self, success: Mapping[str, float | None]) -> dict[str, float]:
+        """Rehearsal weight of each stage already left: how far its rolling success (`success`,
+        env id -> rate, None while too few episodes) is below the threshold, and at least
+        DEFICIT_FLOOR, so a stage that is kept still keeps its slot and a stage that slips gets
+        the slots back. A stage with no rate yet weighs as one never passed (after a resume every
+        window starts empty, so the slots start out even)."""
+        return {e: max(DEFICIT_FLOOR, self.threshold - (success.get(e) or 0.0)) for e in self.stages[: self.stage]}
 
     @property
     def success_rate(self) -> float:

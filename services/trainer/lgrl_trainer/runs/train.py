@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from lgrl_trainer.rl.buffer import RolloutBuffer
-from lgrl_trainer.rl.config import METHODS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
+from lgrl_trainer.rl.config import METHODS, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig, uses_subgoals
 from lgrl_trainer.rl.model import TEXT_FUSIONS, ACModel
 from lgrl_trainer.rl.ppo import PPO
 from lgrl_trainer.rl.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
@@ -53,6 +53,11 @@ from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable
 log = logging.getLogger(__name__)
 
 EXIT_PLANNER_DOWN = 3
+# The deficit weighting of rehearsal: how often the slots are weighed again (50 updates are
+# 102,400 frames at the default 64 x 32; each change cuts every slot's episode, so not much more
+# often), and how many episodes an env's window needs before its rate counts.
+REWEIGH_EVERY_UPDATES = 50
+MIN_EPISODES_TO_WEIGH = 50
 
 
 def _csv(value: str) -> list[str]:
@@ -88,6 +93,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "on --resume, the run's own unless given)")
     p.add_argument("--curriculum-rehearsal", type=float, default=d.curriculum_rehearsal, metavar="SHARE",
                    help="share of the vector slots that keep playing the earlier stages after a promotion (default 0)")
+    p.add_argument("--curriculum-rehearsal-weighting", choices=REHEARSAL_WEIGHTINGS, default=d.curriculum_rehearsal_weighting,
+                   help="how the rehearsal slots are shared among the stages left: evenly (default), or by each stage's "
+                        "deficit below the threshold, re-weighed every %d updates" % REWEIGH_EVERY_UPDATES)
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
@@ -146,6 +154,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_window=args.curriculum_window,
         curriculum_stage_frames=args.curriculum_stage_frames or 0,
         curriculum_rehearsal=args.curriculum_rehearsal,
+        curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
         method=args.method,
         subgoals=args.subgoals,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
@@ -180,6 +189,13 @@ def _config_from_dict(d: dict) -> TrainConfig:
     model, ppo = ModelConfig(**{"text_layout": LEGACY_TEXT_LAYOUT, **d.pop("model")}), PPOConfig(**d.pop("ppo"))
     d.pop("frames_per_update", None), d.pop("num_updates", None)
     return TrainConfig(model=model, ppo=ppo, **d)
+
+
+def _slot_counts(env_ids: list[str]) -> str:
+    counts: dict[str, int] = {}
+    for e in env_ids:
+        counts[e] = counts.get(e, 0) + 1
+    return ", ".join(f"{e} {n}" for e, n in counts.items())
 
 
 def check_up_front(cfg: TrainConfig) -> None:
@@ -262,8 +278,31 @@ class Trainer:
 
     def slot_env_ids(self) -> list[str]:
         if self.curriculum is not None:
-            return self.curriculum.slot_env_ids(self.cfg.num_envs, self.cfg.curriculum_rehearsal)
+            weights = None
+            if self.cfg.curriculum_rehearsal_weighting == "deficit":
+                weights = self.curriculum.deficit_weights({e: self._env_success(e) for e in self.recent_by_env})
+            return self.curriculum.slot_env_ids(self.cfg.num_envs, self.cfg.curriculum_rehearsal, weights)
         return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
+
+    def _env_success(self, env_id: str) -> float | None:
+        """An env's rolling success, once its window holds enough episodes to weigh it by."""
+        window = self.recent_by_env.get(env_id)
+        if window is None or len(window) < min(MIN_EPISODES_TO_WEIGH, self.cfg.curriculum_window):
+            return None
+        return sum(e.success for e in window) / len(window)
+
+    def _reweigh(self, env_ids: list[str]) -> list[str]:
+        """Under the deficit weighting, the slots again from the stages' current success. A
+        change rebuilds every slot (their episodes end unfinished), hence only every
+        REWEIGH_EVERY_UPDATES updates, and only when the counts move."""
+        if (self.curriculum is None or self.cfg.curriculum_rehearsal_weighting != "deficit"
+                or self.state.update % REWEIGH_EVERY_UPDATES):
+            return env_ids
+        new = self.slot_env_ids()
+        if sorted(new) != sorted(env_ids):
+            log.info("rehearsal slots re-weighed: %s", _slot_counts(new))
+            return new
+        return env_ids
 
     def _collector(self):
         cfg = self.cfg
@@ -291,7 +330,8 @@ class Trainer:
         if self.curriculum is not None:
             self.state.stage = self.curriculum.stage
         save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
-                         "curriculum_rehearsal": self.cfg.curriculum_rehearsal})
+                         "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
+                         "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting})
 
     def run(self) -> int:
         cfg = self.cfg
@@ -341,8 +381,10 @@ class Trainer:
             if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
                 state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
                 env_ids = self.slot_env_ids()
-                log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s", state.stage,
-                         self.curriculum.env_id, state.frames, self.curriculum.promoted_by)
+                log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s; slots %s", state.stage,
+                         self.curriculum.env_id, state.frames, self.curriculum.promoted_by, _slot_counts(env_ids))
+            else:
+                env_ids = self._reweigh(env_ids)
             now = time.perf_counter()
             self.runlog.write(self._row(stats, upd, update_s, now - t_last, now - t_start), cfg.frames)
             t_last = now

@@ -32,6 +32,14 @@ EVAL_BATCH = 32
 SEEDS = (1, 2)
 CURRICULUM_3 = "GoToDoor,GoToObject,KeyCorridorS3R1"
 ENTROPY_GOTO = "GoToDoor=0.001,GoToObject=0.001"
+CURRICULUM_2 = "GoToDoor,GoToObject"
+CURRICULUM_2_EVALS = ("GoToDoor", "GoToObject", "GoToObj")
+CURRICULUM_5 = "GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3"
+CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "UnlockPickup")
+# The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that
+# a change there does not change what a finished diagnostic run was.
+TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-rehearsal", "0.25",
+              "--text-layout", "split", "--curriculum-stage-frames", "1000000")
 CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
@@ -96,6 +104,21 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr3-lgrl-film-entgoto-reh0.1", "entropy", 1_000_000, "--curriculum", CURRICULUM_3, "--method", "lgrl",
        "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "300000",
        "--curriculum-rehearsal", "0.1", evals=CURRICULUM_EVALS, seeds=(1,)),
+    # In the tuned runs GoToObject never reached 0.95 after GoToDoor (0.87-0.90 when its 1M-frame
+    # budget ran out), where alone it passes 0.95 by 450k: the first two stages under the tuned
+    # settings, without rehearsal, and with a lower learning rate.
+    _d("curr2-lgrl-film-entgoto-reh0", "stage2", 700_000, "--curriculum", CURRICULUM_2, "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "1000000",
+       "--curriculum-threshold", "0.95", evals=CURRICULUM_2_EVALS, seeds=(1,)),
+    _d("curr2-lgrl-film-entgoto-reh0.25-lr3e-4", "stage2", 700_000, "--curriculum", CURRICULUM_2, "--method", "lgrl",
+       "--lr", "3e-4", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-stage-frames", "1000000",
+       "--curriculum-threshold", "0.95", "--curriculum-rehearsal", "0.25", evals=CURRICULUM_2_EVALS, seeds=(1,)),
+    # The tuned protocol's whole curriculum with its rehearsal slots given to the stages that slip
+    # (--curriculum-rehearsal-weighting deficit): in the tuned runs GoToObject fell from about 0.88
+    # to 0.6 on its even sixteenth of the slots, and both zero-shot envs need its skill.
+    _d("curr5-tuned-deficit", "rehearsal-weighting", 10_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit",
+       evals=CURRICULUM_5_EVALS, seeds=(1,)),
 )
 
 
