@@ -63,3 +63,27 @@ def test_command_line_takes_any_checkpoint(tmp_path: Path) -> None:
     assert args.checkpoint == tmp_path and args.llm_backend == "deepseek" and args.envs[0] == "MiniGrid-KeyCorridorS3R3-v0"
     m = build_parser().parse_args(["measure", "--modes", "json_schema", "--envs", "GoToObj"])
     assert m.modes == ["json_schema"] and m.envs == ["BabyAI-GoToObj-v0"] and m.full_cell == ["json_schema", "compact"]
+
+
+def test_merge_evals_weights_by_episodes_and_recomputes_the_interval() -> None:
+    from lgrl_trainer.tools.evaluate import wilson_interval
+    from lgrl_trainer.tools.llm_units import merge_evals
+
+    a = {"env": "E", "episodes": 4, "success_rate": 0.75, "avg_steps": 10.0, "avg_steps_success": 8.0,
+         "planner_calls_per_episode": 2.0, "ci95": [0, 1], "planner_errors": 1, "wall_s": 3.0, "seed": 0}
+    b = {**a, "episodes": 2, "success_rate": 0.0, "avg_steps": 40.0, "avg_steps_success": None,
+         "planner_calls_per_episode": 5.0, "planner_errors": 0, "wall_s": 2.5, "seed": 4}
+    m = merge_evals([a, b])
+    assert (m["episodes"], m["success_rate"], m["avg_steps"], m["avg_steps_success"]) == (6, 0.5, 20.0, 8.0)
+    assert (m["planner_calls_per_episode"], m["planner_errors"], m["wall_s"], m["seed"]) == (3.0, 1, 5.5, 0)
+    assert m["ci95"] == list(wilson_interval(3, 6)) and m["env"] == "E"
+    assert merge_evals([b])["avg_steps_success"] is None
+    with pytest.raises(ValueError, match="no evaluations"):
+        merge_evals([])
+
+
+def test_unit_chunks_cover_the_episodes() -> None:
+    from lgrl_trainer.tools.llm_units import Unit
+
+    unit = Unit(out=Path("x.json"), env_id="E", episodes=60, seed=0, backend="rule", planner_env={}, labels={})
+    assert unit.chunks() == [(0, 25), (25, 25), (50, 10)]

@@ -22,8 +22,9 @@ the share of decisions the LLM made. `--llm-backend deepseek` or `openai` uses a
 key in the planner's environment); `local` starts the llama.cpp server itself.
 
 All three are resumable: each (cell, env) unit writes its JSON under --out when it is done and is
-skipped on the next run; a unit cut off part way is run again from its start, with a fresh planner
-data dir, so that no figure mixes two runs. The figures come from the planner's own traces.
+skipped on the next run, and a unit runs in chunks of 25 episodes that each keep their result
+(`lgrl_trainer.tools.llm_units`), so a unit cut off part way goes on from its last finished chunk.
+The figures come from the planner's own traces.
 """
 
 from __future__ import annotations
@@ -32,12 +33,9 @@ import argparse
 import contextlib
 import json
 import logging
-import shutil
 import statistics
-import subprocess
 import sys
 import time
-from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +44,10 @@ from typing import Any
 import httpx
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
-from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
+from lgrl_trainer.planning.planner_process import PlannerProcess
+from lgrl_trainer.tools.llm_units import (  # noqa: F401  (decision_stats, percentile: this module's API too)
+    FIRST_ANSWER_UNUSABLE, Unit, _model_attempt, _read_json, decision_stats, percentile,
+)
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +55,6 @@ DEMO_ENVS = ("MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGri
 AGENT_ENVS = ("MiniGrid-KeyCorridorS3R3-v0", "BabyAI-GoToObj-v0", "MiniGrid-UnlockPickup-v0")
 PROMPTS = {"compact": "lgrl-prompt-compact-v1", "long": "lgrl-prompt-v1"}
 MODES = ("json_schema", "json_object", "off")
-TRACE_PAGE = 500
-FIRST_ANSWER_UNUSABLE = "answer 1 unusable"
 
 
 @dataclass(frozen=True)
@@ -82,131 +81,7 @@ class Cell:
         }
 
 
-# --- figures from traces ------------------------------------------------------------------------
-
-
-def fetch_traces(url: str) -> list[dict[str, Any]]:
-    """Every decision the planner at `url` traced, oldest first."""
-    out: list[dict[str, Any]] = []
-    cursor: str | None = None
-    with httpx.Client(base_url=url, timeout=60.0) as client:
-        while True:
-            params: dict[str, Any] = {"limit": TRACE_PAGE, **({"cursor": cursor} if cursor else {})}
-            page = client.get("/v1/traces", params=params).raise_for_status().json()
-            out.extend(page["traces"])
-            cursor = page.get("next_cursor")
-            if not cursor:
-                return out[::-1]
-
-
-def _model_attempt(trace: dict[str, Any], model_backend: str) -> dict[str, Any] | None:
-    return next((a for a in trace.get("attempts") or [] if a.get("backend") == model_backend), None)
-
-
-def percentile(values: Sequence[float], q: float) -> float | None:
-    """The q-th percentile (0-100) by linear interpolation; None for no values."""
-    if not values:
-        return None
-    ordered = sorted(values)
-    pos = (len(ordered) - 1) * q / 100.0
-    lo = int(pos)
-    hi = min(lo + 1, len(ordered) - 1)
-    return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)
-
-
-def _first_reason(attempt: dict[str, Any]) -> str:
-    for e in attempt.get("errors") or []:
-        if e.startswith(FIRST_ANSWER_UNUSABLE):
-            return e.removeprefix(FIRST_ANSWER_UNUSABLE + ": ")[:60]
-    return (attempt.get("error") or "?")[:60]
-
-
-def decision_stats(traces: list[dict[str, Any]], model_backend: str) -> dict[str, Any]:
-    """Model figures of one unit's traces. A cached decision repeats an earlier valid answer of
-    the model (only the primary backend's valid answers are cached), so it counts in the
-    decisions and the model's share, and not in valid share, latency or tokens, which are over
-    the decisions the model was actually asked."""
-    asked = [(t, a) for t in traces if not t["cached"] and (a := _model_attempt(t, model_backend)) is not None]
-    valid = [(t, a) for t, a in asked if a.get("ok") and t["valid"]]
-    first_ok = [t for t, a in valid if not any(e.startswith(FIRST_ANSWER_UNUSABLE) for e in a.get("errors") or [])]
-    by_model = [t for t in traces if t["backend"] == model_backend and t["valid"]]
-    latencies = [t["latency_ms"] for t, _ in asked]
-    clean = {t["id"] for t in first_ok}
-    failures = Counter(_first_reason(a) for t, a in asked if t["id"] not in clean)
-    n = len(asked)
-    return {
-        "decisions": len(traces),
-        "cached": sum(1 for t in traces if t["cached"]),
-        "model_calls": n,
-        "valid_share": len(valid) / n if n else None,
-        "first_answer_valid_share": len(first_ok) / n if n else None,
-        "model_share": len(by_model) / len(traces) if traces else None,
-        "latency_ms_p50": percentile(latencies, 50),
-        "latency_ms_p95": percentile(latencies, 95),
-        "prompt_tokens_mean": statistics.fmean(a["prompt_tokens"] for _, a in asked) if n else None,
-        "completion_tokens_mean": statistics.fmean(a["completion_tokens"] for _, a in asked) if n else None,
-        "top_failures": failures.most_common(5),
-    }
-
-
-# --- units --------------------------------------------------------------------------------------
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def _fresh_dir(path: Path) -> Path:
-    if path.exists():
-        shutil.rmtree(path)  # a unit cut off part way starts again: no figure mixes two runs
-    path.mkdir(parents=True)
-    return path
-
-
-def _eval(url: str, env_id: str, episodes: int, seed: int, out: Path, backend: str | None, checkpoint: str | None) -> dict[str, Any]:
-    cmd = [console_script("lgrl-trainer"), "--log-level", "WARNING", "eval", "--env", env_id, "--episodes", str(episodes),
-           "--seed", str(seed), "--observability", "partial", "--planner-url", url, "--json", str(out)]
-    cmd += ["--checkpoint", checkpoint] if checkpoint else ["--agent", "scripted"]
-    cmd += ["--backend", backend] if backend else []
-    log.info("$ %s", " ".join(cmd))
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return json.loads(out.read_text())
-
-
-@dataclass(frozen=True)
-class Unit:
-    """One evaluation of one env against one planner configuration, written to `out`."""
-
-    out: Path
-    env_id: str
-    episodes: int
-    seed: int
-    backend: str  # the chain's head, asked for by every request
-    planner_env: dict[str, str]
-    labels: dict[str, Any]
-    checkpoint: str | None = None
-
-    def done(self) -> bool:
-        data = _read_json(self.out)
-        return data is not None and data.get("episodes") == self.episodes
-
-    def run(self, work: Path) -> dict[str, Any]:
-        if self.done():
-            log.info("done already: %s", self.out)
-            return _read_json(self.out) or {}
-        data_dir = _fresh_dir(work / self.out.stem)
-        with PlannerProcess(data_dir, backend=self.backend, env=self.planner_env, log_level="WARNING") as planner:
-            result = _eval(planner.url, self.env_id, self.episodes, self.seed, data_dir / "eval.json", self.backend, self.checkpoint)
-            stats = decision_stats(fetch_traces(planner.url), self.backend)
-        row = {**self.labels, **result, **stats}
-        row["decisions_per_s"] = stats["decisions"] / result["wall_s"] if result.get("wall_s") else None
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.out.write_text(json.dumps(row, indent=2) + "\n")
-        log.info("%s: success %.3f, valid %s, %s decisions", self.out.name, result["success_rate"], stats["valid_share"], stats["decisions"])
-        return row
+# --- the LLM server ----------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
@@ -219,6 +94,8 @@ def llm_endpoint(llm_url: str | None, work: Path, model: str) -> Iterator[str]:
 
     with LocalLLMServer(work / "llm", model=model) as server:
         yield server.base_url
+
+
 
 
 # --- measure ------------------------------------------------------------------------------------
