@@ -282,10 +282,12 @@ def agent_units(args: argparse.Namespace, llm_url: str | None) -> list[Unit]:
             env = Cell(args.mode, args.prompt).planner_env(llm_url, fallback=True) if backend == "local" else {}
             if backend in ("deepseek", "openai"):
                 env = {"LGRL_PLANNER_STRUCTURED_OUTPUT": args.mode}
+            view = "" if args.observability == "partial" else f"__{args.observability}"  # partial: the first tables' names
             units.append(Unit(
-                out=args.out / "agents" / f"{name}__{backend}__{env_id}.json", env_id=env_id, episodes=args.episodes,
-                seed=args.seed, backend=backend, planner_env=env, checkpoint=str(args.checkpoint),
-                labels={"checkpoint": str(args.checkpoint), "planner": backend, "fallback": backend not in ("rule", "noisy-rule")},
+                out=args.out / "agents" / f"{name}__{backend}__{env_id}{view}.json", env_id=env_id, episodes=args.episodes,
+                seed=args.seed, backend=backend, planner_env=env, checkpoint=str(args.checkpoint), observability=args.observability,
+                labels={"checkpoint": str(args.checkpoint), "planner": backend, "fallback": backend not in ("rule", "noisy-rule"),
+                        "view": args.observability},
             ))
     return units
 
@@ -301,12 +303,12 @@ def run_agents(args: argparse.Namespace) -> int:
 
 def write_agents_table(out: Path) -> None:
     rows = [r for p in sorted((out / "agents").glob("*.json")) if (r := _read_json(p))]
-    lines = ["| agent | env | planner | episodes | success | avg steps | decisions by the planner's model |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| agent | env | view | planner | episodes | success | avg steps | decisions by the planner's model |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         share = _pct(r["model_share"]) if r["fallback"] else "-"
-        lines.append(f"| {Path(r['checkpoint']).name} | {r['env']} | {r['planner']} | {r['episodes']} | {r['success_rate']:.3f} "
-                     f"| {r['avg_steps']:.2f} | {share} |")
+        lines.append(f"| {Path(r['checkpoint']).name} | {r['env']} | {r.get('view', 'partial')} | {r['planner']} | {r['episodes']} "
+                     f"| {r['success_rate']:.3f} | {r['avg_steps']:.2f} | {share} |")
     (out / "agents.md").write_text("\n".join(lines) + "\n")
     (out / "agents.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
 
@@ -356,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--llm-backend", default="local", choices=("local", "deepseek", "openai", "openai-compatible"))
     a.add_argument("--mode", default="auto", help="structured output of the LLM row (auto: json_schema for local, JSON mode for deepseek)")
     a.add_argument("--prompt", default="compact", choices=tuple(PROMPTS), help="prompt of the local LLM row")
+    a.add_argument("--observability", choices=("partial", "full"), default="partial",
+                   help="what every row's planner sees: the world as the agent has seen it (default), or all of it, as the "
+                        "rule planner that trained the published agents did (--subgoals full)")
     a.set_defaults(_run=run_agents)
     t = sub.add_parser("tables", help="write the tables again from the JSONs under --out")
     t.add_argument("--out", type=Path, default=Path("results/llm"))

@@ -164,9 +164,10 @@ def _fresh_dir(path: Path) -> Path:
     return path
 
 
-def _eval(url: str, env_id: str, episodes: int, seed: int, out: Path, backend: str | None, checkpoint: str | None) -> dict[str, Any]:
+def _eval(url: str, env_id: str, episodes: int, seed: int, out: Path, backend: str | None, checkpoint: str | None,
+          observability: str = "partial") -> dict[str, Any]:
     cmd = [console_script("lgrl-trainer"), "--log-level", "WARNING", "eval", "--env", env_id, "--episodes", str(episodes),
-           "--seed", str(seed), "--observability", "partial", "--planner-url", url, "--json", str(out)]
+           "--seed", str(seed), "--observability", observability, "--planner-url", url, "--json", str(out)]
     cmd += ["--checkpoint", checkpoint] if checkpoint else ["--agent", "scripted"]
     cmd += ["--backend", backend] if backend else []
     log.info("$ %s", " ".join(cmd))
@@ -187,6 +188,8 @@ class Unit:
     labels: dict[str, Any]
     checkpoint: str | None = None
     chunk_episodes: int = CHUNK_EPISODES
+    observability: str = "partial"
+    """what the planner (and a scripted executor) see: the world as the agent has seen it, or all of it."""
 
     def done(self) -> bool:
         data = _read_json(self.out)
@@ -218,7 +221,8 @@ class Unit:
             return done
         data_dir = _fresh_dir(unit_dir / f"chunk-{start:05d}")
         with PlannerProcess(data_dir, backend=self.backend, env=self.planner_env, log_level="WARNING") as planner:
-            result = _eval(planner.url, self.env_id, n, self.seed + start, data_dir / "eval.json", self.backend, self.checkpoint)
+            result = _eval(planner.url, self.env_id, n, self.seed + start, data_dir / "eval.json", self.backend, self.checkpoint,
+                           self.observability)
             traces = [trim_trace(t, start) for t in fetch_traces(planner.url)]
         part = {"eval": result, "traces": traces}
         _write_json(path, part)
