@@ -29,6 +29,20 @@ def test_promotion_is_exact_at_the_threshold_and_ignores_other_envs() -> None:
     assert cur.stage == 1 and cur.finished  # the last stage never promotes past the end
 
 
+def test_the_last_stage_finishes_at_its_own_threshold() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject"], threshold=0.5, window=4, final_threshold=1.0)
+    assert cur.record(_eps(cur.env_id, [True, True, False, False]))  # 0.5 promotes the first stage
+    cur.record(_eps(cur.env_id, [True, True, True, False]))
+    assert not cur.finished  # 0.75 is past the promotion threshold, short of the final one
+    cur.record(_eps(cur.env_id, [True] * 3))
+    assert not cur.finished  # the failure is still in the window of 4
+    cur.record(_eps(cur.env_id, [True]))
+    assert cur.finished and cur.stage == 1
+    assert Curriculum(["GoToDoor"], threshold=0.8).final_threshold == 0.8
+    with pytest.raises(ValueError, match="threshold"):
+        Curriculum(["GoToDoor"], final_threshold=1.5)
+
+
 def test_rolling_window_forgets_old_episodes() -> None:
     cur = Curriculum(["GoToDoor", "GoToObject"], threshold=1.0, window=3)
     cur.record(_eps(cur.env_id, [False, True, True]))

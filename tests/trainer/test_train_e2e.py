@@ -85,13 +85,14 @@ def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Pa
     # stage is logged on its own window.
     run_dir = tmp_path / "rehearsal"
     common = ["--curriculum", "GoToDoor,GoToObject", "--curriculum-stage-frames", "512", "--curriculum-rehearsal", "0.5",
-              "--curriculum-rehearsal-weighting", weighting,
+              "--curriculum-rehearsal-weighting", weighting, "--curriculum-final-threshold", "0.99",
               "--entropy-coef-env", "GoToDoor=0.001", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64", "--no-concurrent", "--save-every", "1",
               "--run-dir", str(run_dir)]
     out = _train([*common, "--frames", "2048"], timeout=300)
     assert b"by frames; slots MiniGrid-GoToDoor-5x5-v0 4, MiniGrid-GoToObject-6x6-N2-v0 4" in out.stderr
     settings = json.loads((run_dir / "run.json").read_text())["settings"]
     assert (settings["curriculum_rehearsal"], settings["curriculum_rehearsal_weighting"]) == (0.5, weighting)
+    assert settings["curriculum_final_threshold"] == 0.99
     assert settings["ppo"]["entropy_coef_env"] == {"MiniGrid-GoToDoor-5x5-v0": 0.001}
     import torch
 

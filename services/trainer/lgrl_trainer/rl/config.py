@@ -165,6 +165,8 @@ class TrainConfig:
     curriculum: list[str] = field(default_factory=list)
     curriculum_threshold: float = 0.9
     """rolling success rate that promotes to the next curriculum stage."""
+    curriculum_final_threshold: float | None = None
+    """rolling success rate on the last stage that ends the run (None: curriculum_threshold)."""
     curriculum_window: int = 200
     """episodes in the rolling success window of the curriculum and of the logged success rate."""
     curriculum_stage_frames: int = 0
@@ -226,6 +228,8 @@ class TrainConfig:
         if self.env_weights and len(self.env_weights) != len(self.envs):
             raise ValueError(f"--env-weights has {len(self.env_weights)} values for {len(self.envs)} envs")
         check_curriculum_numbers(self.curriculum_threshold, self.curriculum_window, self.curriculum_stage_frames)
+        if self.curriculum_final_threshold is not None:
+            check_curriculum_numbers(self.curriculum_final_threshold, self.curriculum_window, self.curriculum_stage_frames)
         check_rehearsal(self.curriculum_rehearsal, len(self.curriculum), self.curriculum_rehearsal_weighting)
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:

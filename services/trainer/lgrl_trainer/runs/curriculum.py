@@ -25,7 +25,7 @@ DEFICIT_FLOOR = 0.02
 class Curriculum:
     def __init__(
         self, stages: list[str], threshold: float = 0.9, window: int = 200, stage: int = 0,
-        stage_frames: int = 0, stage_start_frames: int = 0,
+        stage_frames: int = 0, stage_start_frames: int = 0, final_threshold: float | None = None,
     ) -> None:
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
@@ -34,6 +34,10 @@ class Curriculum:
             raise ValueError(f"stage {stage} is outside the curriculum's {len(stages)} stages")
         self.stages = [resolve_env_id(s) for s in stages]
         self.threshold = threshold
+        self.final_threshold = threshold if final_threshold is None else final_threshold
+        """the rolling success on the last stage that finishes the curriculum."""
+        if final_threshold is not None:
+            check_curriculum_numbers(final_threshold, window, stage_frames)
         self.window = window
         self.stage = stage
         self.stage_frames = stage_frames
@@ -77,11 +81,12 @@ class Curriculum:
 
     @property
     def finished(self) -> bool:
-        """On the last stage and above the threshold there."""
-        return self.stage == len(self.stages) - 1 and self._promotable()
+        """On the last stage and at or above the final threshold there."""
+        return self.stage == len(self.stages) - 1 and self._promotable(self.final_threshold)
 
-    def _promotable(self) -> bool:
-        return len(self._results) == self.window and self.success_rate >= self.threshold
+    def _promotable(self, threshold: float | None = None) -> bool:
+        threshold = self.threshold if threshold is None else threshold
+        return len(self._results) == self.window and self.success_rate >= threshold
 
     def _out_of_frames(self, frames: int) -> bool:
         return self.stage_frames > 0 and frames - self.stage_start_frames >= self.stage_frames

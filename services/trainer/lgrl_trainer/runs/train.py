@@ -87,6 +87,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env-weights", type=_floats, default=[], help="share of vector slots per --env, e.g. 1,3")
     p.add_argument("--curriculum", type=_csv, default=[], help="stages, e.g. GoToDoor,GoToObject,KeyCorridorS3R1 (replaces --env)")
     p.add_argument("--curriculum-threshold", type=float, default=d.curriculum_threshold)
+    p.add_argument("--curriculum-final-threshold", type=float, default=None, metavar="RATE",
+                   help="rolling success on the last stage that ends the run (default: --curriculum-threshold; "
+                        "on --resume, the run's own unless given)")
     p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
     p.add_argument("--curriculum-stage-frames", type=int, default=None,
                    help="promote a stage after this many frames on it even below the threshold (default 0: never; "
@@ -151,6 +154,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         env_weights=args.env_weights,
         curriculum=args.curriculum,
         curriculum_threshold=args.curriculum_threshold,
+        curriculum_final_threshold=args.curriculum_final_threshold,
         curriculum_window=args.curriculum_window,
         curriculum_stage_frames=args.curriculum_stage_frames or 0,
         curriculum_rehearsal=args.curriculum_rehearsal,
@@ -261,7 +265,7 @@ class Trainer:
             log.info("resumed %s at update %d, %d frames, stage %d", run_id, self.state.update, self.state.frames, self.state.stage)
         self.curriculum = (
             Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage,
-                       cfg.curriculum_stage_frames, self.state.stage_start_frames)
+                       cfg.curriculum_stage_frames, self.state.stage_start_frames, cfg.curriculum_final_threshold)
             if cfg.curriculum
             else None
         )
@@ -487,7 +491,8 @@ def run(args: argparse.Namespace) -> int:
         # where the planner is, the process layout. Everything else is the run's own.
         given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
                  "concurrent": args.concurrent, "parallel_branches": args.parallel_branches,
-                 "curriculum_stage_frames": args.curriculum_stage_frames}
+                 "curriculum_stage_frames": args.curriculum_stage_frames,
+                 "curriculum_final_threshold": args.curriculum_final_threshold}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None}, **planner_options(args))
         run_id = info["run_id"]
     elif args.resume:
