@@ -83,10 +83,10 @@ def test_stopped_run_resumes_from_its_last_checkpoint(tmp_path: Path, sig: signa
 
     # The resumed trainer starts from exactly the saved weights, counters and stage.
     from lgrl_trainer.runs.checkpoint import read_run_file
-    from lgrl_trainer.runs.train import _config_from_dict
+    from lgrl_trainer.runs.train_args import config_from_dict
 
     info = read_run_file(run_dir)
-    trainer = Trainer(_config_from_dict(info["settings"]), info["run_id"], resume=True, tensorboard=False)
+    trainer = Trainer(config_from_dict(info["settings"]), info["run_id"], resume=True, tensorboard=False)
     assert trainer.state == state and trainer.curriculum.stage == state.stage
     for k, v in trainer.model.state_dict().items():
         assert torch.equal(saved["model"][k], v)
@@ -130,14 +130,14 @@ def test_run_from_before_text_layouts_loads_as_joint(tmp_path: Path) -> None:
     from dataclasses import asdict
 
     from lgrl_trainer.rl.config import ModelConfig
-    from lgrl_trainer.runs.train import _config_from_dict
+    from lgrl_trainer.runs.train_args import config_from_dict
 
     old = TrainConfig(model=ModelConfig(text_layout="joint"), run_dir=str(tmp_path))
     model = build_model(old)
     save_checkpoint(tmp_path, model, PPO(model, old.ppo).optimizer, TrainState(frames=256, update=1))
     settings = asdict(old)
     del settings["model"]["text_layout"]
-    cfg = _config_from_dict(settings)
+    cfg = config_from_dict(settings)
     assert cfg.model.text_layout == "joint" and TrainConfig().model.text_layout == "split"
     rebuilt = build_model(cfg)
     rebuilt.load_state_dict(load_checkpoint(tmp_path)["model"])

@@ -23,9 +23,9 @@ from lgrl_trainer.runs.checkpoint import check_vocab, load_checkpoint, read_run_
 
 
 def load_run_config(run_dir: Path) -> TrainConfig:
-    from lgrl_trainer.runs.train import _config_from_dict
+    from lgrl_trainer.runs.train_args import config_from_dict
 
-    return _config_from_dict(read_run_file(run_dir)["settings"])
+    return config_from_dict(read_run_file(run_dir)["settings"])
 
 
 log = logging.getLogger(__name__)
