@@ -231,10 +231,25 @@ def write_table(jobs: list[Job]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m lgrl_trainer.diagnosis", description=__doc__.splitlines()[0])
-    p.add_argument("command", choices=("run", "table", "list"))
+    p.add_argument("command", choices=("run", "table", "list", "failures"),
+                   help="failures: where a trained policy's episodes go wrong (lgrl_trainer.tools.failures)")
     p.add_argument("--only", default="", help="comma-separated diagnostic names (default: all)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (default 1)")
+    f = p.add_argument_group("failures")
+    f.add_argument("--checkpoint", metavar="RUN_DIR", help="the run directory of a trained policy")
+    f.add_argument("--env", help="env id or short name")
+    f.add_argument("--episodes", type=int, default=100, help="episodes, seeds --seed.. (default 100)")
+    f.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    f.add_argument("--json", default=None, help="write the report to this file too")
     args = p.parse_args(argv)
+    if args.command == "failures":
+        if not args.checkpoint or not args.env:
+            p.error("failures needs --checkpoint RUN_DIR and --env ENV")
+        if not Path(args.checkpoint, "run.json").exists():
+            p.error(f"--checkpoint {args.checkpoint}: not a run directory (no run.json)")
+        from lgrl_trainer.tools import failures
+
+        return failures.run(args.checkpoint, args.env, args.episodes, args.seed, args.json)
     only = {n for n in args.only.split(",") if n} or None
     unknown = (only or set()) - {d.name for d in DIAGNOSTICS}
     if unknown:

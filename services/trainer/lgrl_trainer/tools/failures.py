@@ -1,0 +1,132 @@
+"""Where a trained policy's episodes go wrong: `python -m lgrl_trainer.diagnosis failures`.
+
+    python -m lgrl_trainer.diagnosis failures --checkpoint RUN_DIR --env GoToObj [--episodes 100] [--json OUT]
+
+Each episode runs as `lgrl-trainer eval` runs it (seeds 0..N-1, sampled actions, subgoals from the
+in-process rule planner with the view the run trained with), and is sorted by how it ended:
+
+- `success`;
+- `timeout`: the env's step limit, by the subgoal it was on, its colour left out (`pick up the ... key`);
+- `done` / `toggle` ended it (the GoTo envs end on either): facing the mission's object, another
+  object, or nothing;
+- `other`: any other ending (a wrong pickup ending a Fetch episode, say).
+
+For each failure it also counts the distinct cells the agent stood on (a policy that turns in
+place covers one or two) and the actions it took, and for every episode the Manhattan distance
+from the agent to the nearest object at the start, so that success can be read against distance.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid-* and BabyAI-* envs)
+
+from lgrl_trainer.grounding.tracker import SubgoalTracker
+from lgrl_trainer.grounding.world import base_env
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.runs.episodes import run_episode
+
+log = logging.getLogger(__name__)
+
+OBJECTS = ("key", "ball", "box")
+ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle", "done")
+
+
+@dataclass
+class _Watched:
+    """An Agent that keeps, for each step, the action, the agent's cell and what it faced."""
+
+    inner: Any
+    steps: list[tuple[int, tuple[int, int], str | None, str | None]] = field(default_factory=list)
+
+    def reset(self, env, obs) -> None:
+        self.steps = []
+        self.inner.reset(env, obs)
+
+    def act(self, env, obs, subgoal, plan) -> int:
+        action = self.inner.act(env, obs, subgoal, plan)
+        u = base_env(env)
+        front = u.grid.get(*u.front_pos)
+        faced = None if front is None else f"{front.color} {front.type}"
+        self.steps.append((int(action), (int(u.agent_pos[0]), int(u.agent_pos[1])), faced, subgoal.text if subgoal else None))
+        return action
+
+
+def nearest_object_distance(env: gym.Env) -> int | None:
+    """Manhattan distance from the agent to the nearest key, ball or box (None: there is none)."""
+    u = base_env(env)
+    ax, ay = int(u.agent_pos[0]), int(u.agent_pos[1])
+    dists = [abs(x - ax) + abs(y - ay) for x in range(u.width) for y in range(u.height)
+             if (c := u.grid.get(x, y)) is not None and c.type in OBJECTS]
+    return min(dists) if dists else None
+
+
+def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple) -> str:
+    """How one episode ended (the categories of the module docstring)."""
+    if success:
+        return "success"
+    action, _, faced, subgoal = last
+    if steps >= max_steps:
+        if not subgoal:
+            return "timeout without a subgoal"
+        verb, _, what = subgoal.partition(" the ")  # "pick up the red key" -> "pick up", "red key"
+        return f"timeout on '{verb} the ... {what.split()[-1]}'" if what else f"timeout on '{subgoal}'"
+    if ACTIONS[action] in ("done", "toggle"):
+        if faced is None:
+            return f"{ACTIONS[action]} facing nothing"
+        what = "the mission's object" if faced in mission else "an object not the mission's" if faced.split()[1] in OBJECTS else faced.split()[1]
+        return f"{ACTIONS[action]} facing {what}"
+    return f"other ({ACTIONS[action]})"
+
+
+def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
+    from lgrl_trainer.runs.policy_agent import PolicyAgent
+
+    agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed))
+    planner = LocalPlanner()
+    env = gym.make(env_id)
+    endings: Counter[str] = Counter()
+    cells: list[int] = []
+    actions: Counter[str] = Counter()
+    by_distance: dict[int, list[int]] = defaultdict(lambda: [0, 0])
+    for s in range(seed, seed + episodes):
+        env.reset(seed=s)
+        distance = nearest_object_distance(env)
+        tracker = SubgoalTracker(reward_mode="minigrid", observability=agent.inner.cfg.subgoals)
+        result = run_episode(env, s, agent, tracker, planner, run_id=f"failures-{run_dir.name}")
+        u = base_env(env)
+        endings[ending(u.mission, result.success, result.steps, u.max_steps, agent.steps[-1])] += 1
+        if distance is not None:
+            by_distance[distance][0] += int(result.success)
+            by_distance[distance][1] += 1
+        if not result.success:
+            cells.append(len({cell for _, cell, _, _ in agent.steps}))
+            actions.update(ACTIONS[a] for a, *_ in agent.steps)
+    env.close()
+    return {
+        "checkpoint": str(run_dir), "env": env_id, "episodes": episodes, "seed": seed,
+        "success_rate": endings["success"] / episodes,
+        "endings": dict(endings.most_common()),
+        "failures_distinct_cells_mean": sum(cells) / len(cells) if cells else None,
+        "failures_actions": dict(actions.most_common()),
+        "success_by_start_distance": {str(d): f"{w}/{n}" for d, (w, n) in sorted(by_distance.items())},
+    }
+
+
+def run(checkpoint: str, env: str, episodes: int, seed: int, json_out: str | None) -> int:
+    from lgrl_trainer.rl.config import resolve_env_id
+
+    report = episode_failures(Path(checkpoint), resolve_env_id(env), episodes, seed)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if json_out:
+        Path(json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_out).write_text(text + "\n")
+    return 0

@@ -1,0 +1,49 @@
+"""`python -m lgrl_trainer.diagnosis failures`: how a policy's episodes end, on a real checkpoint."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lgrl_trainer.tools.failures import ending
+
+RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
+MISSION = "go to the red ball"
+DONE, TOGGLE, FORWARD = 6, 5, 2
+
+
+@pytest.mark.parametrize("success,steps,last,expected", [
+    (True, 5, (DONE, (1, 1), "red ball", "go to the red ball"), "success"),
+    (False, 180, (FORWARD, (1, 1), None, "go to the red ball"), "timeout on 'go to the ... ball'"),
+    (False, 180, (FORWARD, (1, 1), None, None), "timeout without a subgoal"),
+    (False, 7, (DONE, (1, 1), "red ball", "go to the red ball"), "done facing the mission's object"),
+    (False, 7, (DONE, (1, 1), "blue key", "go to the red ball"), "done facing an object not the mission's"),
+    (False, 7, (TOGGLE, (1, 1), None, "go to the red ball"), "toggle facing nothing"),
+    (False, 7, (TOGGLE, (1, 1), "grey wall", "go to the red ball"), "toggle facing wall"),
+    (False, 7, (FORWARD, (1, 1), None, "go to the red ball"), "other (forward)"),
+])
+def test_each_ending_has_its_category(success: bool, steps: int, last: tuple, expected: str) -> None:
+    assert ending(MISSION, success, steps, 180, last) == expected
+
+
+def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
+    out = tmp_path / "report.json"
+    done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(RUN),
+                           "--env", "GoToObject", "--episodes", "6", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["env"] == "MiniGrid-GoToObject-6x6-N2-v0" and report["episodes"] == 6
+    assert sum(report["endings"].values()) == 6
+    assert report["success_rate"] == report["endings"].get("success", 0) / 6
+    assert sum(int(v.split("/")[1]) for v in report["success_by_start_distance"].values()) == 6
+    assert json.loads(done.stdout) == report
+
+
+def test_failures_without_a_run_dir_is_one_line(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(tmp_path),
+                           "--env", "GoToObject"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "not a run directory" in done.stderr and "Traceback" not in done.stderr
