@@ -116,7 +116,8 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # The tuned protocol's whole curriculum with its rehearsal slots given to the stages that slip
     # (--curriculum-rehearsal-weighting deficit): in the tuned runs GoToObject fell from about 0.88
     # to 0.6 on its even sixteenth of the slots, and both zero-shot envs need its skill.
-    _d("curr5-tuned-deficit", "rehearsal-weighting", 10_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+    # (Stopped at 1,843,200 frames, on S3R2 after S3R1 paid nothing for its 1M frames: its budget.)
+    _d("curr5-tuned-deficit", "rehearsal-weighting", 1_843_200, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit",
        evals=CURRICULUM_5_EVALS, seeds=(1,)),
 )
