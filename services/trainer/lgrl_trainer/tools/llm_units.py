@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 TRACE_PAGE = 500
 FIRST_ANSWER_UNUSABLE = "answer 1 unusable"
 CHUNK_EPISODES = 25
+SCRIPTED_LANES = 1
 TRACE_FIELDS = ("id", "cached", "valid", "backend", "latency_ms")
 ATTEMPT_FIELDS = ("backend", "ok", "errors", "error", "prompt_tokens", "completion_tokens")
 
@@ -168,7 +169,11 @@ def _eval(url: str, env_id: str, episodes: int, seed: int, out: Path, backend: s
           observability: str = "partial") -> dict[str, Any]:
     cmd = [console_script("lgrl-trainer"), "--log-level", "WARNING", "eval", "--env", env_id, "--episodes", str(episodes),
            "--seed", str(seed), "--observability", observability, "--planner-url", url, "--json", str(out)]
-    cmd += ["--checkpoint", checkpoint] if checkpoint else ["--agent", "scripted"]
+    # One episode at a time: the llama.cpp server decodes one request at a time, so more lanes
+    # would not add throughput, only queue their requests in it, and each decision's latency
+    # would then be mostly waiting (16 lanes: p50 20 s for a 1.4 s decision). A checkpoint's
+    # episodes without --batch run one at a time too.
+    cmd += ["--checkpoint", checkpoint] if checkpoint else ["--agent", "scripted", "--lanes", str(SCRIPTED_LANES)]
     cmd += ["--backend", backend] if backend else []
     log.info("$ %s", " ".join(cmd))
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
