@@ -48,11 +48,13 @@ llm-measure: $(LLM_STAMP)
 llm-prompts: $(LLM_STAMP)
 	$(BIN)/python -m lgrl_trainer.llm_eval prompts
 # The paper's protocol at test time: CHECKPOINT=RUN_DIR (an lgrl agent), subgoals from rule,
-# noisy-rule and the LLM (LLM_BACKEND=local, or deepseek / openai with the key in the environment).
+# noisy-rule and the LLM (LLM_BACKEND=local, or deepseek / openai with the key in the environment);
+# LLM_VIEW=full gives every planner the whole world, as the rule planner that trained the agents had.
 CHECKPOINT  ?= results/agents/keycorridor/lgrl-s1
 LLM_BACKEND ?= local
+LLM_VIEW    ?= partial
 llm-agents: $(LLM_STAMP)
-	$(BIN)/python -m lgrl_trainer.llm_eval agents --checkpoint $(CHECKPOINT) --llm-backend $(LLM_BACKEND)
+	$(BIN)/python -m lgrl_trainer.llm_eval agents --checkpoint $(CHECKPOINT) --llm-backend $(LLM_BACKEND) --observability $(LLM_VIEW)
 
 # Debian's redis-server and PostgreSQL for the shared-store tests (tests/planner/test_shared_stores.py
 # starts its own servers on loopback from these binaries; without them it skips with the reason).
