@@ -104,8 +104,8 @@ def test_the_shared_module_imports_nothing_of_the_trainer() -> None:
 def test_every_subcommand_is_a_module_of_runs_or_tools() -> None:
     for name, (module, _) in SUBCOMMANDS.items():
         assert layer_of(module) in ("runs", "tools"), name
-        path = PACKAGE.parent.joinpath(*module.split(".")).with_suffix(".py")
-        assert path.exists(), f"{name}: no {path}"
+        path = PACKAGE.parent.joinpath(*module.split("."))
+        assert path.with_suffix(".py").exists() or (path / "__init__.py").exists(), f"{name}: no module or package {path}"
 
 
 def test_the_checker_sees_lazy_relative_and_package_imports(tmp_path: Path) -> None:
