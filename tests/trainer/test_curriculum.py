@@ -10,7 +10,7 @@ import pytest
 
 from lgrl_trainer.rl.config import ENV_ALIASES, TrainConfig, resolve_env_id
 from lgrl_trainer.rl.vec_env import Episode, assign_env_ids
-from lgrl_trainer.runs.curriculum import DEFICIT_FLOOR, Curriculum
+from lgrl_trainer.runs.curriculum import DEFICIT_FLOOR, MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES, Curriculum
 
 
 def _eps(env_id: str, successes: list[bool]) -> list[Episode]:
@@ -173,11 +173,11 @@ def test_the_trainer_reweighs_deficit_rehearsal_every_fifty_updates(tmp_path) ->
         door, obj, r1 = (resolve_env_id(s) for s in stages)
         even = trainer.slot_env_ids()  # no window holds enough episodes yet: 2 and 2
         assert Counter(even) == {door: 2, obj: 2, r1: 4}
-        trainer.recent_by_env[door].extend(_eps(door, [True] * train.MIN_EPISODES_TO_WEIGH))
-        trainer.recent_by_env[obj].extend(_eps(obj, [False] * train.MIN_EPISODES_TO_WEIGH))
-        trainer.state.update = train.REWEIGH_EVERY_UPDATES - 1
+        trainer.recent_by_env[door].extend(_eps(door, [True] * MIN_EPISODES_TO_WEIGH))
+        trainer.recent_by_env[obj].extend(_eps(obj, [False] * MIN_EPISODES_TO_WEIGH))
+        trainer.state.update = REWEIGH_EVERY_UPDATES - 1
         assert trainer._reweigh(even) is even  # not due yet
-        trainer.state.update = train.REWEIGH_EVERY_UPDATES
+        trainer.state.update = REWEIGH_EVERY_UPDATES
         # weights 0.02 : 0.9 for 4 slots: GoToDoor keeps its one, GoToObject takes the other three
         assert Counter(trainer._reweigh(even)) == {door: 1, obj: 3, r1: 4}
     finally:

@@ -20,6 +20,11 @@ from lgrl_trainer.rl.vec_env import Episode, assign_env_ids
 
 DEFICIT_FLOOR = 0.02
 """the smallest rehearsal weight of a stage under the "deficit" weighting (a stage at or above the threshold)."""
+# How often the trainer weighs the slots again under the deficit weighting (50 updates are 102,400
+# frames at the default 64 x 32; each change cuts every slot's episode, so not much more often),
+# and how many episodes an env's window needs before its rate counts.
+REWEIGH_EVERY_UPDATES = 50
+MIN_EPISODES_TO_WEIGH = 50
 
 
 class Curriculum:
@@ -84,8 +89,7 @@ class Curriculum:
         """On the last stage and at or above the final threshold there."""
         return self.stage == len(self.stages) - 1 and self._promotable(self.final_threshold)
 
-    def _promotable(self, threshold: float | None = None) -> bool:
-        threshold = self.threshold if threshold is None else threshold
+    def _promotable(self, threshold: float) -> bool:
         return len(self._results) == self.window and self.success_rate >= threshold
 
     def _out_of_frames(self, frames: int) -> bool:
@@ -103,7 +107,7 @@ class Curriculum:
                 self._results.append(ep.success)
         if self.stage == len(self.stages) - 1:
             return False
-        reason = "threshold" if self._promotable() else "frames" if self._out_of_frames(frames) else None
+        reason = "threshold" if self._promotable(self.threshold) else "frames" if self._out_of_frames(frames) else None
         if reason is None:
             return False
         self.stage += 1

@@ -19,7 +19,7 @@ import logging
 import random
 import signal
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import replace
 from pathlib import Path
 
@@ -44,10 +44,10 @@ from lgrl_trainer.runs.checkpoint import (
     set_rng_states,
     write_run_file,
 )
-from lgrl_trainer.runs.curriculum import Curriculum
+from lgrl_trainer.runs.curriculum import MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES, Curriculum
 from lgrl_trainer.runs.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.runs.train_args import (  # noqa: F401  (add_arguments: the command's, for lgrl_trainer.cli)
-    MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES, add_arguments, config_from_args, config_from_dict, planner_options,
+    add_arguments, config_from_args, config_from_dict, planner_options,
 )
 from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable
 
@@ -57,10 +57,7 @@ EXIT_PLANNER_DOWN = 3
 
 
 def _slot_counts(env_ids: list[str]) -> str:
-    counts: dict[str, int] = {}
-    for e in env_ids:
-        counts[e] = counts.get(e, 0) + 1
-    return ", ".join(f"{e} {n}" for e, n in counts.items())
+    return ", ".join(f"{e} {n}" for e, n in Counter(env_ids).items())
 
 
 def check_up_front(cfg: TrainConfig) -> None:
@@ -154,7 +151,7 @@ class Trainer:
         window = self.recent_by_env.get(env_id)
         if window is None or len(window) < min(MIN_EPISODES_TO_WEIGH, self.cfg.curriculum_window):
             return None
-        return sum(e.success for e in window) / len(window)
+        return window_means(window)["success_rate"]
 
     def _reweigh(self, env_ids: list[str]) -> list[str]:
         """Under the deficit weighting, the slots again from the stages' current success. A

@@ -9,13 +9,8 @@ import argparse
 from lgrl_trainer.rl.config import METHODS, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
 from lgrl_trainer.rl.model import TEXT_FUSIONS
 from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
+from lgrl_trainer.runs.curriculum import REWEIGH_EVERY_UPDATES
 from lgrl_trainer.runs.progress import add_progress_argument
-
-# The deficit weighting of rehearsal: how often the slots are weighed again (50 updates are
-# 102,400 frames at the default 64 x 32; each change cuts every slot's episode, so not much more
-# often), and how many episodes an env's window needs before its rate counts.
-REWEIGH_EVERY_UPDATES = 50
-MIN_EPISODES_TO_WEIGH = 50
 
 
 def _csv(value: str) -> list[str]:
