@@ -27,6 +27,7 @@ from typing import Any
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* and BabyAI-* envs)
+from minigrid.core.actions import Actions
 
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.grounding.world import base_env
@@ -36,7 +37,6 @@ from lgrl_trainer.runs.episodes import run_episode
 log = logging.getLogger(__name__)
 
 OBJECTS = ("key", "ball", "box")
-ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle", "done")
 
 
 @dataclass
@@ -78,12 +78,13 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
             return "timeout without a subgoal"
         verb, _, what = subgoal.partition(" the ")  # "pick up the red key" -> "pick up", "red key"
         return f"timeout on '{verb} the ... {what.split()[-1]}'" if what else f"timeout on '{subgoal}'"
-    if ACTIONS[action] in ("done", "toggle"):
+    name = Actions(action).name
+    if name in ("done", "toggle"):
         if faced is None:
-            return f"{ACTIONS[action]} facing nothing"
+            return f"{name} facing nothing"
         what = "the mission's object" if faced in mission else "an object not the mission's" if faced.split()[1] in OBJECTS else faced.split()[1]
-        return f"{ACTIONS[action]} facing {what}"
-    return f"other ({ACTIONS[action]})"
+        return f"{name} facing {what}"
+    return f"other ({name})"
 
 
 def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
@@ -108,7 +109,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
             by_distance[distance][1] += 1
         if not result.success:
             cells.append(len({cell for _, cell, _, _ in agent.steps}))
-            actions.update(ACTIONS[a] for a, *_ in agent.steps)
+            actions.update(Actions(a).name for a, *_ in agent.steps)
     env.close()
     return {
         "checkpoint": str(run_dir), "env": env_id, "episodes": episodes, "seed": seed,
