@@ -46,7 +46,7 @@ import httpx
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 from lgrl_trainer.planning.planner_process import PlannerProcess
 from lgrl_trainer.tools.llm_units import (  # noqa: F401  (decision_stats, percentile: this module's API too)
-    FIRST_ANSWER_UNUSABLE, Unit, _model_attempt, _read_json, decision_stats, percentile,
+    FIRST_ANSWER_UNUSABLE, Unit, decision_stats, model_attempt, percentile, read_json,
 )
 
 log = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ def run_measure(args: argparse.Namespace) -> int:
 
 
 def write_measure_table(out: Path) -> None:
-    rows = [r for p in sorted((out / "measure").glob("*.json")) if (r := _read_json(p))]
+    rows = [r for p in sorted((out / "measure").glob("*.json")) if (r := read_json(p))]
     lines = ["| mode | prompt | env | episodes | valid share | first answer valid | scripted success | decisions/s | p50 / p95 latency (s) | prompt tokens |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -215,7 +215,7 @@ def ask_decisions(url: str, decisions: list[dict[str, Any]], done_path: Path) ->
             trace_id = data.get("trace_id")
             if trace_id:
                 trace = client.get(f"/v1/traces/{trace_id}").json()
-                attempt = _model_attempt(trace, "local") or {}
+                attempt = model_attempt(trace, "local") or {}
                 row.update(prompt_tokens=attempt.get("prompt_tokens"), completion_tokens=attempt.get("completion_tokens"),
                            first_ok=not any(e.startswith(FIRST_ANSWER_UNUSABLE) for e in attempt.get("errors") or []),
                            cached=trace.get("cached"))
@@ -239,7 +239,7 @@ def prompt_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_prompts(args: argparse.Namespace) -> int:
     decisions_path = args.out / "prompts" / "decisions.json"
-    decisions = (_read_json(decisions_path) or {}).get("decisions")
+    decisions = (read_json(decisions_path) or {}).get("decisions")
     if not decisions:
         decisions = collect_decisions(args.envs, args.episodes, args.seed)
         decisions_path.parent.mkdir(parents=True, exist_ok=True)
@@ -302,7 +302,7 @@ def run_agents(args: argparse.Namespace) -> int:
 
 
 def write_agents_table(out: Path) -> None:
-    rows = [r for p in sorted((out / "agents").glob("*.json")) if (r := _read_json(p))]
+    rows = [r for p in sorted((out / "agents").glob("*.json")) if (r := read_json(p))]
     lines = ["| agent | env | view | planner | episodes | success | avg steps | decisions by the planner's model |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import statistics
 import subprocess
@@ -28,6 +27,7 @@ import httpx
 
 from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
 from lgrl_trainer.tools.evaluate import wilson_interval
+from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ def fetch_traces(url: str) -> list[dict[str, Any]]:
                 return out[::-1]
 
 
-def _model_attempt(trace: dict[str, Any], model_backend: str) -> dict[str, Any] | None:
+def model_attempt(trace: dict[str, Any], model_backend: str) -> dict[str, Any] | None:
     return next((a for a in trace.get("attempts") or [] if a.get("backend") == model_backend), None)
 
 
@@ -83,7 +83,7 @@ def decision_stats(traces: list[dict[str, Any]], model_backend: str) -> dict[str
     the model (only the primary backend's valid answers are cached), so it counts in the
     decisions and the model's share, and not in valid share, latency or tokens, which are over
     the decisions the model was actually asked."""
-    asked = [(t, a) for t in traces if not t["cached"] and (a := _model_attempt(t, model_backend)) is not None]
+    asked = [(t, a) for t in traces if not t["cached"] and (a := model_attempt(t, model_backend)) is not None]
     valid = [(t, a) for t, a in asked if a.get("ok") and t["valid"]]
     first_ok = [t for t, a in valid if not any(e.startswith(FIRST_ANSWER_UNUSABLE) for e in a.get("errors") or [])]
     by_model = [t for t in traces if t["backend"] == model_backend and t["valid"]]
@@ -143,19 +143,11 @@ def merge_evals(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
 # --- units --------------------------------------------------------------------------------------
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
+def read_json(path: Path) -> dict[str, Any] | None:
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    """Whole or not at all: a kill mid-write leaves no half file that a rerun would trust."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -197,7 +189,7 @@ class Unit:
     """what the planner (and a scripted executor) see: the world as the agent has seen it, or all of it."""
 
     def done(self) -> bool:
-        data = _read_json(self.out)
+        data = read_json(self.out)
         return data is not None and data.get("episodes") == self.episodes
 
     def chunks(self) -> list[tuple[int, int]]:
@@ -207,7 +199,7 @@ class Unit:
     def run(self, work: Path) -> dict[str, Any]:
         if self.done():
             log.info("done already: %s", self.out)
-            return _read_json(self.out) or {}
+            return read_json(self.out) or {}
         unit_dir = work / self.out.stem
         parts = [self._chunk(unit_dir, start, n) for start, n in self.chunks()]
         traces = [t for p in parts for t in p["traces"]]
@@ -215,14 +207,14 @@ class Unit:
         stats = decision_stats(traces, self.backend)
         row = {**self.labels, **result, **stats}
         row["decisions_per_s"] = stats["decisions"] / result["wall_s"] if result.get("wall_s") else None
-        _write_json(self.out, row)
+        write_json(self.out, row)
         log.info("%s: success %.3f, valid %s, %s decisions", self.out.name, result["success_rate"], stats["valid_share"], stats["decisions"])
         return row
 
     def _chunk(self, unit_dir: Path, start: int, n: int) -> dict[str, Any]:
         """One chunk's evaluation and trimmed traces: from its JSON if it finished before, else run now."""
         path = unit_dir / f"chunk-{start:05d}-{n}.json"
-        if (done := _read_json(path)) is not None:
+        if (done := read_json(path)) is not None:
             return done
         data_dir = _fresh_dir(unit_dir / f"chunk-{start:05d}")
         with PlannerProcess(data_dir, backend=self.backend, env=self.planner_env, log_level="WARNING") as planner:
@@ -230,6 +222,6 @@ class Unit:
                            self.observability)
             traces = [trim_trace(t, start) for t in fetch_traces(planner.url)]
         part = {"eval": result, "traces": traces}
-        _write_json(path, part)
+        write_json(path, part)
         log.info("%s: episodes %d-%d done", self.out.stem, start, start + n - 1)
         return part

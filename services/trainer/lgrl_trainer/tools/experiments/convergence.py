@@ -8,7 +8,8 @@ from pathlib import Path
 from lgrl_trainer.rl.config import resolve_env_id
 from lgrl_trainer.tools.experiments.publish import _finish, _fmt, _method_order, _plot_curves, _publish_logs
 from lgrl_trainer.tools.experiments.settings import CONVERGENCE_TASKS, ROLLING_WINDOW, Settings
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows, _read_json, _write_json, planner_for
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows, _read_json, planner_for
+from lgrl_trainer.tools.json_files import write_json
 
 
 def convergence_runs(s: Settings) -> list[TrainRun]:
@@ -64,7 +65,7 @@ def run_convergence(s: Settings) -> int:
             title = "UnlockPickup" if task == "unlockpickup" else "UnlockPickup : GoToObject = 1 : 3"
             _plot_curves(results / task, by_method, title, s.plot_min_episodes)
         summary = _convergence_summary(mine, s)
-        _write_json(results / task / "summary.json", summary)
+        write_json(results / task / "summary.json", summary)
         (results / task / "summary.md").write_text(_convergence_markdown(task, summary))
     return _finish("convergence", failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
 

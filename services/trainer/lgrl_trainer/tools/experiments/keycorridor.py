@@ -21,7 +21,8 @@ from lgrl_trainer.tools.experiments.settings import (
     ExperimentError,
     Settings,
 )
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows, _read_json, _write_json, planner_for
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows, _read_json, planner_for
+from lgrl_trainer.tools.json_files import write_json
 
 
 def keycorridor_runs(s: Settings, seed: int = KEYCORRIDOR_SEED) -> list[TrainRun]:
@@ -171,7 +172,7 @@ def write_keycorridor_table(results: Path, noisy_error_rate: float, budget: dict
         table["budget"] = budget
     elif (old := _read_json(results / "table.json")) is not None and "budget" in old:
         table["budget"] = old["budget"]
-    _write_json(results / "table.json", table)
+    write_json(results / "table.json", table)
     md = _keycorridor_markdown(ours, targets, episodes, noisy_error_rate, table.get("budget"))
     (results / "table.md").write_text(md + _retention_markdown(retention))
     return table

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from lgrl_trainer.rl.config import METHODS
 from lgrl_trainer.runs.run_log import complete_text, read_rows
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows, _write_json
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _log_rows
+from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +50,8 @@ def _method_order(name: str) -> int:
 def _finish(name: str, failed: list[str], runs: list[TrainRun], results: Path, published_only: bool = False,
             evals: Sequence[EvalBatch] = ()) -> int:
     """Write status.json; 0 once every run and evaluation is done (or when only publishing), else 1."""
-    _write_json(results / "status.json", {"experiment": name, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                                          "runs": [r.status() for r in runs], "failed": failed})
+    write_json(results / "status.json", {"experiment": name, "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                                         "runs": [r.status() for r in runs], "failed": failed})
     if failed:
         log.error("%s: %d task(s) failed (%s); rerun the same command to resume them", name, len(failed), ", ".join(failed))
         return 1

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from lgrl_trainer.rl.config import resolve_env_id
 from lgrl_trainer.tools.experiments.settings import DONE_FILE, TABLE2_ENVS, ExperimentError, Settings
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, _read_json, _write_json, planner_for
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, _read_json, planner_for
+from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ def write_robustness_table(results: Path, method: str, rates: list[float], env: 
     env_id = TABLE2_ENVS.get(env) or resolve_env_id(env)
     table = {"method": method, "env": env_id, "backend": "noisy-rule", "rows": rows}
     name = "table" if env == ROBUSTNESS_ENV else f"table_{env}"
-    _write_json(results / f"{name}.json", table)
+    write_json(results / f"{name}.json", table)
     lines = [f"# Robustness: `{method}` on {env} with subgoals from `noisy-rule`", "",
              "noisy-rule is the rule planner with seeded LLM-like errors (wrong colour, wrong object, skipped step,",
              "unparseable answer) at the given rate: a simulation of an imperfect LLM, not a model.", "",

@@ -14,6 +14,7 @@ from pathlib import Path
 from lgrl_trainer.planning.planner_process import PlannerProcess, PlannerStartError, console_script
 from lgrl_trainer.runs.run_log import read_rows, training_seconds
 from lgrl_trainer.tools.experiments.settings import DONE_FILE, ExperimentError, Settings
+from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -67,13 +68,6 @@ def _read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
-
-
 def _log_rows(run_dir: Path) -> list[dict[str, str]]:
     path = run_dir / "log.csv"
     return read_rows(path) if path.exists() else []
@@ -118,11 +112,11 @@ class TrainRun:
     def finished(self, returncode: int, wall_s: float) -> None:
         info = _read_json(self.run_dir / "driver.json") or {"wall_s": 0.0, "invocations": 0}
         info = {"wall_s": info["wall_s"] + wall_s, "invocations": info["invocations"] + 1, "last_exit": returncode}
-        _write_json(self.run_dir / "driver.json", info)
+        write_json(self.run_dir / "driver.json", info)
         if returncode == 0:
             rows = _log_rows(self.run_dir)
             row = rows[-1] if rows else {}
-            _write_json(self.run_dir / DONE_FILE, {
+            write_json(self.run_dir / DONE_FILE, {
                 "frames_budget": self.frames,
                 "frames_trained": int(row.get("frames", 0)),
                 "stage": int(row.get("charts/stage", 0)),
@@ -201,6 +195,6 @@ class EvalBatch:
         by_env = {r["env"]: r for r in data.get("results", [data])}
         trained = _read_json(self.checkpoint / DONE_FILE) or {}
         for out, env in self.pending.items():
-            _write_json(Path(out), {**by_env[env], **self.extra, "batch": self.batch, "checkpoint": str(self.checkpoint),
-                                    "frames_trained": trained.get("frames_trained")})
+            write_json(Path(out), {**by_env[env], **self.extra, "batch": self.batch, "checkpoint": str(self.checkpoint),
+                                   "frames_trained": trained.get("frames_trained")})
         self._tmp.unlink()

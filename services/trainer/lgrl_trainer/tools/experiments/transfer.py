@@ -16,7 +16,8 @@ from lgrl_trainer.tools.experiments.settings import (
     TABLE2_ENVS,
     Settings,
 )
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _trainer_cmd, _write_json, planner_for
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _trainer_cmd, planner_for
+from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +87,6 @@ def run_transfer(s: Settings, check: bool = False) -> int:
         _plot_curves(results, curves, f"KeyCorridor curriculum, {transfer.PROTOCOL}", s.plot_min_episodes)
     paper_rows = keycorridor_rows(s.results / "keycorridor") + keycorridor_rows(s.results / "keycorridor", tuple(RETENTION_ENVS), ("rule",))
     table = transfer.tuned_table(results / "eval", paper_rows) | {"runs": [r.status() for r in runs]}
-    _write_json(results / "table.json", table)
+    write_json(results / "table.json", table)
     (results / "table.md").write_text(transfer.tuned_markdown(table, PAPER_TABLE2))
     return _finish(transfer.EXPERIMENT, failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
