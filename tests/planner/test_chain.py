@@ -185,6 +185,26 @@ def test_cache_identity_is_the_primary_and_the_prompt_version(monkeypatch: pytes
     assert build_chain(Settings()).cache_identity()["prompt_version"] == PROMPT_VERSION
 
 
+def test_rule_door_subgoals_setting_reaches_every_rule_plan_and_the_cache_key(monkeypatch: pytest.MonkeyPatch) -> None:
+    world = unlock_world(door="closed")
+    for backend in ("rule", "noisy-rule"):
+        default = build_chain(Settings(backend=backend)).cache_identity()
+        doors = build_chain(Settings(backend=backend, rule_door_subgoals="all"))
+        assert doors.cache_identity() != default
+        assert doors.rule.door_subgoals == "all"
+    assert build_chain(Settings()).cache_identity() == {"prompt_version": PROMPT_VERSION, "backend": "rule", "version": 2}
+    monkeypatch.setenv("OPENAI_API_KEY", TEST_KEY)
+    llm = build_chain(Settings(backend="openai", rule_door_subgoals="all"))
+    assert llm.cache_identity()["fallback_rule"] == {"backend": "rule", "version": 2, "door_subgoals": "all"}
+    assert "fallback_rule" not in build_chain(Settings(backend="openai")).cache_identity()
+    result = run(build_chain(Settings(rule_door_subgoals="all")).plan(world, [], DESCRIPTION))
+    assert [sg.text for sg in result.answer.plan] == ["open the purple door", "pick up the purple box"]
+    result = run(build_chain(Settings(backend="noisy-rule", noisy_error_rate=0.0, rule_door_subgoals="all")).plan(world, [], DESCRIPTION))
+    assert result.answer.subgoal.text == "open the purple door"
+    with pytest.raises(ValueError, match="rule_door_subgoals"):
+        Settings(rule_door_subgoals="some")
+
+
 def test_build_chain_from_settings_talks_to_the_server(openai_server: FakeOpenAI, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("LGRL_PLANNER_API_KEY", TEST_KEY)
     openai_server.expected_key = TEST_KEY

@@ -116,6 +116,45 @@ def test_closed_doors_on_the_way_are_left_to_the_executor():
     assert texts(rule_plan(w, [])) == ["go to the green ball"]
 
 
+def test_door_subgoals_all_names_the_closed_door_on_the_way():
+    w = world(TWO_ROOMS, [obj("door", "red", (5, 3), "closed"), obj("ball", "green", (8, 2))], "go to the green ball")
+    assert texts(rule_plan(w, [], door_subgoals="all")) == ["open the red door", "go to the green ball"]
+
+
+# KeyCorridor in small: the agent in the corridor (x 5-7), the key's room behind a closed door at
+# (4, 2), the ball's room behind a locked door at (8, 2).
+CORRIDOR = [
+    "###########",
+    "#...#...#.#",
+    "#...D...D.#",
+    "#...#...#.#",
+    "###########",
+]
+
+
+@pytest.mark.parametrize("closed_colour, expected_first", [("blue", "open the blue door"), ("yellow", "pick up the yellow key")])
+def test_door_subgoals_all_names_a_door_only_when_its_colour_is_unique(closed_colour, expected_first):
+    # "open the yellow door" beside a locked yellow door would name either: that door is left to
+    # the executor, as without the option.
+    w = world(
+        CORRIDOR,
+        [obj("key", "yellow", (1, 1)), obj("door", closed_colour, (4, 2), "closed"),
+         obj("door", "yellow", (8, 2), "locked"), obj("ball", "purple", (9, 1))],
+        "pick up the purple ball",
+        agent=(6, 2),
+    )
+    plan = texts(rule_plan(w, [], door_subgoals="all"))
+    assert plan[0] == expected_first
+    assert plan[-3:] == ["open the yellow door", "drop the yellow key", "pick up the purple ball"]
+    assert texts(rule_plan(w, [])) == plan[-4:]  # the default: the same plan without the first door
+
+
+def test_door_subgoals_must_be_known():
+    w = world(TWO_ROOMS, [obj("ball", "green", (8, 2))], "go to the green ball")
+    with pytest.raises(ValueError, match="door_subgoals must be one of goal, all"):
+        rule_plan(w, [], door_subgoals="some")
+
+
 def test_doorkey_keeps_the_key_lying_in_front_of_its_door():
     w = world(
         TWO_ROOMS,

@@ -73,3 +73,27 @@ def test_eval_command_with_batch_writes_the_json(trained_run: Path, tmp_path: Pa
     rows = json.loads(out.read_text())["results"]
     assert [(r["env"], r["episodes"], r["agent"]) for r in rows] == [
         ("MiniGrid-DoorKey-5x5-v0", 3, "policy"), ("BabyAI-GoToObj-v0", 3, "policy")]
+
+
+def test_door_subgoals_travel_from_the_run_to_its_evaluation(tmp_path: Path) -> None:
+    import argparse
+    import json
+
+    run_dir = tmp_path / "doors"
+    assert main(["train", "--env", "MiniGrid-KeyCorridorS3R1-v0", "--method", "lgrl", "--frames", "256", "--num-envs", "8",
+                 "--rollout-len", "32", "--no-concurrent", "--no-tensorboard", "--door-subgoals", "all",
+                 "--run-dir", str(run_dir)]) == 0  # fmt: skip
+    assert json.loads((run_dir / "run.json").read_text())["settings"]["door_subgoals"] == "all"
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+
+    def resolved(*extra: str) -> str:
+        args = parser.parse_args(["--env", "KeyCorridorS3R1", *extra])
+        evaluate.check_args(args)
+        return args.door_subgoals
+
+    assert resolved("--checkpoint", str(run_dir)) == "all"  # the subgoals it was trained with
+    assert resolved("--checkpoint", str(run_dir), "--door-subgoals", "goal") == "goal"
+    assert resolved() == "goal"
+    planner = evaluate.make_planner(None, resolved("--checkpoint", str(run_dir)))
+    assert isinstance(planner, LocalPlanner) and planner.door_subgoals == "all"

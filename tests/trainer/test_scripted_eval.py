@@ -30,6 +30,18 @@ def test_scripted_agent_succeeds(env_id, observability):
     assert s.planner_calls_per_episode >= 1
 
 
+# The transfer curriculum's and zero-shot envs, which the door_subgoals option was made for.
+DOOR_ENVS = ["MiniGrid-GoToDoor-5x5-v0", "MiniGrid-GoToObject-6x6-N2-v0", "MiniGrid-KeyCorridorS3R1-v0",
+             "MiniGrid-KeyCorridorS3R2-v0", "MiniGrid-KeyCorridorS3R3-v0", "BabyAI-GoToObj-v0", "MiniGrid-UnlockPickup-v0"]
+
+
+@pytest.mark.parametrize("env_id", DOOR_ENVS)
+def test_scripted_agent_succeeds_with_every_closed_door_a_subgoal(env_id):
+    s = evaluate_env(env_id, EPISODES, SEED, "full", ScriptedExecutor(observability="full"), LocalPlanner("all"))
+    assert s.success_rate >= 0.99, s
+    assert s.planner_errors == 0
+
+
 def test_wilson_interval_exact():
     lo, hi = wilson_interval(990, 1000)
     assert lo == pytest.approx(0.98168, abs=1e-4) and hi == pytest.approx(0.99457, abs=1e-4)

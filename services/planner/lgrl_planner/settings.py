@@ -13,7 +13,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 import json
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
 from pydantic import AliasChoices, Field, SecretStr, field_validator
@@ -75,6 +75,11 @@ class Settings(BaseSettings):
     local_base_url: str = Field(default="http://127.0.0.1:8081/v1", description="`lgrl-planner llm-serve`'s server")
     local_model: str = Field(default="smollm2-135m-instruct", description="model alias the local server serves")
 
+    rule_door_subgoals: Literal["goal", "all"] = Field(
+        default="goal",
+        description="the rule planner's closed doors on the way as subgoals of their own: on missions to a goal "
+                    "square only (every committed paper-protocol result), or on all (KeyCorridor's key room door)",
+    )
     noisy_error_rate: float = Field(default=0.2, ge=0, le=1, description="noisy-rule: share of answers given an LLM-like error (simulation)")
     noisy_seed: int = Field(default=0, description="noisy-rule: seed of its error draws")
 

@@ -22,6 +22,7 @@ from lgrl_planner.backends.dialogue import CallLog
 from lgrl_planner.backends.noisy import NOISY_BACKEND, NoisyConfig, NoisyRuleBackend
 from lgrl_planner.backends.openai_compat import OpenAICompatBackend
 from lgrl_planner.backends.presets import PRESETS, chat_config
+from lgrl_planner.backends.rule import backend_identity
 from lgrl_planner.backends.rule_backend import RULE_BACKEND, RuleBackend
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import NO_FALLBACK, Settings
@@ -105,14 +106,18 @@ def _failure_record(backend: Backend, error: str, exc: BaseException) -> dict[st
 
 
 class BackendChain:
-    """Backends tried in order; the rule backend is appended if it is not already last, unless
-    `rule_last` is False (settings `fallbacks=none`: a model measured alone, its failures shown)."""
+    """Backends tried in order; the rule backend (`rule`, default RuleBackend()) is appended if it
+    is not already last, unless `rule_last` is False (settings `fallbacks=none`: a model measured
+    alone, its failures shown)."""
 
-    def __init__(self, backends: Sequence[Backend], *, deadline_s: float = 60.0, rule_last: bool = True) -> None:
+    def __init__(self, backends: Sequence[Backend], *, deadline_s: float = 60.0, rule_last: bool = True,
+                 rule: Backend | None = None) -> None:
+        rule = rule or RuleBackend()
         chain = [b for b in backends if b.name != RULE_BACKEND]
         if not rule_last and not chain:
-            chain = [RuleBackend()]  # `--backend rule --fallbacks none` is still the rule backend
-        self.backends: list[Backend] = [*chain, RuleBackend()] if rule_last else chain
+            chain = [rule]  # `--backend rule --fallbacks none` is still the rule backend
+        self.backends: list[Backend] = [*chain, rule] if rule_last else chain
+        self.rule = rule
         self.deadline_s = deadline_s
 
     @property
@@ -132,7 +137,10 @@ class BackendChain:
     def cache_identity(self) -> dict[str, Any]:
         """The primary backend's identity and the prompt version (the backend's own, if it has
         one: LLM backends choose theirs by setting): what a cached answer is keyed on."""
-        return {"prompt_version": PROMPT_VERSION, **self.primary.cache_identity()}
+        identity = {"prompt_version": PROMPT_VERSION, **self.primary.cache_identity()}
+        if self.primary is not self.rule and self.rule.cache_identity() != backend_identity():
+            identity["fallback_rule"] = self.rule.cache_identity()  # its answers are cached too
+        return identity
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> ChainResult:
         loop = asyncio.get_running_loop()
@@ -197,9 +205,10 @@ def _maker(name: str, settings: Settings) -> Callable[[], Backend]:
     """A constructor of backend `name`, its configuration checked now: ValueError naming the
     known backends, or saying which key is missing."""
     if name == RULE_BACKEND:
-        return RuleBackend
+        return lambda: RuleBackend(settings.rule_door_subgoals)
     if name == NOISY_BACKEND:
-        noisy = NoisyConfig(error_rate=settings.noisy_error_rate, seed=settings.noisy_seed)
+        noisy = NoisyConfig(error_rate=settings.noisy_error_rate, seed=settings.noisy_seed,
+                            door_subgoals=settings.rule_door_subgoals)
         return lambda: NoisyRuleBackend(noisy)
     if name in PRESETS:
         chat = chat_config(name, settings)
@@ -222,4 +231,5 @@ def build_chain(settings: Settings, override: str | None = None) -> BackendChain
     if RULE_BACKEND in names:
         names = names[: names.index(RULE_BACKEND)]
     makers = [_maker(name, settings) for name in names]
-    return BackendChain([make() for make in makers], deadline_s=settings.total_deadline_s, rule_last=rule_last)
+    return BackendChain([make() for make in makers], deadline_s=settings.total_deadline_s, rule_last=rule_last,
+                        rule=RuleBackend(settings.rule_door_subgoals))

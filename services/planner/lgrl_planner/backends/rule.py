@@ -18,7 +18,9 @@ the final subgoal of each task after it. Further rules:
 - A locked door whose key is nowhere known, with boxes known, gets "open the box" first: keys
   hide in boxes (KeyInBox, ObstructedMaze). A box a task names is never opened.
 - On the way to a goal square, closed doors are subgoals of their own ("open the red door"),
-  which tells the agent the way through MultiRoom-like mazes; elsewhere the executor opens them.
+  which tells the agent the way through MultiRoom-like mazes; elsewhere the executor opens them,
+  unless `door_subgoals` is "all": then every closed door on the way is a subgoal (KeyCorridor's
+  key lies behind one, and a subgoal pays the agent for finding `toggle` there).
 - `put_next` picks the object up (after what clears the way to it), then puts it down.
 
 The plan is what the rule set believes remains, so its length is the n of the LGRL reward.
@@ -36,6 +38,9 @@ from lgrl_shared.missions import ANY_OBJECT_TYPES, Desc, Mission, Task, Unsuppor
 from lgrl_shared.schemas import ObjectRef, Subgoal, WorldObject, WorldState
 from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reachable
 
+DOOR_SUBGOALS = ("goal", "all")
+"""Which missions get the closed doors on their way as subgoals: those to a goal square (the
+default, which every committed result used), or all."""
 MAX_DEPTH = 6  # nested obstacles (a key behind a blocked door behind ...): far more than any env here
 MAX_REPEATS = 16  # the same subgoal completed this often in one episode means the plan goes round in circles
 
@@ -48,15 +53,22 @@ class NoPlanError(ValueError):
         self.reason = reason
 
 
-def rule_plan(world: WorldState, history: Sequence[Subgoal]) -> list[Subgoal]:
+def rule_plan(world: WorldState, history: Sequence[Subgoal], door_subgoals: str = "goal") -> list[Subgoal]:
     """The remaining plan for `world`'s mission; raises NoPlanError (UnsupportedMission, a
-    NoPlanError too, for a mission it cannot read)."""
+    NoPlanError too, for a mission it cannot read). `door_subgoals` is one of DOOR_SUBGOALS."""
+    check_door_subgoals(door_subgoals)
     try:
         mission = parse_mission(world.mission)
     except UnsupportedMission as exc:
         raise UnsupportedMissionPlan(exc) from exc
     _check_not_looping(history)
-    return _Planning.start(world).plan(mission, pending_tasks(mission, history))
+    return _Planning.start(world, door_subgoals).plan(mission, pending_tasks(mission, history))
+
+
+def check_door_subgoals(value: str) -> str:
+    if value not in DOOR_SUBGOALS:
+        raise ValueError(f"door_subgoals must be one of {', '.join(DOOR_SUBGOALS)}, not {value!r}")
+    return value
 
 
 class UnsupportedMissionPlan(NoPlanError):
@@ -129,13 +141,16 @@ class _Planning:
     room: set[Pos] | None  # the room the agent started in (for BabyAI locations)
     steps: list[Subgoal] = field(default_factory=list)
     dropped: list[ObjectRef] = field(default_factory=list)  # put down by this plan, off the grid copy
-    explicit_doors: bool = False  # closed doors on the way are subgoals (goal missions)
+    door_subgoals: str = "goal"  # one of DOOR_SUBGOALS
+    explicit_doors: bool = False  # closed doors on the way are subgoals (for this task)
+    to_goal_square: bool = False  # the task goes to a goal square (its balls move: Dynamic-Obstacles)
     keep: list[ObjectRef] = field(default_factory=list)  # descriptions of objects the tasks name
     _opening_way: bool = False  # inside _open_way_to_unseen (it must not call itself)
 
     @classmethod
-    def start(cls, world: WorldState) -> _Planning:
+    def start(cls, world: WorldState, door_subgoals: str = "goal") -> _Planning:
         return cls(
+            door_subgoals=door_subgoals,
             grid=GridModel.from_world(world),
             pos=(int(world.agent.pos[0]), int(world.agent.pos[1])),
             carrying=world.agent.carrying,
@@ -157,7 +172,8 @@ class _Planning:
                 self.steps.append(subgoal_of("search", ObjectRef(type="key", loc="behind")))
                 return self.steps + [subgoal_of("go_to", ObjectRef(type="key", loc="front"))]
             task = Task("go_to", Desc(type=cue.type, color=cue.color, loc="front"))
-        self.explicit_doors = task.object.type == "goal"
+        self.to_goal_square = task.object.type == "goal"
+        self.explicit_doors = self.to_goal_square or self.door_subgoals == "all"
         self._task(task)
         return self.steps + [_final_subgoal(t) for t in later]
 
@@ -288,7 +304,7 @@ class _Planning:
             way = cheapest_way(self.grid, self.pos, _pos(target))
             if way is None:
                 raise NoPlanError(f"the {target.color or ''} {target.type} at {list(target.pos)} cannot be reached")
-            closed = self._closed_door_on(way.cells) if self.explicit_doors else None
+            closed = self._door_subgoal_on(way.cells)
             if not way.obstacles and closed is None:
                 if way.cells:
                     self.pos = way.cells[-1]
@@ -299,7 +315,7 @@ class _Planning:
                 self._open(door, depth + 1)
                 continue
             blocker = self.grid.objects[way.obstacles[0]]
-            if self.explicit_doors and blocker.type == "ball":
+            if self.to_goal_square and blocker.type == "ball":
                 # A ball on the way to a goal square is a moving obstacle (Dynamic-Obstacles, whose
                 # agent cannot even pick up): the executor waits for it to move on.
                 self.pos = way.cells[-1] if way.cells else self.pos
@@ -310,6 +326,19 @@ class _Planning:
             else:
                 self._move_aside(blocker, depth + 1)
         raise NoPlanError(f"the way to the {target.color or ''} {target.type} does not clear")
+
+    def _door_subgoal_on(self, cells: list[Pos]) -> Pos | None:
+        """The first closed door on `cells` that is a subgoal of its own, if any. Beyond goal
+        missions, only a door whose colour no other known door has: "open the yellow door" in
+        front of a locked yellow one would send the agent to either."""
+        if not self.explicit_doors:
+            return None
+        closed = self._closed_door_on(cells)
+        if closed is None or self.to_goal_square:
+            return closed
+        colour = self.grid.objects[closed].color
+        same = [o for o in self.grid.objects.values() if o.type == "door" and o.color == colour]
+        return closed if len(same) == 1 else None
 
     def _closed_door_on(self, cells: list[Pos]) -> Pos | None:
         for c in cells:
@@ -514,6 +543,10 @@ def _phrase(ref: ObjectRef) -> str:
     return f"{ref.color} {ref.type}" if ref.color else ref.type
 
 
-def backend_identity() -> dict[str, Any]:
-    """What identifies this backend's answers (for the planner service's cache key)."""
-    return {"backend": "rule", "version": 2}
+def backend_identity(door_subgoals: str = "goal") -> dict[str, Any]:
+    """What identifies this backend's answers (for the planner service's cache key). The default
+    rule set's identity is what it was before `door_subgoals`, so its cached answers stay valid."""
+    identity: dict[str, Any] = {"backend": "rule", "version": 2}
+    if door_subgoals != "goal":
+        identity["door_subgoals"] = door_subgoals
+    return identity

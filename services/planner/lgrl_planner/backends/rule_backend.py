@@ -11,16 +11,16 @@ from typing import Any
 
 from lgrl_shared.schemas import Subgoal, WorldState
 
-from lgrl_planner.backends.base import BackendAnswer, BackendError, NoPlan
-from lgrl_planner.backends.rule import backend_identity, rule_plan
+from lgrl_planner.backends.base import BackendAnswer, NoPlan
+from lgrl_planner.backends.rule import backend_identity, check_door_subgoals, rule_plan
 
 RULE_BACKEND = "rule"
 
 
-def plan_or_fail(world: WorldState, history: Sequence[Subgoal], backend: str) -> list[Subgoal]:
+def plan_or_fail(world: WorldState, history: Sequence[Subgoal], backend: str, door_subgoals: str = "goal") -> list[Subgoal]:
     """The rule plan (non-empty), or BackendError on behalf of `backend`."""
     try:
-        plan = rule_plan(world, list(history))
+        plan = rule_plan(world, list(history), door_subgoals)
     except ValueError as exc:  # NoPlanError, or a world it cannot plan on (no known grid)
         raise NoPlan(backend, f"no plan: {exc}") from exc
     if not plan:
@@ -32,12 +32,15 @@ class RuleBackend:
     name = RULE_BACKEND
     local = True  # no network, microseconds: see BackendChain.is_local
 
+    def __init__(self, door_subgoals: str = "goal") -> None:
+        self.door_subgoals = check_door_subgoals(door_subgoals)
+
     def cache_identity(self) -> dict[str, Any]:
-        # No prompt: the rule set's version identifies its answers, not the prompt version.
-        return backend_identity()
+        # No prompt: the rule set's version (and option) identifies its answers, not the prompt version.
+        return backend_identity(self.door_subgoals)
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
-        plan = plan_or_fail(world, history, self.name)
+        plan = plan_or_fail(world, history, self.name, self.door_subgoals)
         return BackendAnswer(subgoal=plan[0], plan=plan, backend=self.name)
 
     async def aclose(self) -> None:

@@ -11,7 +11,7 @@ import time
 import uuid
 from collections.abc import Sequence
 
-from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, rule_plan
+from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, check_door_subgoals, rule_plan
 from lgrl_shared.missions import unsupported_detail
 from lgrl_shared.schemas import NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
 
@@ -21,8 +21,9 @@ BACKEND = "rule"
 class LocalPlanner:
     """lgrl_trainer.planning.interface.Planner over rule_plan; counts the requests it answered."""
 
-    def __init__(self) -> None:
+    def __init__(self, door_subgoals: str = "goal") -> None:
         self.requests = 0
+        self.door_subgoals = check_door_subgoals(door_subgoals)  # the rule set's option (backends/rule.py)
 
     def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResponse | PlanError]:
         return [self._plan_one(req) for req in requests]
@@ -38,7 +39,7 @@ class LocalPlanner:
             )
         start = time.perf_counter()
         try:
-            plan = rule_plan(req.world, req.history)
+            plan = rule_plan(req.world, req.history, self.door_subgoals)
         except UnsupportedMissionPlan as exc:
             return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc.unsupported), status=422)
         except NoPlanError as exc:

@@ -182,6 +182,11 @@ class TrainConfig:
     run goes (lgrl_trainer.runs.curriculum.deficit_weights)."""
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
+    door_subgoals: Literal["goal", "all"] = "goal"
+    """the rule planner's closed doors on the way as subgoals of their own: on the way to a goal
+    square only (the paper runs), or on every mission (lgrl_planner.backends.rule). It sets the
+    in-process LocalPlanner; a planner service's own setting (LGRL_PLANNER_RULE_DOOR_SUBGOALS)
+    must match it."""
     frames: int = 300_000
     num_envs: int = 64
     """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""

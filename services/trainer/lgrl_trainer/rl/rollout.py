@@ -46,6 +46,8 @@ class PlannerSpec:
     asynchronous: AsyncPlanning | None = field(default_factory=AsyncPlanning)
     """plan off the critical path (lgrl_trainer.rl.slot_planning); None: wait for every answer.
     Only for a planner service: the in-process LocalPlanner answers on this core anyway."""
+    door_subgoals: str = "goal"
+    """the in-process LocalPlanner's rule option (TrainConfig.door_subgoals)."""
 
     @property
     def plans_async(self) -> bool:
@@ -58,7 +60,7 @@ class PlannerSpec:
             return HttpPlanner(self.url, run_id=self.run_id, outage_deadline_s=self.deadline_s)
         from lgrl_trainer.planning.local_planner import LocalPlanner
 
-        return LocalPlanner()
+        return LocalPlanner(self.door_subgoals)
 
 
 @dataclass(frozen=True)

@@ -172,11 +172,12 @@ class Trainer:
         if uses_subgoals(cfg.method):
             asynchronous = None if cfg.planner_sync else AsyncPlanning(
                 cfg.planner_wait_ms, cfg.planner_max_in_flight, cfg.planner_max_lag_s)
-            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous)
+            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous, cfg.door_subgoals)
             if cfg.planner_url:
                 log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
             else:
-                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend)", cfg.method)
+                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, door subgoals: %s)",
+                         cfg.method, cfg.door_subgoals)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.
         spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner)
         shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 
+from lgrl_planner.backends.rule import DOOR_SUBGOALS
 from lgrl_trainer.rl.config import METHODS, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
 from lgrl_trainer.rl.model import TEXT_FUSIONS
 from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
@@ -54,6 +55,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "deficit below the threshold, re-weighed every %d updates" % REWEIGH_EVERY_UPDATES)
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
+    p.add_argument("--door-subgoals", choices=DOOR_SUBGOALS, default=d.door_subgoals,
+                   help="closed doors on the way are subgoals of their own: on missions to a goal square only "
+                        "(default), or on all; a planner service must be started with the same "
+                        "LGRL_PLANNER_RULE_DOOR_SUBGOALS")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
     p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
@@ -114,6 +119,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
         method=args.method,
         subgoals=args.subgoals,
+        door_subgoals=args.door_subgoals,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
         num_envs=args.num_envs,
         rollout_len=args.rollout_len,

@@ -120,6 +120,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr5-tuned-deficit", "rehearsal-weighting", 1_843_200, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit",
        evals=CURRICULUM_5_EVALS, seeds=(1,)),
+    # The same with the closed doors on the way named as subgoals (--door-subgoals all): S3R1's key
+    # lies behind one, so `toggle` there is paid for instead of found by chance.
+    _d("curr5-tuned-deficit-doors", "door-subgoals", 3_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit",
+       "--door-subgoals", "all", evals=CURRICULUM_5_EVALS),
 )
 
 

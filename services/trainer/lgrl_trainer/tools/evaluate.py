@@ -35,7 +35,6 @@ import argparse
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import asdict, dataclass
@@ -44,6 +43,7 @@ from pathlib import Path
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
 
+from lgrl_planner.backends.rule import DOOR_SUBGOALS
 from lgrl_shared.schemas import PlanRequest
 
 from lgrl_trainer.grounding.executor import ScriptedExecutor
@@ -89,6 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this file")
     parser.add_argument("--planner-url", default=None, help="planner service URL (default: rule backend in-process)")
     parser.add_argument("--backend", default=None, help="backend the planner service should use")
+    parser.add_argument("--door-subgoals", choices=DOOR_SUBGOALS, default=None,
+                        help="the in-process rule planner's closed doors as subgoals: on missions to a goal square "
+                             "only, or on all (default: the --checkpoint run's own setting, else goal; a planner "
+                             "service's LGRL_PLANNER_RULE_DOOR_SUBGOALS decides for --planner-url)")
     parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
     parser.add_argument("--lanes", type=int, default=None, metavar="N",
                         help=f"--agent scripted: N episodes at once, each waiting for its own planner answers while "
@@ -125,11 +129,13 @@ def make_agent(args: argparse.Namespace, observability: str) -> Agent:
     raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
 
 
-def make_planner(planner_url: str | None) -> Planner:
+def make_planner(planner_url: str | None, door_subgoals: str = "goal") -> Planner:
+    """The in-process rule planner (with its `door_subgoals` option), or a client of the service
+    at `planner_url` (whose own settings decide)."""
     if planner_url is None:
         from lgrl_trainer.planning.local_planner import LocalPlanner
 
-        return LocalPlanner()
+        return LocalPlanner(door_subgoals)
     try:
         from lgrl_trainer.planning.planner_client import HttpPlanner
     except ImportError as exc:
@@ -137,9 +143,9 @@ def make_planner(planner_url: str | None) -> Planner:
     return HttpPlanner(planner_url)
 
 
-def make_pipe(planner_url: str | None) -> PlanPipe:
+def make_pipe(planner_url: str | None, door_subgoals: str = "goal") -> PlanPipe:
     """Planner batches off the evaluation loop: one client per worker thread."""
-    return PlanPipe(lambda: make_planner(planner_url), EVAL_MAX_IN_FLIGHT if planner_url else 1)
+    return PlanPipe(lambda: make_planner(planner_url, door_subgoals), EVAL_MAX_IN_FLIGHT if planner_url else 1)
 
 
 def drive_lanes(
@@ -368,11 +374,18 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
         from lgrl_trainer.rl.config import uses_subgoals
         from lgrl_trainer.runs.checkpoint import read_run_file
 
-        method = read_run_file(check_run_dir(args.checkpoint, checkpoint=True))["settings"].get("method", "base")
-        if uses_subgoals(method):
+        settings = read_run_file(check_run_dir(args.checkpoint, checkpoint=True))["settings"]
+        if uses_subgoals(settings.get("method", "base")):
             check_plannable(env_ids)
+        if args.door_subgoals is None:  # the subgoals the agent was trained with
+            args.door_subgoals = settings.get("door_subgoals", "goal")
     else:  # the scripted agent follows the planner's subgoals
         check_plannable(env_ids)
+    if args.door_subgoals is None:
+        args.door_subgoals = "goal"
+    elif args.planner_url and args.door_subgoals != "goal":
+        log.warning("--door-subgoals %s is the in-process planner's; the service at %s answers with its own "
+                    "LGRL_PLANNER_RULE_DOOR_SUBGOALS", args.door_subgoals, args.planner_url)
     return env_ids, lanes
 
 
@@ -394,8 +407,8 @@ class _EpisodeBar:
 
 def run(args: argparse.Namespace) -> int:
     env_ids, lanes = check_args(args)
-    planner = make_planner(args.planner_url)
-    pipe = make_pipe(args.planner_url) if (lanes > 1 or args.batch > 1) else None
+    planner = make_planner(args.planner_url, args.door_subgoals)
+    pipe = make_pipe(args.planner_url, args.door_subgoals) if (lanes > 1 or args.batch > 1) else None
     bar = _EpisodeBar(len(env_ids) * args.episodes) if wanted(getattr(args, "progress", None)) else None
     on_episode = bar.episode if bar is not None else None
     summaries = []

@@ -1,0 +1,73 @@
+"""The rule planner's `door_subgoals` option end to end: a real `lgrl-planner serve` started with
+LGRL_PLANNER_RULE_DOOR_SUBGOALS=all answers scripted KeyCorridor episodes exactly as the
+in-process planner does with `eval --door-subgoals all`, its traces name the closed doors, and the
+default stays what every committed result used (fewer subgoals, no door before the key)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from test_eval_over_http import all_traces  # tests/e2e helper
+
+from planner_server import console_script, running_planner
+
+ENVS = ("MiniGrid-KeyCorridorS3R1-v0", "MiniGrid-KeyCorridorS3R3-v0")
+EPISODES = 12
+SEED = 3100
+TABLE = ("success_rate", "avg_steps", "planner_calls_per_episode")
+
+
+def eval_command(out: Path, *extra: str) -> list[str]:
+    return [console_script("lgrl-trainer"), "--log-level", "WARNING", "eval", "--agent", "scripted",
+            "--env", ",".join(ENVS), "--episodes", str(EPISODES), "--seed", str(SEED), "--json", str(out), *extra]  # fmt: skip
+
+
+def run_evals(commands: dict[str, list[str]], outs: dict[str, Path]) -> dict[str, list[dict[str, Any]]]:
+    procs = {name: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for name, cmd in commands.items()}
+    rows = {}
+    for name, proc in procs.items():
+        output, _ = proc.communicate(timeout=300)
+        assert proc.returncode == 0, f"{' '.join(commands[name])} failed ({proc.returncode}):\n{output}"
+        rows[name] = json.loads(outs[name].read_text())["results"]
+        assert tuple(r["env"] for r in rows[name]) == ENVS
+    return rows
+
+
+def test_door_subgoals_over_http_match_in_process(tmp_path: Path) -> None:
+    outs = {name: tmp_path / f"{name}.json" for name in ("default", "local", "http")}
+    with running_planner(tmp_path, env={"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"}) as planner:
+        rows = run_evals(
+            {
+                "default": eval_command(outs["default"]),
+                "local": eval_command(outs["local"], "--door-subgoals", "all"),
+                "http": eval_command(outs["http"], "--planner-url", planner.url),
+            },
+            outs,
+        )
+        with httpx.Client(base_url=planner.url, timeout=30.0) as client:
+            traces = all_traces(client, "eval-full")
+    for default, local, remote in zip(rows["default"], rows["local"], rows["http"]):
+        assert {k: remote[k] for k in TABLE} == {k: local[k] for k in TABLE}, local["env"]
+        assert local["success_rate"] == default["success_rate"] == 1.0
+        # A door before the key's room in most episodes: more subgoals than the default's.
+        assert local["planner_calls_per_episode"] > default["planner_calls_per_episode"]
+    # The first decision of an episode names the key room's door wherever its colour is unique.
+    first = [t for t in traces if t["world"]["step"] == 0]
+    assert len(first) == EPISODES * len(ENVS)
+    opens = [t for t in first if t["parsed_subgoal"]["verb"] == "open"]
+    assert len(opens) >= len(first) // 2
+    for t in opens:
+        door = t["parsed_subgoal"]["object"]
+        states = {o["state"] for o in t["world"]["objects"] if o["type"] == "door" and o["color"] == door["color"]}
+        assert states == {"closed"}, t["world"]["mission"]
+
+
+def test_door_subgoals_setting_is_checked_at_start(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="rule_door_subgoals"):
+        with running_planner(tmp_path, env={"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "some"}):
+            pass
