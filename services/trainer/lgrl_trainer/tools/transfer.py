@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--methods ...] [--jobs 2]   # train + evaluate, resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|doors] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -19,6 +19,14 @@ results/keycorridor/diagnosis.md found to hold the agents back, and nothing else
   frames on S4R3 and took S3R3 from 0.94 down to 0.35 and 0.09 (results/keycorridor/diagnosis.md);
 - the split text layout (the trainer's default) and a 1M-frame stage budget.
 
+The `doors` protocol is the tuned one with two changes that the diagnosis's last section argues
+for: the rule planner names every closed door on the way as a subgoal (`--door-subgoals all`, and
+the planner service started with LGRL_PLANNER_RULE_DOOR_SUBGOALS=all for its runs and their
+evaluations), so KeyCorridorS3R1's key-room door is paid for instead of found by chance; and the
+rehearsal slots go to the stages that slip (`--curriculum-rehearsal-weighting deficit`), which
+without the first change stalled S3R1. Its agents are under `results/agents/keycorridor-doors/`
+and its tables under `results/keycorridor/doors/`.
+
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
 <method>-s<seed>/` (run.json, checkpoint.pt, log.csv): while a run trains, its checkpoint holds
@@ -35,6 +43,7 @@ import json
 import logging
 import math
 import subprocess
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,12 +54,30 @@ from lgrl_trainer.tools.evaluate import wilson_interval
 
 log = logging.getLogger(__name__)
 
-EXPERIMENT = "keycorridor-tuned"
-PROTOCOL = "ours (tuned)"
 STAGES = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "KeyCorridorS3R2", "KeyCorridorS3R3")
 TRAIN_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", "GoToDoor=0.001,GoToObject=0.001",
               "--curriculum-rehearsal", "0.25", "--text-layout", "split", "--curriculum-stage-frames", "1000000",
               "--no-tensorboard")
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """One training protocol of the experiment: its runs' flags, the planner settings its runs and
+    evaluations need, and where its agents and tables go."""
+
+    name: str  # --protocol; results/keycorridor/<name>/
+    experiment: str  # results/agents/<experiment>/<method>-s<seed>/
+    label: str  # the table's protocol column
+    train_args: tuple[str, ...]
+    planner_env: tuple[tuple[str, str], ...] = ()  # the planner service's settings (env variables)
+
+
+TUNED = Protocol("tuned", "keycorridor-tuned", "ours (tuned)", TRAIN_ARGS)
+DOORS = Protocol("doors", "keycorridor-doors", "ours (tuned, door subgoals)",
+                 (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--door-subgoals", "all"),
+                 (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"),))
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, DOORS)}
+EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
 ZERO_SHOT_FAMILIES = ("BabyAI-GoToObj", "MiniGrid-UnlockPickup", "MiniGrid-BlockedUnlockPickup")
@@ -129,7 +156,7 @@ def read_cells(eval_dir: Path) -> dict[tuple[str, str, str], list[dict]]:
     return cells
 
 
-def tuned_table(eval_dir: Path, paper_rows: list[dict]) -> dict:
+def tuned_table(eval_dir: Path, paper_rows: list[dict], protocol: Protocol = TUNED) -> dict:
     """table.json's content: per cell the seeds' figures and their summary; the paper's and the
     paper-protocol figures beside them; the lgrl targets met or not."""
     cells = read_cells(eval_dir)
@@ -143,8 +170,8 @@ def tuned_table(eval_dir: Path, paper_rows: list[dict]) -> dict:
         targets.append({"env": env, "min_success": min_success, "max_avg_steps": None if math.isinf(max_steps) else max_steps,
                         "lgrl_success_mean": row and row["success_mean"], "lgrl_steps_mean": row and row["steps_mean"],
                         "met": met})
-    return {"protocol": PROTOCOL, "stages": list(STAGES), "train_args": list(TRAIN_ARGS), "rows": rows,
-            "targets": targets, "paper_protocol": paper_rows}
+    return {"protocol": protocol.label, "stages": list(STAGES), "train_args": list(protocol.train_args),
+            "planner_env": dict(protocol.planner_env), "rows": rows, "targets": targets, "paper_protocol": paper_rows}
 
 
 def _cell(row: dict | None) -> str:
@@ -156,31 +183,40 @@ def _cell(row: dict | None) -> str:
     return text
 
 
-def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]]) -> str:
-    by = {(r["method"], r["env"], r["backend"]): r for r in table["rows"]}
+def _single(row: dict | None) -> str:
+    return "-" if row is None else f"{row['success_rate']:.3f} / {row['avg_steps']:.2f}"
+
+
+def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]], others: Sequence[dict] = ()) -> str:
+    """table.md: `table`'s protocol against the paper, the paper's protocol and the `others`
+    protocols' tables (their rows beside this one's)."""
+    protocols = [*others, table]
+    by = [(t["protocol"], {(r["method"], r["env"], r["backend"]): r for r in t["rows"]}) for t in protocols]
     old = {(r["method"], r["env"], r["backend"]): r for r in table["paper_protocol"]}
     envs = ("KeyCorridorS3R3", "GoToObj", "UnlockPickup")
-    lines = [f"# KeyCorridor, {PROTOCOL} against the paper and the paper's protocol", "",
+    label = table["protocol"]
+    planner = " ".join(f"{k}={v}" for k, v in table.get("planner_env", {}).items())
+    lines = [f"# KeyCorridor, {label} against the paper and the paper's protocol", "",
              "Success rate / average steps over 1000 episodes (seeds 0-999), rule subgoals unless said. "
-             f"{PROTOCOL}: curriculum {' -> '.join(table['stages'])}, `{' '.join(table['train_args'])}`; lgrl is the mean "
-             "over its seeds (min-max over seeds, Wilson 95% interval of the pooled episodes).", "",
-             "| method | protocol | " + " | ".join(envs) + f" | S3R3 noisy-rule 0.2 |", "|---|---|" + "---|" * (len(envs) + 1)]
+             f"{label}: curriculum {' -> '.join(table['stages'])}, `{' '.join(table['train_args'])}`"
+             + (f", planner `{planner}`" if planner else "") + "; lgrl is the mean over its seeds (min-max over seeds, "
+             "Wilson 95% interval of the pooled episodes).", "",
+             "| method | protocol | " + " | ".join(envs) + " | S3R3 noisy-rule 0.2 |", "|---|---|" + "---|" * (len(envs) + 1)]
     for method in METHODS:
         lines.append(f"| {method} | paper | " + " | ".join(f"{paper[e][method][0]:.3f} / {paper[e][method][1]:.2f}" for e in envs) + " | - |")
         p = [old.get((method, e, "rule")) for e in envs] + [old.get((method, "KeyCorridorS3R3", "noisy-rule"))]
-        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(
-            "-" if c is None else f"{c['success_rate']:.3f} / {c['avg_steps']:.2f}" for c in p) + " |")
-        t = [by.get((method, e, "rule")) for e in envs] + [by.get((method, "KeyCorridorS3R3", "noisy-rule"))]
-        lines.append(f"| {method} | {PROTOCOL} | " + " | ".join(_cell(c) for c in t) + " |")
+        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(_single(c) for c in p) + " |")
+        for name, cells in by:
+            t = [cells.get((method, e, "rule")) for e in envs] + [cells.get((method, "KeyCorridorS3R3", "noisy-rule"))]
+            lines.append(f"| {method} | {name} | " + " | ".join(_cell(c) for c in t) + " |")
     lines += ["", "Retention: the first two stages evaluated after the whole curriculum (rule subgoals):", "",
               "| method | protocol | GoToDoor | GoToObject |", "|---|---|---|---|"]
     for method in METHODS:
         p = [old.get((method, e, "rule")) for e in ("GoToDoor", "GoToObject")]
-        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(
-            "-" if c is None else f"{c['success_rate']:.3f} / {c['avg_steps']:.2f}" for c in p) + " |")
-        t = [by.get((method, e, "rule")) for e in ("GoToDoor", "GoToObject")]
-        lines.append(f"| {method} | {PROTOCOL} | " + " | ".join(_cell(c) for c in t) + " |")
-    lines += ["", "lgrl targets (mean over seeds, rule subgoals):", "", "| env | target | lgrl | met |", "|---|---|---|---|"]
+        lines.append(f"| {method} | ours (paper's hyperparameters) | " + " | ".join(_single(c) for c in p) + " |")
+        for name, cells in by:
+            lines.append(f"| {method} | {name} | " + " | ".join(_cell(cells.get((method, e, "rule"))) for e in ("GoToDoor", "GoToObject")) + " |")
+    lines += ["", f"lgrl targets (mean over seeds, rule subgoals), {label}:", "", "| env | target | lgrl | met |", "|---|---|---|---|"]
     for t in table["targets"]:
         target = f">= {t['min_success']:.2f}" + (f" / <= {t['max_avg_steps']:g}" if t["max_avg_steps"] else "")
         got = "-" if t["lgrl_success_mean"] is None else f"{t['lgrl_success_mean']:.3f} / {t['lgrl_steps_mean']:.2f}"

@@ -25,6 +25,7 @@ from lgrl_trainer.tools.experiments.settings import (
     ExperimentError,
     settings_from_args,
 )
+from lgrl_trainer.tools.experiments.transfer import PROTOCOL_NAMES as TRANSFER_PROTOCOLS
 from lgrl_trainer.tools.experiments.transfer import run_transfer
 
 
@@ -95,6 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         _common(sub.add_parser(name, help=text, description=text), frames)
     sub.choices["transfer"].add_argument("--check", action="store_true",
                                          help="re-evaluate the published agents and compare with the committed JSONs")
+    sub.choices["transfer"].add_argument("--protocol", choices=TRANSFER_PROTOCOLS, default=TRANSFER_PROTOCOLS[0],
+                                         help="tuned (default), or doors: tuned with every closed door a subgoal and "
+                                              "deficit-weighted rehearsal (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         if args.experiment == "convergence":
             return run_convergence(s)
         if args.experiment == "transfer":
-            return run_transfer(s, check=args.check)
+            return run_transfer(s, args.protocol, check=args.check)
         if args.experiment == "robustness":
             return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV)
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)

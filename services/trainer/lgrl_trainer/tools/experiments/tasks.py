@@ -30,31 +30,38 @@ def _console_script(name: str) -> str:
 
 
 @contextmanager
-def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: float = 90.0) -> Iterator[str]:
+def planner_server(data_dir: Path, noisy_error_rate: float, ready_timeout_s: float = 90.0,
+                   env: dict[str, str] | None = None) -> Iterator[str]:
     """`lgrl-planner serve` (rule backend; noisy-rule at `noisy_error_rate` for requests that name
-    it) on a free loopback port; yields its URL and stops it on exit."""
+    it; `env`: further settings) on a free loopback port; yields its URL and stops it on exit."""
     planner = PlannerProcess(
-        data_dir, env={"LGRL_PLANNER_NOISY_ERROR_RATE": repr(float(noisy_error_rate))}, ready_timeout_s=ready_timeout_s
+        data_dir, env={"LGRL_PLANNER_NOISY_ERROR_RATE": repr(float(noisy_error_rate)), **(env or {})},
+        ready_timeout_s=ready_timeout_s,
     )
     try:
         planner.start()
     except PlannerStartError as exc:
         raise ExperimentError(str(exc)) from exc
     try:
-        log.info("planner at %s (noisy-rule error rate %g, data %s)", planner.url, noisy_error_rate, data_dir)
+        log.info("planner at %s (noisy-rule error rate %g, data %s%s)", planner.url, noisy_error_rate, data_dir,
+                 "".join(f", {k}={v}" for k, v in (env or {}).items()))
         yield planner.url
     finally:
         planner.stop()
 
 
-def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True):
-    """The experiment's planner; none when nothing is left to run, nor for a dry run (which
-    prints its commands with a placeholder URL)."""
+def planner_for(s: "Settings", data_dir: Path, noisy_error_rate: float, needed: bool = True,
+                env: dict[str, str] | None = None):
+    """The experiment's planner (`env`: its settings beyond the noisy-rule rate); none when
+    nothing is left to run, nor for a dry run (which prints its commands with a placeholder URL).
+    A --planner-url service is the user's: its settings must be `env`'s."""
     if s.dry_run or not needed:
         return nullcontext(s.planner_url or "http://127.0.0.1:PORT")
     if s.planner_url:
+        if env:
+            log.warning("--planner-url %s: it must run with %s", s.planner_url, " ".join(f"{k}={v}" for k, v in env.items()))
         return nullcontext(s.planner_url)
-    return planner_server(data_dir, noisy_error_rate)
+    return planner_server(data_dir, noisy_error_rate, env=env)
 
 
 # --- tasks: training runs and evaluations -------------------------------------------------------

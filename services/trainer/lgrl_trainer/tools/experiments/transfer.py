@@ -1,10 +1,13 @@
-"""`experiments transfer`: the keycorridor experiment under the tuned protocol, whose settings and
-tables live in lgrl_trainer.tools.transfer; this module drives its runs and evaluations."""
+"""`experiments transfer`: the keycorridor experiment under one of our protocols (tuned, doors),
+whose settings and tables live in lgrl_trainer.tools.transfer; this module drives its runs and
+evaluations."""
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lgrl_trainer.tools.experiments.keycorridor import keycorridor_rows
 from lgrl_trainer.tools.experiments.publish import _finish, _plot_curves
@@ -19,30 +22,34 @@ from lgrl_trainer.tools.experiments.settings import (
 from lgrl_trainer.tools.experiments.tasks import EvalBatch, TrainRun, _trainer_cmd, planner_for
 from lgrl_trainer.tools.json_files import write_json
 
+if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a protocol runs
+    from lgrl_trainer.tools.transfer import Protocol
+
 log = logging.getLogger(__name__)
 
+PROTOCOL_NAMES = ("tuned", "doors")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
-def transfer_runs(s: Settings) -> list[TrainRun]:
+def transfer_runs(s: Settings, protocol: "Protocol") -> list[TrainRun]:
     from lgrl_trainer.tools import transfer
 
     transfer.check_zero_shot()
-    agents_dir = s.results / "agents" / transfer.EXPERIMENT
+    agents_dir = s.results / "agents" / protocol.experiment
     return [
-        TrainRun(f"{transfer.EXPERIMENT}/{a.name}", agents_dir / a.name,
+        TrainRun(f"{protocol.experiment}/{a.name}", agents_dir / a.name,
                  ["--curriculum", ",".join(transfer.STAGES), "--curriculum-threshold", str(s.curriculum_threshold),
-                  "--method", a.method, "--seed", str(a.seed), "--threads", "1", *transfer.TRAIN_ARGS,
+                  "--method", a.method, "--seed", str(a.seed), "--threads", "1", *protocol.train_args,
                   *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
         for a in transfer.agents(s.methods)
     ]
 
 
-def transfer_evals(s: Settings, run: TrainRun) -> list[EvalBatch]:
+def transfer_evals(s: Settings, run: TrainRun, protocol: "Protocol") -> list[EvalBatch]:
     from lgrl_trainer.tools import transfer
 
-    out = s.results / "keycorridor" / "tuned" / "eval"
+    out = s.results / "keycorridor" / protocol.name / "eval"
     name = run.run_dir.name
-    extra = {"method": name.rsplit("-s", 1)[0], "experiment": transfer.EXPERIMENT, "protocol": transfer.PROTOCOL}
+    extra = {"method": name.rsplit("-s", 1)[0], "experiment": protocol.experiment, "protocol": protocol.label}
     batch = s.eval_batch or transfer.EVAL_BATCH
     batches = []
     for backend in BACKENDS:
@@ -56,23 +63,26 @@ def transfer_evals(s: Settings, run: TrainRun) -> list[EvalBatch]:
     return batches
 
 
-def run_transfer(s: Settings, check: bool = False) -> int:
+def run_transfer(s: Settings, protocol_name: str = "tuned", check: bool = False) -> int:
     from lgrl_trainer.tools import transfer
 
-    runs = transfer_runs(s)
-    results = s.results / "keycorridor" / "tuned"
+    protocol = transfer.PROTOCOLS[protocol_name]
+    runs = transfer_runs(s, protocol)
+    results = s.results / "keycorridor" / protocol.name
+    planner_data = s.runs / "transfer" / ("planner-data" if protocol is transfer.TUNED else f"planner-data-{protocol.name}")
+    planner_env = dict(protocol.planner_env)
     if check:
-        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate) as url:
+        with planner_for(s, planner_data, s.noisy_error_rate, env=planner_env) as url:
             problems = transfer.check_published(results / "eval", _trainer_cmd(), url)
         for p in problems:
             log.error("%s", p)
         log.info("re-evaluated the published agents: %s", "every figure re-made" if not problems else f"{len(problems)} differences")
         return 1 if problems else 0
-    tasks = [t for run in runs for t in (run, *transfer_evals(s, run))]
+    tasks = [t for run in runs for t in (run, *transfer_evals(s, run, protocol))]
     failed: list[str] = []
     if not s.publish_only:
         needed = any(not t.done for t in tasks)
-        with planner_for(s, s.runs / "transfer" / "planner-data", s.noisy_error_rate, needed) as url:
+        with planner_for(s, planner_data, s.noisy_error_rate, needed, env=planner_env) as url:
             failed = s.tasks_runner().run(tasks, url)
     if s.dry_run:
         return 0
@@ -84,9 +94,18 @@ def run_transfer(s: Settings, check: bool = False) -> int:
     for name, path in logs.items():
         curves.setdefault(name.rsplit("-s", 1)[0], []).append(path)
     if curves:
-        _plot_curves(results, curves, f"KeyCorridor curriculum, {transfer.PROTOCOL}", s.plot_min_episodes)
+        _plot_curves(results, curves, f"KeyCorridor curriculum, {protocol.label}", s.plot_min_episodes)
     paper_rows = keycorridor_rows(s.results / "keycorridor") + keycorridor_rows(s.results / "keycorridor", tuple(RETENTION_ENVS), ("rule",))
-    table = transfer.tuned_table(results / "eval", paper_rows) | {"runs": [r.status() for r in runs]}
+    table = transfer.tuned_table(results / "eval", paper_rows, protocol) | {"runs": [r.status() for r in runs]}
     write_json(results / "table.json", table)
-    (results / "table.md").write_text(transfer.tuned_markdown(table, PAPER_TABLE2))
-    return _finish(transfer.EXPERIMENT, failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
+    (results / "table.md").write_text(transfer.tuned_markdown(table, PAPER_TABLE2, _earlier_tables(s, protocol)))
+    return _finish(protocol.experiment, failed, runs, results, s.publish_only, evals=[t for t in tasks if isinstance(t, EvalBatch)])
+
+
+def _earlier_tables(s: Settings, protocol: "Protocol") -> list[dict]:
+    """The tables of the protocols before `protocol` that are published, for its rows beside theirs."""
+    from lgrl_trainer.tools import transfer
+
+    names = list(transfer.PROTOCOLS)
+    paths = [s.results / "keycorridor" / n / "table.json" for n in names[: names.index(protocol.name)]]
+    return [json.loads(p.read_text()) for p in paths if p.exists()]
