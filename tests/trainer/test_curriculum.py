@@ -182,3 +182,45 @@ def test_the_trainer_reweighs_deficit_rehearsal_every_fifty_updates(tmp_path) ->
         assert Counter(trainer._reweigh(even)) == {door: 1, obj: 3, r1: 4}
     finally:
         trainer.runlog.close()
+
+
+def test_rehearsal_opens_once_the_stage_reaches_its_rate(tmp_path) -> None:
+    from lgrl_trainer.runs import train
+
+    stages = ["GoToDoor", "GoToObject", "KeyCorridorS3R1"]
+    cfg = TrainConfig(curriculum=stages, curriculum_threshold=0.9, curriculum_rehearsal=0.5, curriculum_rehearsal_after=0.2,
+                      num_envs=8, rollout_len=32, run_dir=str(tmp_path / "run"))
+    (tmp_path / "run").mkdir()
+    trainer = train.Trainer(cfg, "run-test", resume=False, tensorboard=False, progress=False)
+    try:
+        cur = trainer.curriculum
+        door, obj, r1 = (resolve_env_id(s) for s in stages)
+        cur.stage = 2  # just promoted to S3R1: its window is empty
+        closed = trainer.slot_env_ids()
+        assert Counter(closed) == {r1: 8}
+        # 0.18 over 50 episodes: still closed, on any update
+        cur.record(_eps(r1, [True] * 9 + [False] * 41))
+        assert trainer._reweigh(closed) is closed
+        cur.record(_eps(r1, [True] * 3))  # 12 of 53 = 0.226
+        opened = trainer._reweigh(closed)
+        assert Counter(opened) == {door: 2, obj: 2, r1: 4}
+        # It stays open for the stage when the rate dips again.
+        cur.record(_eps(r1, [False] * 100))
+        assert Counter(trainer.slot_env_ids()) == {door: 2, obj: 2, r1: 4}
+        assert trainer._reweigh(opened) is opened
+    finally:
+        trainer.runlog.close()
+
+
+def test_too_few_episodes_keep_rehearsal_closed() -> None:
+    cur = Curriculum(["GoToDoor", "GoToObject"], window=200, stage=1)
+    cur.record(_eps(cur.env_id, [True] * (MIN_EPISODES_TO_WEIGH - 1)))
+    assert not cur.reached(0.2)
+    cur.record(_eps(cur.env_id, [True]))
+    assert cur.reached(0.2) and cur.reached(1.0)
+
+
+@pytest.mark.parametrize("after, share", [(-0.1, 0.25), (1.5, 0.25), (0.2, 0.0)])
+def test_bad_rehearsal_after_is_rejected(after: float, share: float) -> None:
+    with pytest.raises(ValueError, match="--curriculum-rehearsal-after"):
+        TrainConfig(curriculum=["GoToDoor", "GoToObject"], curriculum_rehearsal=share, curriculum_rehearsal_after=after)

@@ -85,7 +85,8 @@ def test_protocols_differ_only_in_what_the_doors_protocol_adds() -> None:
     tuned, doors = transfer.TUNED, transfer.DOORS
     assert doors.train_args[: len(tuned.train_args)] == tuned.train_args
     assert doors.train_args[len(tuned.train_args):] == (
-        "--curriculum-rehearsal-weighting", "deficit", "--door-subgoals", "all", "--curriculum-final-threshold", "0.99")
+        "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5", "--door-subgoals", "all",
+        "--curriculum-final-threshold", "0.99")
     # The planner service of its runs and evaluations plans as its trainer does.
     assert dict(doors.planner_env) == {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"} and tuned.planner_env == ()
     assert len({p.experiment for p in transfer.PROTOCOLS.values()}) == len(transfer.PROTOCOLS)

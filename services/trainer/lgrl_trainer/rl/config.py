@@ -176,6 +176,10 @@ class TrainConfig:
     """share of the vector slots that keep playing the earlier stages after a promotion, spread
     evenly over them (0: every slot plays the current stage). Without it the agent forgets a
     stage once it leaves it: the GoTo stages end on `done`, which no KeyCorridor stage uses."""
+    curriculum_rehearsal_after: float = 0.0
+    """the rolling success a stage must reach before rehearsal takes slots from it (0: at once).
+    Until then every slot plays the new stage: the GoTo stages end an episode on `toggle` with
+    nothing, so their rehearsal can keep `toggle` from ever being tried on S3R1, which needs it."""
     curriculum_rehearsal_weighting: str = "even"
     """how the rehearsal slots are shared among the stages left: "even", or "deficit": in
     proportion to how far each stage's rolling success is below the threshold, re-weighed as the
@@ -236,6 +240,10 @@ class TrainConfig:
         if self.curriculum_final_threshold is not None:
             check_curriculum_numbers(self.curriculum_final_threshold, self.curriculum_window, self.curriculum_stage_frames)
         check_rehearsal(self.curriculum_rehearsal, len(self.curriculum), self.curriculum_rehearsal_weighting)
+        if not 0.0 <= self.curriculum_rehearsal_after <= 1.0 or (self.curriculum_rehearsal_after and not self.curriculum_rehearsal):
+            raise ValueError(f"--curriculum-rehearsal-after must be a success rate in [0, 1] and needs a "
+                             f"--curriculum-rehearsal share; got {self.curriculum_rehearsal_after:g} with share "
+                             f"{self.curriculum_rehearsal:g}")
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

@@ -80,6 +80,11 @@ class Curriculum:
         window starts empty, so the slots start out even)."""
         return {e: max(DEFICIT_FLOOR, self.threshold - (success.get(e) or 0.0)) for e in self.stages[: self.stage]}
 
+    def reached(self, rate: float, min_episodes: int = MIN_EPISODES_TO_WEIGH) -> bool:
+        """The current stage's rolling success is at least `rate`, over at least `min_episodes`
+        of its episodes (fewer when the window is smaller)."""
+        return len(self._results) >= min(min_episodes, self.window) and self.success_rate >= rate
+
     @property
     def success_rate(self) -> float:
         return sum(self._results) / len(self._results) if self._results else 0.0

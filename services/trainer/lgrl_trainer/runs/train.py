@@ -128,6 +128,7 @@ class Trainer:
             else None
         )
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
+        self._rehearsal_open_stage: int | None = None  # the stage rehearsal has opened on (--curriculum-rehearsal-after)
         # A mixed run's overall window is mostly its shortest env's episodes, and a curriculum's
         # holds the previous stage's (and rehearsal's) episodes: each env gets its own window too,
         # so the log says what the agent does on each.
@@ -143,8 +144,21 @@ class Trainer:
             weights = None
             if self.cfg.curriculum_rehearsal_weighting == "deficit":
                 weights = self.curriculum.deficit_weights({e: self._env_success(e) for e in self.recent_by_env})
-            return self.curriculum.slot_env_ids(self.cfg.num_envs, self.cfg.curriculum_rehearsal, weights)
+            rehearsal = self.cfg.curriculum_rehearsal if self._rehearsal_open() else 0.0
+            return self.curriculum.slot_env_ids(self.cfg.num_envs, rehearsal, weights)
         return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
+
+    def _rehearsal_open(self) -> bool:
+        """Rehearsal takes slots on this stage: at once, or (--curriculum-rehearsal-after) from the
+        update its rolling success reaches the rate; it then stays open for the stage. After a
+        resume the stage's window starts empty, so it is closed until the rate is met again."""
+        after, cur = self.cfg.curriculum_rehearsal_after, self.curriculum
+        if after <= 0 or cur is None or self._rehearsal_open_stage == cur.stage:
+            return True
+        if cur.reached(after):
+            self._rehearsal_open_stage = cur.stage
+            return True
+        return False
 
     def _env_success(self, env_id: str) -> float | None:
         """An env's rolling success, once its window holds enough episodes to weigh it by."""
@@ -154,11 +168,19 @@ class Trainer:
         return window_means(window)["success_rate"]
 
     def _reweigh(self, env_ids: list[str]) -> list[str]:
-        """Under the deficit weighting, the slots again from the stages' current success. A
-        change rebuilds every slot (their episodes end unfinished), hence only every
-        REWEIGH_EVERY_UPDATES updates, and only when the counts move."""
-        if (self.curriculum is None or self.cfg.curriculum_rehearsal_weighting != "deficit"
-                or self.state.update % REWEIGH_EVERY_UPDATES):
+        """The slots again when rehearsal opens on this stage, and under the deficit weighting
+        from the stages' current success. A change rebuilds every slot (their episodes end
+        unfinished), hence only every REWEIGH_EVERY_UPDATES updates, and only when the counts move."""
+        if self.curriculum is None:
+            return env_ids
+        stage = self.curriculum.stage
+        if stage > 0 and self.cfg.curriculum_rehearsal_after > 0 and self._rehearsal_open_stage != stage:
+            if self._rehearsal_open():
+                env_ids = self.slot_env_ids()
+                log.info("rehearsal opens on stage %d at rolling success %.3f: slots %s", stage,
+                         self.curriculum.success_rate, _slot_counts(env_ids))
+            return env_ids
+        if self.cfg.curriculum_rehearsal_weighting != "deficit" or self.state.update % REWEIGH_EVERY_UPDATES:
             return env_ids
         new = self.slot_env_ids()
         if sorted(new) != sorted(env_ids):
@@ -194,7 +216,8 @@ class Trainer:
             self.state.stage = self.curriculum.stage
         save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
-                         "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting})
+                         "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
+                         "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after})
 
     def run(self) -> int:
         cfg = self.cfg

@@ -10,7 +10,7 @@ from lgrl_planner.backends.rule import DOOR_SUBGOALS
 from lgrl_trainer.rl.config import METHODS, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
 from lgrl_trainer.rl.model import TEXT_FUSIONS
 from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
-from lgrl_trainer.runs.curriculum import REWEIGH_EVERY_UPDATES
+from lgrl_trainer.runs.curriculum import MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES
 from lgrl_trainer.runs.progress import add_progress_argument
 
 
@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "on --resume, the run's own unless given)")
     p.add_argument("--curriculum-rehearsal", type=float, default=d.curriculum_rehearsal, metavar="SHARE",
                    help="share of the vector slots that keep playing the earlier stages after a promotion (default 0)")
+    p.add_argument("--curriculum-rehearsal-after", type=float, default=d.curriculum_rehearsal_after, metavar="RATE",
+                   help="rehearsal starts on a stage once its rolling success reaches RATE (over at least %d of its "
+                        "episodes); until then every slot plays it (default 0: at once)" % MIN_EPISODES_TO_WEIGH)
     p.add_argument("--curriculum-rehearsal-weighting", choices=REHEARSAL_WEIGHTINGS, default=d.curriculum_rehearsal_weighting,
                    help="how the rehearsal slots are shared among the stages left: evenly (default), or by each stage's "
                         "deficit below the threshold, re-weighed every %d updates" % REWEIGH_EVERY_UPDATES)
@@ -117,6 +120,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_stage_frames=args.curriculum_stage_frames or 0,
         curriculum_rehearsal=args.curriculum_rehearsal,
         curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
+        curriculum_rehearsal_after=args.curriculum_rehearsal_after,
         method=args.method,
         subgoals=args.subgoals,
         door_subgoals=args.door_subgoals,

@@ -88,10 +88,10 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
 
 
 def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
-    from lgrl_trainer.runs.policy_agent import PolicyAgent
+    from lgrl_trainer.runs.policy_agent import PolicyAgent, load_run_config
 
     agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed))
-    planner = LocalPlanner()
+    planner = LocalPlanner(load_run_config(run_dir).door_subgoals)  # the subgoals it was trained with
     env = gym.make(env_id)
     endings: Counter[str] = Counter()
     cells: list[int] = []

@@ -24,7 +24,10 @@ for: the rule planner names every closed door on the way as a subgoal (`--door-s
 the planner service started with LGRL_PLANNER_RULE_DOOR_SUBGOALS=all for its runs and their
 evaluations), so KeyCorridorS3R1's key-room door is paid for instead of found by chance; and the
 rehearsal slots go to the stages that slip (`--curriculum-rehearsal-weighting deficit`), which
-without the first change stalled S3R1. It also trains S3R3 on to 0.99 rolling success
+without the first change stalled S3R1. Even with it, the GoTo stages' rehearsal can keep `toggle`
+from ever being tried on S3R1 (a GoTo episode ends on `toggle` with nothing: the second seed of
+the door diagnostic never toggled in 1.2M frames of S3R1), so rehearsal starts on a stage only
+once it pays (`--curriculum-rehearsal-after 0.5`). It also trains S3R3 on to 0.99 rolling success
 (`--curriculum-final-threshold 0.99`, the target) instead of stopping at 0.95. Its agents are under `results/agents/keycorridor-doors/`
 and its tables under `results/keycorridor/doors/`.
 
@@ -75,8 +78,8 @@ class Protocol:
 
 TUNED = Protocol("tuned", "keycorridor-tuned", "ours (tuned)", TRAIN_ARGS)
 DOORS = Protocol("doors", "keycorridor-doors", "ours (tuned, door subgoals)",
-                 (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--door-subgoals", "all",
-                  "--curriculum-final-threshold", "0.99"),
+                 (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
+                  "--door-subgoals", "all", "--curriculum-final-threshold", "0.99"),
                  (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"),))
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, DOORS)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them

@@ -166,6 +166,10 @@ def _planner(args: argparse.Namespace, run_id: str) -> Planner:
         raise VisualizeError(f"--backend {args.backend} needs --planner-url: the in-process planner has only 'rule'")
     from lgrl_trainer.planning.local_planner import LocalPlanner
 
+    if args.checkpoint:  # the subgoals the policy was trained with
+        from lgrl_trainer.runs.policy_agent import load_run_config
+
+        return LocalPlanner(load_run_config(Path(args.checkpoint)).door_subgoals)
     return LocalPlanner()
 
 
