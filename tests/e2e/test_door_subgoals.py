@@ -38,13 +38,15 @@ def run_evals(commands: dict[str, list[str]], outs: dict[str, Path]) -> dict[str
     return rows
 
 
-def test_door_subgoals_over_http_match_in_process(tmp_path: Path) -> None:
+@pytest.mark.parametrize("approach", [False, True], ids=["doors", "doors+approach"])
+def test_door_subgoals_over_http_match_in_process(tmp_path: Path, approach: bool) -> None:
     outs = {name: tmp_path / f"{name}.json" for name in ("default", "local", "http")}
-    with running_planner(tmp_path, env={"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"}) as planner:
+    env = {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all", "LGRL_PLANNER_RULE_APPROACH_SUBGOALS": str(approach).lower()}
+    with running_planner(tmp_path, env=env) as planner:
         rows = run_evals(
             {
                 "default": eval_command(outs["default"]),
-                "local": eval_command(outs["local"], "--door-subgoals", "all"),
+                "local": eval_command(outs["local"], "--door-subgoals", "all", *(["--approach-subgoals"] if approach else [])),
                 "http": eval_command(outs["http"], "--planner-url", planner.url),
             },
             outs,
@@ -60,6 +62,12 @@ def test_door_subgoals_over_http_match_in_process(tmp_path: Path) -> None:
     first = [t for t in traces if t["world"]["step"] == 0]
     assert len(first) == EPISODES * len(ENVS)
     opens = [t for t in first if t["parsed_subgoal"]["verb"] == "open"]
+    if approach:  # every pick-up follows a go-to of the same object
+        for t in traces:
+            plan = t["plan"]
+            for before, sg in zip(plan, plan[1:]):
+                if sg["verb"] == "pick_up":
+                    assert (before["verb"], before["object"]) == ("go_to", sg["object"]), plan
     assert len(opens) >= len(first) // 2
     for t in opens:
         door = t["parsed_subgoal"]["object"]

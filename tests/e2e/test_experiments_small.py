@@ -290,13 +290,14 @@ def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pyt
     assert len(evals) == 6 * 3 and all(c.endswith("--batch 32") for c in evals)
 
 
-def test_transfer_doors_protocol_plans_its_own_agents_and_tables(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    args = ["transfer", "--protocol", "doors", "--methods", "lgrl", "--dry-run", "--runs-dir", str(tmp_path),
+def test_transfer_fine_protocol_plans_its_own_agents_and_tables(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    args = ["transfer", "--protocol", "fine", "--methods", "lgrl", "--dry-run", "--runs-dir", str(tmp_path),
             "--results-dir", str(tmp_path / "r")]
     assert command.main(args) == 0
     out = capsys.readouterr().out.splitlines()
     trains = [c for c in out if " train " in c]
-    assert len(trains) == 3 and all(str(tmp_path / "r" / "agents" / "keycorridor-doors") in c for c in trains)
-    assert all(c.count("--door-subgoals all") == 1 and "--curriculum-rehearsal-weighting deficit" in c for c in trains)
+    assert len(trains) == 3 and all(str(tmp_path / "r" / "agents" / "keycorridor-fine") in c for c in trains)
+    assert all(c.count("--door-subgoals all --approach-subgoals") == 1 and "--curriculum-rehearsal-weighting deficit" in c
+               for c in trains)
     evals = [c for c in out if " eval " in c]
-    assert evals and all(str(tmp_path / "r" / "keycorridor" / "doors" / "eval") in c for c in evals)
+    assert evals and all(str(tmp_path / "r" / "keycorridor" / "fine" / "eval") in c for c in evals)

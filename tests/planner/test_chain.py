@@ -191,7 +191,7 @@ def test_rule_door_subgoals_setting_reaches_every_rule_plan_and_the_cache_key(mo
         default = build_chain(Settings(backend=backend)).cache_identity()
         doors = build_chain(Settings(backend=backend, rule_door_subgoals="all"))
         assert doors.cache_identity() != default
-        assert doors.rule.door_subgoals == "all"
+        assert doors.rule.options.door_subgoals == "all"
     assert build_chain(Settings()).cache_identity() == {"prompt_version": PROMPT_VERSION, "backend": "rule", "version": 2}
     monkeypatch.setenv("OPENAI_API_KEY", TEST_KEY)
     llm = build_chain(Settings(backend="openai", rule_door_subgoals="all"))
@@ -201,6 +201,11 @@ def test_rule_door_subgoals_setting_reaches_every_rule_plan_and_the_cache_key(mo
     assert [sg.text for sg in result.answer.plan] == ["open the purple door", "pick up the purple box"]
     result = run(build_chain(Settings(backend="noisy-rule", noisy_error_rate=0.0, rule_door_subgoals="all")).plan(world, [], DESCRIPTION))
     assert result.answer.subgoal.text == "open the purple door"
+    approach = build_chain(Settings(rule_door_subgoals="all", rule_approach_subgoals=True))
+    assert approach.cache_identity() == {"prompt_version": PROMPT_VERSION, "backend": "rule", "version": 2,
+                                         "door_subgoals": "all", "approach": True}
+    result = run(approach.plan(unlock_world(), [], DESCRIPTION))
+    assert [sg.text for sg in result.answer.plan][:2] == ["go to the purple key", "pick up the purple key"]
     with pytest.raises(ValueError, match="rule_door_subgoals"):
         Settings(rule_door_subgoals="some")
 

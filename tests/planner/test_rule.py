@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from lgrl_planner.backends.rule import NoPlanError, rule_plan
-from lgrl_shared.grammar import canonical_text, make_subgoal
+from lgrl_planner.backends.rule import NoPlanError, RuleOptions, rule_plan
+from lgrl_shared.grammar import canonical_text, make_subgoal, subgoal_of
 from lgrl_shared.schemas import AgentState, ObjectRef, WorldObject, WorldState
 
 # Two rooms split by a wall at x=5 with a door at (5, 3); codes as in schemas.CELL_CODES.
@@ -116,9 +116,12 @@ def test_closed_doors_on_the_way_are_left_to_the_executor():
     assert texts(rule_plan(w, [])) == ["go to the green ball"]
 
 
+DOORS = RuleOptions(door_subgoals="all")
+
+
 def test_door_subgoals_all_names_the_closed_door_on_the_way():
     w = world(TWO_ROOMS, [obj("door", "red", (5, 3), "closed"), obj("ball", "green", (8, 2))], "go to the green ball")
-    assert texts(rule_plan(w, [], door_subgoals="all")) == ["open the red door", "go to the green ball"]
+    assert texts(rule_plan(w, [], DOORS)) == ["open the red door", "go to the green ball"]
 
 
 # KeyCorridor in small: the agent in the corridor (x 5-7), the key's room behind a closed door at
@@ -143,16 +146,45 @@ def test_door_subgoals_all_names_a_door_only_when_its_colour_is_unique(closed_co
         "pick up the purple ball",
         agent=(6, 2),
     )
-    plan = texts(rule_plan(w, [], door_subgoals="all"))
+    plan = texts(rule_plan(w, [], DOORS))
     assert plan[0] == expected_first
     assert plan[-3:] == ["open the yellow door", "drop the yellow key", "pick up the purple ball"]
     assert texts(rule_plan(w, [])) == plan[-4:]  # the default: the same plan without the first door
 
 
 def test_door_subgoals_must_be_known():
-    w = world(TWO_ROOMS, [obj("ball", "green", (8, 2))], "go to the green ball")
     with pytest.raises(ValueError, match="door_subgoals must be one of goal, all"):
-        rule_plan(w, [], door_subgoals="some")
+        RuleOptions(door_subgoals="some")
+
+
+def test_approach_puts_a_go_to_before_each_pick_up():
+    w = world(
+        TWO_ROOMS,
+        [obj("key", "purple", (1, 1)), obj("door", "purple", (5, 3), "locked"), obj("box", "purple", (8, 2))],
+        "pick up the purple box",
+    )
+    assert texts(rule_plan(w, [], RuleOptions(approach=True))) == [
+        "go to the purple key",
+        "pick up the purple key",
+        "open the purple door",
+        "drop the purple key",
+        "go to the purple box",
+        "pick up the purple box",
+    ]
+
+
+def test_approach_is_skipped_where_the_agent_faces_the_object_or_has_just_gone_to_it():
+    w = world(TWO_ROOMS, [obj("ball", "green", (3, 3))], "pick up the green ball", agent=(2, 3))  # facing east
+    assert texts(rule_plan(w, [], RuleOptions(approach=True))) == ["pick up the green ball"]
+    far = world(TWO_ROOMS, [obj("ball", "green", (1, 1))], "pick up the green ball", agent=(3, 3))
+    assert texts(rule_plan(far, [], RuleOptions(approach=True))) == ["go to the green ball", "pick up the green ball"]
+    went = [subgoal_of("go_to", ObjectRef(type="ball", color="green"))]
+    assert texts(rule_plan(far, went, RuleOptions(approach=True))) == ["pick up the green ball"]
+
+
+def test_options_identity_names_only_what_differs_from_the_default():
+    assert RuleOptions().identity() == {}
+    assert RuleOptions(door_subgoals="all", approach=True).identity() == {"door_subgoals": "all", "approach": True}
 
 
 def test_doorkey_keeps_the_key_lying_in_front_of_its_door():

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from lgrl_planner.backends.rule import RuleOptions
 from lgrl_trainer.cli import main
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.policy_agent import PolicyAgent
@@ -82,18 +83,20 @@ def test_door_subgoals_travel_from_the_run_to_its_evaluation(tmp_path: Path) -> 
     run_dir = tmp_path / "doors"
     assert main(["train", "--env", "MiniGrid-KeyCorridorS3R1-v0", "--method", "lgrl", "--frames", "256", "--num-envs", "8",
                  "--rollout-len", "32", "--no-concurrent", "--no-tensorboard", "--door-subgoals", "all",
-                 "--run-dir", str(run_dir)]) == 0  # fmt: skip
-    assert json.loads((run_dir / "run.json").read_text())["settings"]["door_subgoals"] == "all"
+                 "--approach-subgoals", "--run-dir", str(run_dir)]) == 0  # fmt: skip
+    settings = json.loads((run_dir / "run.json").read_text())["settings"]
+    assert (settings["door_subgoals"], settings["approach_subgoals"]) == ("all", True)
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)
 
-    def resolved(*extra: str) -> str:
+    def resolved(*extra: str) -> tuple[str, bool]:
         args = parser.parse_args(["--env", "KeyCorridorS3R1", *extra])
         evaluate.check_args(args)
-        return args.door_subgoals
+        return args.door_subgoals, args.approach_subgoals
 
-    assert resolved("--checkpoint", str(run_dir)) == "all"  # the subgoals it was trained with
-    assert resolved("--checkpoint", str(run_dir), "--door-subgoals", "goal") == "goal"
-    assert resolved() == "goal"
-    planner = evaluate.make_planner(None, resolved("--checkpoint", str(run_dir)))
-    assert isinstance(planner, LocalPlanner) and planner.door_subgoals == "all"
+    assert resolved("--checkpoint", str(run_dir)) == ("all", True)  # the subgoals it was trained with
+    assert resolved("--checkpoint", str(run_dir), "--door-subgoals", "goal", "--no-approach-subgoals") == ("goal", False)
+    assert resolved() == ("goal", False)
+    doors, approach = resolved("--checkpoint", str(run_dir))
+    planner = evaluate.make_planner(None, RuleOptions(door_subgoals=doors, approach=approach))
+    assert isinstance(planner, LocalPlanner) and planner.options == RuleOptions(door_subgoals="all", approach=True)

@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+from lgrl_planner.backends.rule import RuleOptions
 from lgrl_trainer.cli import main
 from lgrl_trainer.grounding.executor import ScriptedExecutor
 from lgrl_trainer.planning.local_planner import LocalPlanner
@@ -35,9 +36,11 @@ DOOR_ENVS = ["MiniGrid-GoToDoor-5x5-v0", "MiniGrid-GoToObject-6x6-N2-v0", "MiniG
              "MiniGrid-KeyCorridorS3R2-v0", "MiniGrid-KeyCorridorS3R3-v0", "BabyAI-GoToObj-v0", "MiniGrid-UnlockPickup-v0"]
 
 
+@pytest.mark.parametrize("rules", [RuleOptions(door_subgoals="all"), RuleOptions(door_subgoals="all", approach=True)],
+                         ids=["doors", "doors+approach"])
 @pytest.mark.parametrize("env_id", DOOR_ENVS)
-def test_scripted_agent_succeeds_with_every_closed_door_a_subgoal(env_id):
-    s = evaluate_env(env_id, EPISODES, SEED, "full", ScriptedExecutor(observability="full"), LocalPlanner("all"))
+def test_scripted_agent_succeeds_with_finer_rule_plans(env_id, rules):
+    s = evaluate_env(env_id, EPISODES, SEED, "full", ScriptedExecutor(observability="full"), LocalPlanner(rules))
     assert s.success_rate >= 0.99, s
     assert s.planner_errors == 0
 

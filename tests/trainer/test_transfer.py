@@ -82,26 +82,27 @@ def test_protocols_differ_only_in_what_the_doors_protocol_adds() -> None:
     from lgrl_trainer.tools.experiments.transfer import PROTOCOL_NAMES
 
     assert PROTOCOL_NAMES == tuple(transfer.PROTOCOLS)
-    tuned, doors = transfer.TUNED, transfer.DOORS
-    assert doors.train_args[: len(tuned.train_args)] == tuned.train_args
-    assert doors.train_args[len(tuned.train_args):] == (
+    tuned, fine = transfer.TUNED, transfer.FINE
+    assert fine.train_args[: len(tuned.train_args)] == tuned.train_args
+    assert fine.train_args[len(tuned.train_args):] == (
         "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5", "--door-subgoals", "all",
-        "--curriculum-final-threshold", "0.99")
+        "--approach-subgoals", "--curriculum-final-threshold", "0.99")
     # The planner service of its runs and evaluations plans as its trainer does.
-    assert dict(doors.planner_env) == {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"} and tuned.planner_env == ()
+    assert dict(fine.planner_env) == {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all", "LGRL_PLANNER_RULE_APPROACH_SUBGOALS": "true"}
+    assert tuned.planner_env == ()
     assert len({p.experiment for p in transfer.PROTOCOLS.values()}) == len(transfer.PROTOCOLS)
 
 
 def test_a_later_protocols_table_shows_the_earlier_rows_beside_its_own(tmp_path: Path) -> None:
-    tuned_dir, doors_dir = tmp_path / "tuned", tmp_path / "doors"
-    tuned_dir.mkdir(), doors_dir.mkdir()
+    tuned_dir, fine_dir = tmp_path / "tuned", tmp_path / "fine"
+    tuned_dir.mkdir(), fine_dir.mkdir()
     _eval_json(tuned_dir / "lgrl-s1_KeyCorridorS3R3_rule.json", 0.9, 80.0)
-    _eval_json(doors_dir / "lgrl-s1_KeyCorridorS3R3_rule.json", 0.99, 60.0)
+    _eval_json(fine_dir / "lgrl-s1_KeyCorridorS3R3_rule.json", 0.99, 60.0)
     tuned = transfer.tuned_table(tuned_dir, paper_rows=[])
-    doors = transfer.tuned_table(doors_dir, paper_rows=[], protocol=transfer.DOORS)
-    assert doors["planner_env"] == {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"}
-    md = transfer.tuned_markdown(doors, PAPER_TABLE2, [tuned])
+    fine = transfer.tuned_table(fine_dir, paper_rows=[], protocol=transfer.FINE)
+    assert fine["planner_env"]["LGRL_PLANNER_RULE_DOOR_SUBGOALS"] == "all"
+    md = transfer.tuned_markdown(fine, PAPER_TABLE2, [tuned])
     assert "| lgrl | ours (tuned) | 0.900 / 80.00 |" in md
-    assert "| lgrl | ours (tuned, door subgoals) | 0.990 / 60.00 |" in md
-    assert md.index("ours (tuned) | 0.900") < md.index("door subgoals) | 0.990")
-    assert "planner `LGRL_PLANNER_RULE_DOOR_SUBGOALS=all`" in md
+    assert "| lgrl | ours (tuned, finer subgoals) | 0.990 / 60.00 |" in md
+    assert md.index("ours (tuned) | 0.900") < md.index("finer subgoals) | 0.990")
+    assert "planner `LGRL_PLANNER_RULE_DOOR_SUBGOALS=all LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true`" in md

@@ -19,6 +19,8 @@ from urllib.parse import urlsplit
 from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from lgrl_planner.backends.rule import RuleOptions
+
 BACKEND_NAMES: tuple[str, ...] = ("rule", "deepseek", "openai", "openai-compatible", "local", "noisy-rule")
 NO_FALLBACK = "none"
 """`fallbacks=none`: no fallback at all, not even the rule backend (measuring a model alone)."""
@@ -79,6 +81,9 @@ class Settings(BaseSettings):
         default="goal",
         description="the rule planner's closed doors on the way as subgoals of their own: on missions to a goal "
                     "square only (every committed paper-protocol result), or on all (KeyCorridor's key room door)",
+    )
+    rule_approach_subgoals: bool = Field(
+        default=False, description="the rule planner's \"go to X\" before each \"pick up X\" the agent does not face"
     )
     noisy_error_rate: float = Field(default=0.2, ge=0, le=1, description="noisy-rule: share of answers given an LLM-like error (simulation)")
     noisy_seed: int = Field(default=0, description="noisy-rule: seed of its error draws")
@@ -165,6 +170,10 @@ class Settings(BaseSettings):
         if unknown:
             raise ValueError(f"unknown fallback backends {unknown}; choose from {', '.join(BACKEND_NAMES)}")
         return names
+
+    def rule_options(self) -> RuleOptions:
+        """The rule planner's options (rule, noisy-rule, and the rule fallback of every chain)."""
+        return RuleOptions(door_subgoals=self.rule_door_subgoals, approach=self.rule_approach_subgoals)
 
     @property
     def cache_dir(self) -> Path:

@@ -205,10 +205,10 @@ def _maker(name: str, settings: Settings) -> Callable[[], Backend]:
     """A constructor of backend `name`, its configuration checked now: ValueError naming the
     known backends, or saying which key is missing."""
     if name == RULE_BACKEND:
-        return lambda: RuleBackend(settings.rule_door_subgoals)
+        return lambda: RuleBackend(settings.rule_options())
     if name == NOISY_BACKEND:
         noisy = NoisyConfig(error_rate=settings.noisy_error_rate, seed=settings.noisy_seed,
-                            door_subgoals=settings.rule_door_subgoals)
+                            rules=settings.rule_options())
         return lambda: NoisyRuleBackend(noisy)
     if name in PRESETS:
         chat = chat_config(name, settings)
@@ -232,4 +232,4 @@ def build_chain(settings: Settings, override: str | None = None) -> BackendChain
         names = names[: names.index(RULE_BACKEND)]
     makers = [_maker(name, settings) for name in names]
     return BackendChain([make() for make in makers], deadline_s=settings.total_deadline_s, rule_last=rule_last,
-                        rule=RuleBackend(settings.rule_door_subgoals))
+                        rule=RuleBackend(settings.rule_options()))

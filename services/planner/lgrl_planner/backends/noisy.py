@@ -29,7 +29,7 @@ from lgrl_shared.schemas import COLORS, ObjectRef, Subgoal, WorldState
 
 from lgrl_planner.backends.base import BackendAnswer
 from lgrl_planner.backends.dialogue import CallLog, Completion, converse
-from lgrl_planner.backends.rule import backend_identity, check_door_subgoals
+from lgrl_planner.backends.rule import DEFAULT_RULES, RuleOptions, backend_identity
 from lgrl_planner.backends.rule_backend import plan_or_fail
 from lgrl_planner.prompts import PROMPT_VERSION, Message
 
@@ -50,10 +50,9 @@ class NoisyConfig:
     error_rate: float = 0.2
     seed: int = 0
     kinds: tuple[str, ...] = ERROR_KINDS
-    door_subgoals: str = "goal"  # the option of the rule plan the errors are put into
+    rules: RuleOptions = DEFAULT_RULES  # the options of the rule plan the errors are put into
 
     def __post_init__(self) -> None:
-        check_door_subgoals(self.door_subgoals)
         if not 0.0 <= self.error_rate <= 1.0:
             raise ValueError(f"noisy-rule error_rate must be in [0, 1], got {self.error_rate}")
         unknown = [k for k in self.kinds if k not in ERROR_KINDS]
@@ -106,12 +105,12 @@ class NoisyRuleBackend:
             "backend": self.name,
             "model": self.model,
             "kinds": list(self.config.kinds),
-            "rule": backend_identity(self.config.door_subgoals),
+            "rule": backend_identity(self.config.rules),
             "prompt_version": PROMPT_VERSION,
         }
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
-        plan = plan_or_fail(world, history, self.name, self.config.door_subgoals)
+        plan = plan_or_fail(world, history, self.name, self.config.rules)
 
         async def complete(messages: list[Message], log: CallLog) -> Completion:
             ask = len(log.completions) + 1

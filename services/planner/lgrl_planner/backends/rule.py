@@ -19,8 +19,10 @@ the final subgoal of each task after it. Further rules:
   hide in boxes (KeyInBox, ObstructedMaze). A box a task names is never opened.
 - On the way to a goal square, closed doors are subgoals of their own ("open the red door"),
   which tells the agent the way through MultiRoom-like mazes; elsewhere the executor opens them,
-  unless `door_subgoals` is "all": then every closed door on the way is a subgoal (KeyCorridor's
-  key lies behind one, and a subgoal pays the agent for finding `toggle` there).
+  unless the option `door_subgoals` is "all": then every closed door on the way is a subgoal
+  (KeyCorridor's key lies behind one, and a subgoal pays the agent for finding `toggle` there).
+- With the option `approach`, each "pick up X" is preceded by "go to X" unless the agent already
+  faces X: the walk to an object is the GoTo stages' skill, and the pick-up one step after it.
 - `put_next` picks the object up (after what clears the way to it), then puts it down.
 
 The plan is what the rule set believes remains, so its length is the n of the LGRL reward.
@@ -29,9 +31,10 @@ The plan is what the rule set believes remains, so its length is the n of the LG
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from lgrl_shared.describe import relative
 from lgrl_shared.grammar import subgoal_of
 from lgrl_shared.locations import at_location, start_room
 from lgrl_shared.missions import ANY_OBJECT_TYPES, Desc, Mission, Task, UnsupportedMission, parse_mission
@@ -41,6 +44,27 @@ from lgrl_planner.navigation import GridModel, Pos, cheapest_way, frontier, reac
 DOOR_SUBGOALS = ("goal", "all")
 """Which missions get the closed doors on their way as subgoals: those to a goal square (the
 default, which every committed result used), or all."""
+
+
+@dataclass(frozen=True)
+class RuleOptions:
+    """How fine the rule plan is; the defaults are the rules every paper-protocol result used."""
+
+    door_subgoals: str = "goal"
+    """one of DOOR_SUBGOALS: closed doors on the way are subgoals on goal missions, or on all."""
+    approach: bool = False
+    """"go to X" before each "pick up X" that the agent does not face."""
+
+    def __post_init__(self) -> None:
+        if self.door_subgoals not in DOOR_SUBGOALS:
+            raise ValueError(f"door_subgoals must be one of {', '.join(DOOR_SUBGOALS)}, not {self.door_subgoals!r}")
+
+    def identity(self) -> dict[str, Any]:
+        """The options that differ from the defaults (part of the cache key)."""
+        return {k: v for k, v in asdict(self).items() if v != getattr(DEFAULT_RULES, k)}
+
+
+DEFAULT_RULES = RuleOptions()
 MAX_DEPTH = 6  # nested obstacles (a key behind a blocked door behind ...): far more than any env here
 MAX_REPEATS = 16  # the same subgoal completed this often in one episode means the plan goes round in circles
 
@@ -53,22 +77,32 @@ class NoPlanError(ValueError):
         self.reason = reason
 
 
-def rule_plan(world: WorldState, history: Sequence[Subgoal], door_subgoals: str = "goal") -> list[Subgoal]:
+def rule_plan(world: WorldState, history: Sequence[Subgoal], options: RuleOptions = DEFAULT_RULES) -> list[Subgoal]:
     """The remaining plan for `world`'s mission; raises NoPlanError (UnsupportedMission, a
-    NoPlanError too, for a mission it cannot read). `door_subgoals` is one of DOOR_SUBGOALS."""
-    check_door_subgoals(door_subgoals)
+    NoPlanError too, for a mission it cannot read)."""
     try:
         mission = parse_mission(world.mission)
     except UnsupportedMission as exc:
         raise UnsupportedMissionPlan(exc) from exc
     _check_not_looping(history)
-    return _Planning.start(world, door_subgoals).plan(mission, pending_tasks(mission, history))
+    plan = _Planning.start(world, options.door_subgoals).plan(mission, pending_tasks(mission, history))
+    return _with_approaches(plan, world, history) if options.approach else plan
 
 
-def check_door_subgoals(value: str) -> str:
-    if value not in DOOR_SUBGOALS:
-        raise ValueError(f"door_subgoals must be one of {', '.join(DOOR_SUBGOALS)}, not {value!r}")
-    return value
+def _with_approaches(plan: list[Subgoal], world: WorldState, history: Sequence[Subgoal]) -> list[Subgoal]:
+    """"go to X" before each "pick up X", except a first one whose object the agent faces or
+    has just gone to (the approach is done: the pick-up is next)."""
+    out: list[Subgoal] = []
+    for i, sg in enumerate(plan):
+        if sg.verb == "pick_up" and not (out and out[-1].verb == "go_to" and out[-1].object == sg.object):
+            if i > 0 or not (_faces(world, sg.object) or (history and history[-1] == subgoal_of("go_to", sg.object))):
+                out.append(subgoal_of("go_to", sg.object))
+        out.append(sg)
+    return out
+
+
+def _faces(world: WorldState, ref: ObjectRef) -> bool:
+    return any(relative(world, tuple(o.pos)) == (1, 0) and _matches(o, ref) for o in world.objects)
 
 
 class UnsupportedMissionPlan(NoPlanError):
@@ -543,10 +577,7 @@ def _phrase(ref: ObjectRef) -> str:
     return f"{ref.color} {ref.type}" if ref.color else ref.type
 
 
-def backend_identity(door_subgoals: str = "goal") -> dict[str, Any]:
+def backend_identity(options: RuleOptions = DEFAULT_RULES) -> dict[str, Any]:
     """What identifies this backend's answers (for the planner service's cache key). The default
-    rule set's identity is what it was before `door_subgoals`, so its cached answers stay valid."""
-    identity: dict[str, Any] = {"backend": "rule", "version": 2}
-    if door_subgoals != "goal":
-        identity["door_subgoals"] = door_subgoals
-    return identity
+    rules' identity is what it was before the options, so their cached answers stay valid."""
+    return {"backend": "rule", "version": 2, **options.identity()}

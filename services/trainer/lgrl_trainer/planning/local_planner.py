@@ -11,7 +11,7 @@ import time
 import uuid
 from collections.abc import Sequence
 
-from lgrl_planner.backends.rule import NoPlanError, UnsupportedMissionPlan, check_door_subgoals, rule_plan
+from lgrl_planner.backends.rule import DEFAULT_RULES, NoPlanError, RuleOptions, UnsupportedMissionPlan, rule_plan
 from lgrl_shared.missions import unsupported_detail
 from lgrl_shared.schemas import NO_PLAN_ERROR, UNSUPPORTED_MISSION_ERROR, PlanError, PlanRequest, PlanResponse
 
@@ -21,9 +21,9 @@ BACKEND = "rule"
 class LocalPlanner:
     """lgrl_trainer.planning.interface.Planner over rule_plan; counts the requests it answered."""
 
-    def __init__(self, door_subgoals: str = "goal") -> None:
+    def __init__(self, options: RuleOptions = DEFAULT_RULES) -> None:
         self.requests = 0
-        self.door_subgoals = check_door_subgoals(door_subgoals)  # the rule set's option (backends/rule.py)
+        self.options = options  # the rule set's options (lgrl_planner.backends.rule)
 
     def plan_batch(self, requests: Sequence[PlanRequest]) -> list[PlanResponse | PlanError]:
         return [self._plan_one(req) for req in requests]
@@ -39,7 +39,7 @@ class LocalPlanner:
             )
         start = time.perf_counter()
         try:
-            plan = rule_plan(req.world, req.history, self.door_subgoals)
+            plan = rule_plan(req.world, req.history, self.options)
         except UnsupportedMissionPlan as exc:
             return PlanError(error=UNSUPPORTED_MISSION_ERROR, detail=unsupported_detail(exc.unsupported), status=422)
         except NoPlanError as exc:
@@ -58,3 +58,10 @@ class LocalPlanner:
 
     def close(self) -> None:
         """Nothing to release; here for the Planner interface."""
+
+
+def run_rule_options(settings: dict) -> RuleOptions:
+    """The rule options a run trained with, from its run.json settings (runs from before the
+    options had the defaults)."""
+    return RuleOptions(door_subgoals=settings.get("door_subgoals", DEFAULT_RULES.door_subgoals),
+                       approach=settings.get("approach_subgoals", DEFAULT_RULES.approach))

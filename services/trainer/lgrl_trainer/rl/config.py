@@ -191,6 +191,9 @@ class TrainConfig:
     square only (the paper runs), or on every mission (lgrl_planner.backends.rule). It sets the
     in-process LocalPlanner; a planner service's own setting (LGRL_PLANNER_RULE_DOOR_SUBGOALS)
     must match it."""
+    approach_subgoals: bool = False
+    """the rule planner's "go to X" before each "pick up X" the agent does not face (the planner
+    service's LGRL_PLANNER_RULE_APPROACH_SUBGOALS must match it)."""
     frames: int = 300_000
     num_envs: int = 64
     """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""

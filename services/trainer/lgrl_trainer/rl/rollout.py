@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.multiprocessing as mp
 
+from lgrl_planner.backends.rule import DEFAULT_RULES, RuleOptions
 from lgrl_trainer.planning.interface import Planner
 from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_trainer.rl.model import ACModel, Obs
@@ -46,8 +47,8 @@ class PlannerSpec:
     asynchronous: AsyncPlanning | None = field(default_factory=AsyncPlanning)
     """plan off the critical path (lgrl_trainer.rl.slot_planning); None: wait for every answer.
     Only for a planner service: the in-process LocalPlanner answers on this core anyway."""
-    door_subgoals: str = "goal"
-    """the in-process LocalPlanner's rule option (TrainConfig.door_subgoals)."""
+    rules: RuleOptions = DEFAULT_RULES
+    """the in-process LocalPlanner's rule options (TrainConfig.door_subgoals, approach_subgoals)."""
 
     @property
     def plans_async(self) -> bool:
@@ -60,7 +61,7 @@ class PlannerSpec:
             return HttpPlanner(self.url, run_id=self.run_id, outage_deadline_s=self.deadline_s)
         from lgrl_trainer.planning.local_planner import LocalPlanner
 
-        return LocalPlanner(self.door_subgoals)
+        return LocalPlanner(self.rules)
 
 
 @dataclass(frozen=True)

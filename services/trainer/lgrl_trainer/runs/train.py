@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from lgrl_trainer.rl.buffer import RolloutBuffer
+from lgrl_planner.backends.rule import RuleOptions
 from lgrl_trainer.rl.config import TrainConfig, uses_subgoals
 from lgrl_trainer.rl.model import ACModel
 from lgrl_trainer.rl.ppo import PPO
@@ -194,12 +195,12 @@ class Trainer:
         if uses_subgoals(cfg.method):
             asynchronous = None if cfg.planner_sync else AsyncPlanning(
                 cfg.planner_wait_ms, cfg.planner_max_in_flight, cfg.planner_max_lag_s)
-            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous, cfg.door_subgoals)
+            rules = RuleOptions(door_subgoals=cfg.door_subgoals, approach=cfg.approach_subgoals)
+            planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous, rules)
             if cfg.planner_url:
                 log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
             else:
-                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, door subgoals: %s)",
-                         cfg.method, cfg.door_subgoals)
+                log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, %s)", cfg.method, rules)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.
         spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner)
         shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)

@@ -62,6 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="closed doors on the way are subgoals of their own: on missions to a goal square only "
                         "(default), or on all; a planner service must be started with the same "
                         "LGRL_PLANNER_RULE_DOOR_SUBGOALS")
+    p.add_argument("--approach-subgoals", action=argparse.BooleanOptionalAction, default=d.approach_subgoals,
+                   help="\"go to X\" before each \"pick up X\" the agent does not face (default off); a planner "
+                        "service must be started with the same LGRL_PLANNER_RULE_APPROACH_SUBGOALS")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
     p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
@@ -124,6 +127,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         method=args.method,
         subgoals=args.subgoals,
         door_subgoals=args.door_subgoals,
+        approach_subgoals=args.approach_subgoals,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
         num_envs=args.num_envs,
         rollout_len=args.rollout_len,

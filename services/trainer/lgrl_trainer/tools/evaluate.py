@@ -43,7 +43,7 @@ from pathlib import Path
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid and BabyAI envs)
 
-from lgrl_planner.backends.rule import DOOR_SUBGOALS
+from lgrl_planner.backends.rule import DEFAULT_RULES, DOOR_SUBGOALS, RuleOptions
 from lgrl_shared.schemas import PlanRequest
 
 from lgrl_trainer.grounding.executor import ScriptedExecutor
@@ -51,6 +51,7 @@ from lgrl_trainer.grounding.observation import install_fast_obs
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.async_planning import PlanPipe
 from lgrl_trainer.planning.interface import Planner
+from lgrl_trainer.planning.local_planner import run_rule_options
 from lgrl_trainer.runs.episodes import ActionRequest, Agent, EpisodeResult, episode_steps, run_episode
 from lgrl_trainer.runs.progress import ProgressBar, add_progress_argument, wanted
 from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable, check_run_dir
@@ -93,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the in-process rule planner's closed doors as subgoals: on missions to a goal square "
                              "only, or on all (default: the --checkpoint run's own setting, else goal; a planner "
                              "service's LGRL_PLANNER_RULE_DOOR_SUBGOALS decides for --planner-url)")
+    parser.add_argument("--approach-subgoals", action=argparse.BooleanOptionalAction, default=None,
+                        help="the in-process rule planner's \"go to X\" before each \"pick up X\" (default: the "
+                             "--checkpoint run's own setting, else off; LGRL_PLANNER_RULE_APPROACH_SUBGOALS for a service)")
     parser.add_argument("--checkpoint", default=None, metavar="RUN_DIR", help="evaluate the trained policy of this run dir (replaces --agent)")
     parser.add_argument("--lanes", type=int, default=None, metavar="N",
                         help=f"--agent scripted: N episodes at once, each waiting for its own planner answers while "
@@ -129,13 +133,13 @@ def make_agent(args: argparse.Namespace, observability: str) -> Agent:
     raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
 
 
-def make_planner(planner_url: str | None, door_subgoals: str = "goal") -> Planner:
-    """The in-process rule planner (with its `door_subgoals` option), or a client of the service
-    at `planner_url` (whose own settings decide)."""
+def make_planner(planner_url: str | None, rules: RuleOptions = DEFAULT_RULES) -> Planner:
+    """The in-process rule planner (with its `rules` options), or a client of the service at
+    `planner_url` (whose own settings decide)."""
     if planner_url is None:
         from lgrl_trainer.planning.local_planner import LocalPlanner
 
-        return LocalPlanner(door_subgoals)
+        return LocalPlanner(rules)
     try:
         from lgrl_trainer.planning.planner_client import HttpPlanner
     except ImportError as exc:
@@ -143,9 +147,9 @@ def make_planner(planner_url: str | None, door_subgoals: str = "goal") -> Planne
     return HttpPlanner(planner_url)
 
 
-def make_pipe(planner_url: str | None, door_subgoals: str = "goal") -> PlanPipe:
+def make_pipe(planner_url: str | None, rules: RuleOptions = DEFAULT_RULES) -> PlanPipe:
     """Planner batches off the evaluation loop: one client per worker thread."""
-    return PlanPipe(lambda: make_planner(planner_url, door_subgoals), EVAL_MAX_IN_FLIGHT if planner_url else 1)
+    return PlanPipe(lambda: make_planner(planner_url, rules), EVAL_MAX_IN_FLIGHT if planner_url else 1)
 
 
 def drive_lanes(
@@ -377,15 +381,17 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
         settings = read_run_file(check_run_dir(args.checkpoint, checkpoint=True))["settings"]
         if uses_subgoals(settings.get("method", "base")):
             check_plannable(env_ids)
-        if args.door_subgoals is None:  # the subgoals the agent was trained with
-            args.door_subgoals = settings.get("door_subgoals", "goal")
+        trained = run_rule_options(settings)  # the subgoals the agent was trained with
+        args.door_subgoals = trained.door_subgoals if args.door_subgoals is None else args.door_subgoals
+        args.approach_subgoals = trained.approach if args.approach_subgoals is None else args.approach_subgoals
     else:  # the scripted agent follows the planner's subgoals
         check_plannable(env_ids)
-    if args.door_subgoals is None:
-        args.door_subgoals = "goal"
-    elif args.planner_url and args.door_subgoals != "goal":
-        log.warning("--door-subgoals %s is the in-process planner's; the service at %s answers with its own "
-                    "LGRL_PLANNER_RULE_DOOR_SUBGOALS", args.door_subgoals, args.planner_url)
+    args.door_subgoals = args.door_subgoals or DEFAULT_RULES.door_subgoals
+    args.approach_subgoals = bool(args.approach_subgoals)
+    rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
+    if args.planner_url and rules != DEFAULT_RULES:
+        log.warning("the rule options %s are the in-process planner's; the service at %s answers with its own "
+                    "LGRL_PLANNER_RULE_* settings", rules, args.planner_url)
     return env_ids, lanes
 
 
@@ -407,8 +413,9 @@ class _EpisodeBar:
 
 def run(args: argparse.Namespace) -> int:
     env_ids, lanes = check_args(args)
-    planner = make_planner(args.planner_url, args.door_subgoals)
-    pipe = make_pipe(args.planner_url, args.door_subgoals) if (lanes > 1 or args.batch > 1) else None
+    rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
+    planner = make_planner(args.planner_url, rules)
+    pipe = make_pipe(args.planner_url, rules) if (lanes > 1 or args.batch > 1) else None
     bar = _EpisodeBar(len(env_ids) * args.episodes) if wanted(getattr(args, "progress", None)) else None
     on_episode = bar.episode if bar is not None else None
     summaries = []

@@ -31,7 +31,7 @@ from minigrid.core.actions import Actions
 
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.grounding.world import base_env
-from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.planning.local_planner import LocalPlanner, run_rule_options
 from lgrl_trainer.runs.episodes import run_episode
 
 log = logging.getLogger(__name__)
@@ -88,10 +88,11 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
 
 
 def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
-    from lgrl_trainer.runs.policy_agent import PolicyAgent, load_run_config
+    from lgrl_trainer.runs.checkpoint import read_run_file
+    from lgrl_trainer.runs.policy_agent import PolicyAgent
 
     agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed))
-    planner = LocalPlanner(load_run_config(run_dir).door_subgoals)  # the subgoals it was trained with
+    planner = LocalPlanner(run_rule_options(read_run_file(run_dir)["settings"]))  # the subgoals it was trained with
     env = gym.make(env_id)
     endings: Counter[str] = Counter()
     cells: list[int] = []

@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|doors] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -19,17 +19,20 @@ results/keycorridor/diagnosis.md found to hold the agents back, and nothing else
   frames on S4R3 and took S3R3 from 0.94 down to 0.35 and 0.09 (results/keycorridor/diagnosis.md);
 - the split text layout (the trainer's default) and a 1M-frame stage budget.
 
-The `doors` protocol is the tuned one with two changes that the diagnosis's last section argues
-for: the rule planner names every closed door on the way as a subgoal (`--door-subgoals all`, and
-the planner service started with LGRL_PLANNER_RULE_DOOR_SUBGOALS=all for its runs and their
-evaluations), so KeyCorridorS3R1's key-room door is paid for instead of found by chance; and the
-rehearsal slots go to the stages that slip (`--curriculum-rehearsal-weighting deficit`), which
-without the first change stalled S3R1. Even with it, the GoTo stages' rehearsal can keep `toggle`
+The `fine` protocol is the tuned one with finer rule plans and rehearsal that waits, as the
+diagnosis's last sections argue. The rule planner names every closed door on the way as a subgoal
+(`--door-subgoals all`), so KeyCorridorS3R1's key-room door is paid for instead of found by
+chance. It also puts "go to X" before each "pick up X" (`--approach-subgoals`): the walk is the
+GoTo stages' skill, and UnlockPickup's failures were walks to its key and box. The planner
+service of its runs and evaluations is started with the same options
+(LGRL_PLANNER_RULE_DOOR_SUBGOALS=all, LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true). The rehearsal
+slots go to the stages that slip (`--curriculum-rehearsal-weighting deficit`), which without door
+subgoals stalled S3R1. Even with it, the GoTo stages' rehearsal can keep `toggle`
 from ever being tried on S3R1 (a GoTo episode ends on `toggle` with nothing: the second seed of
 the door diagnostic never toggled in 1.2M frames of S3R1), so rehearsal starts on a stage only
 once it pays (`--curriculum-rehearsal-after 0.5`). It also trains S3R3 on to 0.99 rolling success
-(`--curriculum-final-threshold 0.99`, the target) instead of stopping at 0.95. Its agents are under `results/agents/keycorridor-doors/`
-and its tables under `results/keycorridor/doors/`.
+(`--curriculum-final-threshold 0.99`, the target) instead of stopping at 0.95. Its agents are under `results/agents/keycorridor-fine/`
+and its tables under `results/keycorridor/fine/`.
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -77,11 +80,11 @@ class Protocol:
 
 
 TUNED = Protocol("tuned", "keycorridor-tuned", "ours (tuned)", TRAIN_ARGS)
-DOORS = Protocol("doors", "keycorridor-doors", "ours (tuned, door subgoals)",
-                 (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
-                  "--door-subgoals", "all", "--curriculum-final-threshold", "0.99"),
-                 (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"),))
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, DOORS)}
+FINE = Protocol("fine", "keycorridor-fine", "ours (tuned, finer subgoals)",
+                (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
+                 "--door-subgoals", "all", "--approach-subgoals", "--curriculum-final-threshold", "0.99"),
+                (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"), ("LGRL_PLANNER_RULE_APPROACH_SUBGOALS", "true")))
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

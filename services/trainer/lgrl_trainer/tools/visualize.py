@@ -167,9 +167,10 @@ def _planner(args: argparse.Namespace, run_id: str) -> Planner:
     from lgrl_trainer.planning.local_planner import LocalPlanner
 
     if args.checkpoint:  # the subgoals the policy was trained with
-        from lgrl_trainer.runs.policy_agent import load_run_config
+        from lgrl_trainer.planning.local_planner import run_rule_options
+        from lgrl_trainer.runs.checkpoint import read_run_file
 
-        return LocalPlanner(load_run_config(Path(args.checkpoint)).door_subgoals)
+        return LocalPlanner(run_rule_options(read_run_file(Path(args.checkpoint))["settings"]))
     return LocalPlanner()
 
 

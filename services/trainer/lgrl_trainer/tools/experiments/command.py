@@ -97,8 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub.choices["transfer"].add_argument("--check", action="store_true",
                                          help="re-evaluate the published agents and compare with the committed JSONs")
     sub.choices["transfer"].add_argument("--protocol", choices=TRANSFER_PROTOCOLS, default=TRANSFER_PROTOCOLS[0],
-                                         help="tuned (default), or doors: tuned with every closed door a subgoal and "
-                                              "deficit-weighted rehearsal (lgrl_trainer.tools.transfer)")
+                                         help="tuned (default), or fine: tuned with finer rule plans (doors and approaches "
+                                              "as subgoals) and rehearsal that waits (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:

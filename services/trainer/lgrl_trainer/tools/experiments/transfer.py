@@ -1,4 +1,4 @@
-"""`experiments transfer`: the keycorridor experiment under one of our protocols (tuned, doors),
+"""`experiments transfer`: the keycorridor experiment under one of our protocols (tuned, fine),
 whose settings and tables live in lgrl_trainer.tools.transfer; this module drives its runs and
 evaluations."""
 
@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a pr
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_NAMES = ("tuned", "doors")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
+PROTOCOL_NAMES = ("tuned", "fine")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
 def transfer_runs(s: Settings, protocol: "Protocol") -> list[TrainRun]:
