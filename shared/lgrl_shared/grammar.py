@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 from lgrl_shared.locations import at_location, start_room
 from lgrl_shared.missions import Mission, UnsupportedMission, location_phrase, parse_mission
-from lgrl_shared.schemas import COLORS, OBJECT_TYPES, ObjectRef, Subgoal, WorldObject, WorldState
+from lgrl_shared.schemas import COLORS, ObjectRef, Subgoal, WorldObject, WorldState
 
 __all__ = ["Mission", "UnsupportedMission", "parse_mission"]
 
