@@ -80,6 +80,10 @@ class RolloutStats:
     planner: PlannerStats = field(default_factory=PlannerStats)
     collect_s: float = 0.0
     frames: int = 0
+    epoch: int = 0
+    """which build of the slots played the rollout (a new env list rebuilds them, cutting every episode)."""
+    frontier: dict[str, int] = field(default_factory=dict)
+    """EnvSlots.frontier() after the rollout: per env, the first step of its oldest running episode."""
 
 
 class CollectorFailed(RuntimeError):
@@ -117,6 +121,7 @@ class Collector:
         self.planner = spec.planner.build() if sync else None
         self.slots: EnvSlots | None = None
         self._seed = spec.seed
+        self._epoch = 0
 
     def set_env_ids(self, env_ids: list[str]) -> None:
         if self.slots is not None and self.slots.env_ids == env_ids:
@@ -131,6 +136,7 @@ class Collector:
             async_planning=asynchronous, planner_factory=planner.build if asynchronous else None,
         )
         self._seed += 1
+        self._epoch += 1
         self.slots.reset_all()
         n = len(env_ids)
         self.memory = torch.zeros(n, self.model.memory_size)
@@ -185,7 +191,8 @@ class Collector:
         _, last_value, _ = model(Obs(image_np, text_np), memory * mask.unsqueeze(1), text_features())
         buf.last_value.copy_(last_value)
         self.memory, self.mask = memory, mask
-        return RolloutStats(slots.episodes, slots.planner_stats, time.perf_counter() - t0, buf.steps * buf.num_envs)
+        return RolloutStats(slots.episodes, slots.planner_stats, time.perf_counter() - t0, buf.steps * buf.num_envs,
+                            self._epoch, slots.frontier())
 
     def close(self) -> None:
         if self.slots is not None:

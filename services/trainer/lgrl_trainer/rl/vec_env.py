@@ -57,6 +57,8 @@ class Episode:
     length: int
     success: bool
     subgoals: int
+    started: int = 0
+    """the vector step of its slots (EnvSlots.steps) at which it began (lgrl_trainer.runs.settled)."""
 
 
 def is_no_plan(error: PlanError) -> bool:
@@ -151,6 +153,8 @@ class EnvSlots:
         self._ret = np.zeros(n, dtype=np.float64)
         self._len = np.zeros(n, dtype=np.int64)
         self._episode_no = [0] * n  # the active episode's number in its slot
+        self.steps = 0  # vector steps begun by these slots
+        self._started = [0] * n  # the vector step (0-based) of each slot's active episode's first action
         self._episodes_begun = [0] * n  # episode numbers given out in the slot (standby ones too)
         # Idempotency keys of plan requests: unique within the run across resumes (the prefix is
         # this process's), equal on a retry of the same batch (HttpPlanner resends the same body).
@@ -194,6 +198,7 @@ class EnvSlots:
         self._ret[i] = 0.0
         self._len[i] = 0
         self._episode_no[i] = episode_no
+        self._started[i] = self.steps
         self._set_text(i)
 
     def _set_text(self, i: int) -> None:
@@ -218,6 +223,7 @@ class EnvSlots:
         finals: list[np.ndarray] = []
         final_texts: list[np.ndarray] = []
         trackers = self.trackers
+        self.steps += 1  # an episode begun in this step acts first in the next one
         for i, env in enumerate(self.envs):
             obs, r, term, trunc, _ = env.step(int(actions[i]))
             if trackers is not None:
@@ -230,7 +236,7 @@ class EnvSlots:
             self._len[i] += 1
             if term or trunc:
                 done[i] = True
-                self.episodes.append(Episode(self.env_ids[i], float(self._ret[i]), int(self._len[i]), success, subgoals))
+                self.episodes.append(Episode(self.env_ids[i], float(self._ret[i]), int(self._len[i]), success, subgoals, self._started[i]))
                 if trunc and not term:
                     truncated.append(i)
                     finals.append(obs["image"])
@@ -318,6 +324,14 @@ class EnvSlots:
             stats.errors += 1
             log.warning("unusable plan for env slot %d: %s", i, exc)
             return False, False
+
+    def frontier(self) -> dict[str, int]:
+        """Per env id, the vector step at which its oldest running episode began: every episode
+        of that env begun before it has finished."""
+        out: dict[str, int] = {}
+        for env_id, started in zip(self.env_ids, self._started):
+            out[env_id] = min(started, out.get(env_id, started))
+        return out
 
     def close(self) -> None:
         if self._async is not None:

@@ -46,6 +46,7 @@ from lgrl_trainer.runs.checkpoint import (
     write_run_file,
 )
 from lgrl_trainer.runs.curriculum import MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES, Curriculum
+from lgrl_trainer.runs.settled import SettledEpisodes
 from lgrl_trainer.runs.run_log import PER_ENV_METRICS, RunLog, per_env_columns
 from lgrl_trainer.runs.train_args import (  # noqa: F401  (add_arguments: the command's, for lgrl_trainer.cli)
     add_arguments, config_from_args, config_from_dict, planner_options,
@@ -128,6 +129,10 @@ class Trainer:
             if cfg.curriculum
             else None
         )
+        # Every window below (and the curriculum's) takes episodes in the order they began, once
+        # settled: a window of episodes in the order they finish reads high after the slots start
+        # together (lgrl_trainer.runs.settled).
+        self.settled = SettledEpisodes()
         self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
         self._rehearsal_open_stage: int | None = None  # the stage rehearsal has opened on (--curriculum-rehearsal-after)
         # A mixed run's overall window is mostly its shortest env's episodes, and a curriculum's
@@ -260,12 +265,15 @@ class Trainer:
             state.update += 1
             state.frames += stats.frames
             state.episodes += len(stats.episodes)
-            self.recent.extend(stats.episodes)
+            settled = self.settled.settle(stats.episodes, stats.epoch, stats.frontier)
+            self.recent.extend(settled)
             for e in stats.episodes:
                 if e.env_id in self.recent_by_env:
-                    self.recent_by_env[e.env_id].append(e)
                     state.env_episodes[e.env_id] = state.env_episodes.get(e.env_id, 0) + 1
-            if self.curriculum is not None and self.curriculum.record(stats.episodes, state.frames):
+            for e in settled:
+                if e.env_id in self.recent_by_env:
+                    self.recent_by_env[e.env_id].append(e)
+            if self.curriculum is not None and self.curriculum.record(settled, state.frames):
                 state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
                 env_ids = self.slot_env_ids()
                 log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s; slots %s", state.stage,
