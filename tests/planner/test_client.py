@@ -136,3 +136,93 @@ def test_every_replica_down_is_the_same_outage_rule(worlds, body) -> None:
 def test_a_malformed_url_list_is_refused(bad: str) -> None:
     with pytest.raises(ValueError, match="comma-separated"):
         parse_planner_urls(bad)
+
+
+class _DropFirstRequest:
+    """A TCP proxy to `target` that reads the first connection's request and closes it without an
+    answer (a server closing a kept-alive connection as the request arrives); later connections
+    are piped through."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.connections = 0
+        self._sock = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self._sock.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:
+                return
+            self.connections += 1
+            if self.connections == 1:
+                conn.recv(65536)
+                conn.close()
+                continue
+            upstream = socket.create_connection(("127.0.0.1", self.target_port))
+            for a, b in ((conn, upstream), (upstream, conn)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def test_a_connection_closed_under_a_request_is_sent_again_at_once(planner, worlds, body, caplog) -> None:
+    proxy = _DropFirstRequest(int(planner.url.rsplit(":", 1)[1]))
+    caplog.set_level(logging.WARNING, logger="lgrl_trainer.planning.planner_client")
+    try:
+        # With a 5 s backoff, counting it as an outage would sleep at least 2.5 s and log it.
+        with HttpPlanner(proxy.url, backoff_base_s=5.0, run_id="run-keepalive") as client:
+            t0 = time.monotonic()
+            (result,) = client.plan_batch(requests_for(worlds, body, 1, run_id="run-keepalive"))
+            elapsed = time.monotonic() - t0
+    finally:
+        proxy.close()
+    assert isinstance(result, PlanResponse)
+    assert proxy.connections == 2 and elapsed < 2.0
+    assert not [m for m in caplog.messages if "unreachable" in m]
+    assert _decisions(planner.url, "run-keepalive") == 1  # the dropped request never reached it
+
+
+def test_the_server_keeps_an_idle_connection_past_uvicorns_five_seconds(planner) -> None:
+    """One keep-alive connection, two requests 6 s apart: the server must not have closed it
+    (KEEP_ALIVE_S), or a client could send into a connection being closed."""
+    host, port = planner.url.removeprefix("http://").split(":")
+    request = f"GET /healthz HTTP/1.1\r\nHost: {host}\r\n\r\n".encode()
+    with socket.create_connection((host, int(port)), timeout=5) as conn:
+        for pause in (0.0, 6.0):
+            time.sleep(pause)
+            conn.sendall(request)
+            assert _read_response(conn).startswith(b"HTTP/1.1 200")
+
+
+def _read_response(conn: socket.socket) -> bytes:
+    """One whole HTTP/1.1 response (headers, then Content-Length bytes of body)."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = conn.recv(65536)
+        assert chunk, "the server closed the connection"
+        data += chunk
+    head, _, rest = data.partition(b"\r\n\r\n")
+    length = next(int(line.split(b":")[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:"))
+    while len(rest) < length:
+        chunk = conn.recv(65536)
+        assert chunk, "the server closed the connection"
+        rest += chunk
+    return head

@@ -20,6 +20,8 @@ from lgrl_planner.metrics import prepare_multiprocess_dir
 from lgrl_planner.settings import BACKEND_NAMES, ENV_PREFIX, Settings
 
 log = logging.getLogger("lgrl_planner")
+KEEP_ALIVE_S = 75
+"""seconds an idle keep-alive connection stays open on the server (longer than the clients keep one)."""
 
 
 def add_serve_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,7 +60,10 @@ def serve(args: argparse.Namespace) -> int:
         return 2
     configure_logging(settings)
     log.info("settings: %s", json.dumps(settings.public_dict()))
-    common = dict(host=settings.host, port=settings.port, log_config=None, access_log=False, timeout_graceful_shutdown=10)
+    # Keep idle connections longer than clients do (HttpPlanner: 60 s), so that the server is not
+    # the side that closes one while a request is on its way (uvicorn's default is 5 s).
+    common = dict(host=settings.host, port=settings.port, log_config=None, access_log=False, timeout_graceful_shutdown=10,
+                  timeout_keep_alive=KEEP_ALIVE_S)
     if settings.workers == 1:
         uvicorn.run(create_app(settings), **common)
         return 0

@@ -9,7 +9,8 @@ trace store records it once whichever replica answers. Only when every replica h
 the call wait (the same backoff), and it carries on once any is back, so a planner restart does
 not kill a training run; after `outage_deadline_s` with no replica answering it raises
 PlannerUnavailable, which says what to do. A 4xx is the caller's mistake and is raised at once
-(PlannerRequestError), except 413, on which the chunk is split in two.
+(PlannerRequestError), except 413, on which the chunk is split in two. A server that closes a
+kept-alive connection just as a request goes out on it is asked again at once, not counted down.
 No torch and no minigrid here.
 """
 
@@ -205,8 +206,16 @@ class HttpPlanner:
             attempt += 1
 
     def _post(self, replica: _Replica, path: str, body: bytes) -> httpx.Response:
+        headers = {"Content-Type": "application/json"}
         try:
-            response = replica.client.post(path, content=body, headers={"Content-Type": "application/json"})
+            try:
+                response = replica.client.post(path, content=body, headers=headers)
+            except httpx.RemoteProtocolError:
+                # The server closed a kept-alive connection as the request went out on it (its
+                # keep-alive timeout ran out): not an outage. Once more at once, on a new
+                # connection; the request_id makes a repeat harmless.
+                log.debug("planner at %s closed a kept-alive connection; sending again", replica.url)
+                response = replica.client.post(path, content=body, headers=headers)
         except httpx.TransportError as exc:  # refused, reset, timed out, protocol broken
             raise _Outage(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from exc
         if response.status_code >= 500:
