@@ -60,6 +60,39 @@ def test_batched_eval_does_not_depend_on_the_batch(trained_run: Path, greedy: bo
         assert summary(4, seed=6)["avg_steps"] != one["avg_steps"]
 
 
+@pytest.mark.parametrize("slots", [8, 40])
+def test_a_slots_actions_do_not_depend_on_which_other_slots_act(trained_run: Path, slots: int) -> None:
+    """Slot 2 acting alone and acting beside others (with other observations and texts) gets the
+    same memory bit for bit and the same actions: a forward over just the acting rows would not
+    (its rounding depends on how many there are), and which slots act depends on the planner's
+    timing. 40 slots: two blocks of FORWARD_ROWS."""
+    import numpy as np
+    import torch
+
+    from lgrl_shared.schemas import ObjectRef, Subgoal
+    from lgrl_trainer.runs.policy_agent import FORWARD_ROWS, BatchedPolicy
+
+    assert (slots > FORWARD_ROWS) == (slots == 40)
+    rng = np.random.default_rng(0)
+    alone, crowded = (BatchedPolicy(trained_run, slots, seed=3) for _ in range(2))
+    others = [s for s in (0, 5, slots - 1) if s != 2]
+    for policy in (alone, crowded):
+        for s in range(slots):
+            policy.reset_slot(s, episode_seed=100 + s)
+    key = Subgoal(verb="pick_up", object=ObjectRef(type="key", color="yellow"), text="pick up the yellow key")
+    ball = Subgoal(verb="pick_up", object=ObjectRef(type="ball", color="purple"), text="pick up the purple ball")
+
+    def obs() -> dict:
+        return {"image": rng.integers(0, 6, size=(7, 7, 3)).astype(np.uint8), "mission": "use the key to open the door"}
+
+    for _ in range(30):
+        mine = obs()
+        a = alone.act([(2, mine, key)])
+        b = crowded.act([(o, obs(), ball) for o in others[:1]] + [(2, mine, key)] + [(o, obs(), ball) for o in others[1:]])
+        assert a[0] == b[1]
+        assert torch.equal(alone._memory[2], crowded._memory[2])
+
+
 def test_batch_is_for_a_checkpoint(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", "--env", "DoorKey5x5", "--episodes", "2", "--batch", "4"]) == 2
     assert "--batch" in capsys.readouterr().err

@@ -12,7 +12,6 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from lgrl_shared.schemas import Subgoal
@@ -100,19 +99,31 @@ def episode_generator(seed: int, episode_seed: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + episode_seed) % (1 << 63))
 
 
+FORWARD_ROWS = 32
+"""BatchedPolicy runs the model on blocks of this many slots, whichever of them act. A forward over
+3 rows rounds differently from one over 32 (by about 1e-6 in the logits), so with a forward over
+just the slots that act, a sampled action could flip with the planner's timing. In a block of
+fixed shape a row's result depends on its own inputs only: the figures of `eval --batch N` are
+then the same for every N and however fast the planner answers."""
+
+
 class BatchedPolicy:
-    """The checkpointed policy acting for `slots` episodes at once: one forward per step for
-    every slot that needs an action, each slot with its own memory, text and generator."""
+    """The checkpointed policy acting for `slots` episodes at once: one forward per step and block
+    of FORWARD_ROWS slots with a slot that needs an action, each slot with its own memory, text
+    and generator."""
 
     def __init__(self, run_dir: str | Path, slots: int, greedy: bool = False, seed: int = 0) -> None:
         self._one = PolicyAgent(run_dir, greedy=greedy, seed=seed)  # loads and checks the run
         self.model, self.greedy, self.seed = self._one.model, greedy, seed
         self.needs_planner, self.method = self._one.needs_planner, self._one.method
-        self._memory = torch.zeros(slots, self.model.memory_size)
-        self._text_key: list[tuple[str, str] | None] = [None] * slots
-        self._text: list[torch.Tensor | None] = [None] * slots
-        self._text_feat: list[torch.Tensor | None] = [None] * slots
-        self._gen: list[torch.Generator | None] = [None] * slots
+        rows = -(-slots // FORWARD_ROWS) * FORWARD_ROWS
+        self._memory = torch.zeros(rows, self.model.memory_size)
+        self._image = torch.zeros(rows, 7, 7, 3, dtype=torch.uint8)
+        tokens, feat = self._one.encode_text(("", ""))  # the shapes; rows of idle slots are never read
+        self._tokens = tokens.repeat(rows, 1)
+        self._feat = feat.repeat(rows, 1)
+        self._text_key: list[tuple[str, str] | None] = [None] * rows
+        self._gen: list[torch.Generator | None] = [None] * rows
 
     def reset_slot(self, slot: int, episode_seed: int) -> None:
         self._memory[slot] = 0.0
@@ -121,22 +132,26 @@ class BatchedPolicy:
     @torch.no_grad()
     def act(self, requests: Sequence[tuple[int, dict, Subgoal | None]]) -> list[int]:
         """Actions for (slot, obs, subgoal) requests, in their order."""
-        slots = [slot for slot, _, _ in requests]
         for slot, obs, subgoal in requests:
             text = self._one.text_key(obs, subgoal)
             if text != self._text_key[slot]:  # the text GRU runs only when a slot's text changes
                 self._text_key[slot] = text
-                self._text[slot], self._text_feat[slot] = self._one.encode_text(text)
-        image = torch.from_numpy(np.stack([obs["image"] for _, obs, _ in requests]))
-        text = torch.cat([self._text[s] for s in slots])
-        feat = torch.cat([self._text_feat[s] for s in slots])
-        idx = torch.tensor(slots)
-        logits, _, memory = self.model(Obs(image, text), self._memory[idx], feat)
-        self._memory[idx] = memory
+                tokens, feat = self._one.encode_text(text)
+                self._tokens[slot], self._feat[slot] = tokens[0], feat[0]
+            self._image[slot] = torch.from_numpy(obs["image"])
+        slots = [slot for slot, _, _ in requests]
+        probs: dict[int, torch.Tensor] = {}
+        for start in sorted({s - s % FORWARD_ROWS for s in slots}):
+            block = slice(start, start + FORWARD_ROWS)
+            logits, _, memory = self.model(Obs(self._image[block], self._tokens[block]), self._memory[block], self._feat[block])
+            p = logits if self.greedy else torch.softmax(logits, dim=1)
+            for s in slots:
+                if start <= s < start + FORWARD_ROWS:
+                    self._memory[s] = memory[s - start]
+                    probs[s] = p[s - start]
         if self.greedy:
-            return [int(a) for a in logits.argmax(1)]
-        probs = torch.softmax(logits, dim=1)
-        return [int(torch.multinomial(probs[j], 1, generator=self._gen[s])) for j, s in enumerate(slots)]
+            return [int(probs[s].argmax()) for s in slots]
+        return [int(torch.multinomial(probs[s], 1, generator=self._gen[s])) for s in slots]
 
     def slot_agent(self, slot: int) -> _SlotAgent:
         return _SlotAgent(self, slot)
