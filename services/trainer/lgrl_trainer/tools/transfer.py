@@ -49,8 +49,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import subprocess
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -235,24 +237,33 @@ def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]]
 # --- re-evaluation of the published agents (make table) ----------------------------------------
 
 
-def check_published(eval_dir: Path, trainer_cmd: list[str], planner_url: str, tolerance: float = 0.0) -> list[str]:
+def check_published(eval_dir: Path, trainer_cmd: list[str], planner_url: str, tolerance: float = 0.0,
+                    jobs: int | None = None) -> list[str]:
     """Re-evaluate every committed evaluation JSON's agent with the same env, backend, seeds and
-    batch; the differences found (empty: every figure re-made)."""
-    problems = []
-    for path in sorted(eval_dir.glob("*.json")):
-        want = json.loads(path.read_text())
-        out = path.with_name(f".check-{path.name}")
-        argv = [*trainer_cmd, "eval", "--checkpoint", want["checkpoint"], "--env", want["env"], "--episodes",
-                str(want["episodes"]), "--seed", str(want["seed"]), "--planner-url", planner_url,
-                "--backend", want["backend"], "--batch", str(want["batch"]), "--json", str(out)]
-        code = subprocess.call(argv, stdout=subprocess.DEVNULL)
-        if code != 0:
-            problems.append(f"{path.name}: eval exited {code}")
-            continue
-        got = json.loads(out.read_text())
-        out.unlink()
-        for key in ("success_rate", "avg_steps"):
-            if abs(got[key] - want[key]) > tolerance:
-                problems.append(f"{path.name}: {key} {got[key]} against the committed {want[key]}")
-        print(f"{path.name}: {got['success_rate']:.3f} / {got['avg_steps']:.2f}", flush=True)
+    batch, `jobs` at a time (default: one per core); the differences found (empty: every figure
+    re-made). Each line is printed as its evaluation ends, in file order."""
+    paths = sorted(eval_dir.glob("*.json"))
+    with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
+        results = [pool.submit(_recheck, path, trainer_cmd, planner_url, tolerance) for path in paths]
+        problems = []
+        for future in results:
+            line, found = future.result()
+            print(line, flush=True)
+            problems += found
     return problems
+
+
+def _recheck(path: Path, trainer_cmd: list[str], planner_url: str, tolerance: float) -> tuple[str, list[str]]:
+    want = json.loads(path.read_text())
+    out = path.with_name(f".check-{path.name}")
+    argv = [*trainer_cmd, "eval", "--checkpoint", want["checkpoint"], "--env", want["env"], "--episodes",
+            str(want["episodes"]), "--seed", str(want["seed"]), "--planner-url", planner_url,
+            "--backend", want["backend"], "--batch", str(want["batch"]), "--json", str(out)]
+    code = subprocess.call(argv, stdout=subprocess.DEVNULL)
+    if code != 0:
+        return f"{path.name}: eval exited {code}", [f"{path.name}: eval exited {code}"]
+    got = json.loads(out.read_text())
+    out.unlink()
+    problems = [f"{path.name}: {key} {got[key]} against the committed {want[key]}"
+                for key in ("success_rate", "avg_steps") if abs(got[key] - want[key]) > tolerance]
+    return f"{path.name}: {got['success_rate']:.3f} / {got['avg_steps']:.2f}", problems
