@@ -28,6 +28,7 @@ from lgrl_planner.backends.openai_compat import ChatConfig, OpenAICompatBackend,
 from lgrl_planner.backends.presets import chat_config as preset_config
 from lgrl_planner.backends.rule import rule_plan
 from lgrl_planner.backends.rule_backend import RuleBackend
+from lgrl_planner.cache import cache_key
 from lgrl_planner.prompts import PROMPT_VERSION
 from lgrl_planner.settings import Settings
 
@@ -390,9 +391,20 @@ def test_noisy_without_errors_is_the_rule_plan_as_text() -> None:
 
 
 def _worlds(n: int) -> list:
-    # Distinct requests: the same situation at different steps.
+    # Distinct requests: the same situation under other env ids (the draws read the whole world
+    # but its step counters, as the cache key does).
     base = unlock_world()
-    return [base.model_copy(update={"step": i}) for i in range(n)]
+    return [base.model_copy(update={"env_id": f"{base.env_id}-{i}"}) for i in range(n)]
+
+
+def test_noisy_answers_are_a_function_of_the_cache_key() -> None:
+    """The same world at other steps has the same cache key, so it must get the same answer: else
+    whichever request filled the cache first would decide what later runs are told."""
+    backend, base = _noisy(0.5), unlock_world()
+    at_steps = [base.model_copy(update={"step": i, "max_steps": 300 + i}) for i in range(40)]
+    assert len({cache_key({}, w, DESCRIPTION, []) for w in at_steps}) == 1
+    assert len({_noisy_text(backend, w) for w in at_steps}) == 1
+    assert len({_noisy_text(backend, w) for w in _worlds(40)}) > 1
 
 
 def test_noisy_is_deterministic_and_seeded() -> None:

@@ -31,9 +31,13 @@ from lgrl_planner.backends.base import BackendAnswer
 from lgrl_planner.backends.dialogue import CallLog, Completion, converse
 from lgrl_planner.backends.rule import DEFAULT_RULES, RuleOptions, backend_identity
 from lgrl_planner.backends.rule_backend import plan_or_fail
+from lgrl_planner.cache import planned_world_json
 from lgrl_planner.prompts import PROMPT_VERSION, Message
 
 NOISY_BACKEND = "noisy-rule"
+DRAWS_VERSION = 2
+"""in the cache identity: version 1 drew from the world with its step counters, which the cache key
+leaves out, so a cached answer could differ from a fresh one."""
 ERROR_KINDS: tuple[str, ...] = ("wrong_colour", "wrong_object", "skipped_step", "unparseable")
 
 # What a confused model writes instead of a subgoal: chatter, an impossible action, nothing.
@@ -107,6 +111,7 @@ class NoisyRuleBackend:
             "kinds": list(self.config.kinds),
             "rule": backend_identity(self.config.rules),
             "prompt_version": PROMPT_VERSION,
+            "draws": DRAWS_VERSION,
         }
 
     async def plan(self, world: WorldState, history: Sequence[Subgoal], description: str) -> BackendAnswer:
@@ -126,10 +131,12 @@ class NoisyRuleBackend:
     def _rng(self, world: WorldState, history: Sequence[Subgoal], ask: int) -> random.Random:
         # sha256 rather than hash(): Python salts str hashes per process, and answers must agree
         # across processes and runs.
+        # The world less its step counters, as in the cache key: an answer must be a function of
+        # its key, or which request filled the cache first would change later runs' answers.
         payload = json.dumps(
             {
                 "seed": self.config.seed,
-                "world": world.model_dump(mode="json"),
+                "world": json.loads(planned_world_json(world)),
                 "history": [[s.verb, s.object.type, s.object.color] for s in history],
                 "ask": ask,
             },
