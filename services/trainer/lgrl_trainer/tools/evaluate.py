@@ -388,10 +388,10 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
         check_plannable(env_ids)
     args.door_subgoals = args.door_subgoals or DEFAULT_RULES.door_subgoals
     args.approach_subgoals = bool(args.approach_subgoals)
-    rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
-    if args.planner_url and rules != DEFAULT_RULES:
+    args.rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
+    if args.planner_url and args.rules != DEFAULT_RULES:
         log.warning("the rule options %s are the in-process planner's; the service at %s answers with its own "
-                    "LGRL_PLANNER_RULE_* settings", rules, args.planner_url)
+                    "LGRL_PLANNER_RULE_* settings", args.rules, args.planner_url)
     return env_ids, lanes
 
 
@@ -412,10 +412,9 @@ class _EpisodeBar:
 
 
 def run(args: argparse.Namespace) -> int:
-    env_ids, lanes = check_args(args)
-    rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
-    planner = make_planner(args.planner_url, rules)
-    pipe = make_pipe(args.planner_url, rules) if (lanes > 1 or args.batch > 1) else None
+    env_ids, lanes = check_args(args)  # it also settles args.rules
+    planner = make_planner(args.planner_url, args.rules)
+    pipe = make_pipe(args.planner_url, args.rules) if (lanes > 1 or args.batch > 1) else None
     bar = _EpisodeBar(len(env_ids) * args.episodes) if wanted(getattr(args, "progress", None)) else None
     on_episode = bar.episode if bar is not None else None
     summaries = []
