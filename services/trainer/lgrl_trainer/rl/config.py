@@ -202,6 +202,10 @@ class TrainConfig:
     rl-starter-files' 16 x 128, with the same 8 minibatches x 4 epochs per update)."""
     seed: int = 1
     run_dir: str = "runs/default"
+    init_from: str | None = None
+    """a run directory whose checkpoint's weights this run starts from (a published agent will do),
+    with a fresh optimizer and its own counters: a run of its own, e.g. a further phase of training
+    under other settings. The model's architecture must be the source run's."""
     planner_url: str | None = None
     planner_deadline_s: float = 120.0
     """how long the trainer keeps retrying an unreachable planner before it checkpoints and exits."""

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_planner.backends.rule import RuleOptions
+from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_trainer.rl.config import TrainConfig, uses_subgoals
 from lgrl_trainer.rl.model import ACModel
 from lgrl_trainer.rl.ppo import PPO
@@ -36,6 +36,7 @@ from lgrl_trainer.rl.slot_planning import AsyncPlanning
 from lgrl_trainer.rl.vec_env import Episode, assign_env_ids, vocab_size
 from lgrl_trainer.runs.checkpoint import (
     CHECKPOINT_NAME,
+    RUN_FILE,
     TrainState,
     check_vocab,
     load_checkpoint,
@@ -69,6 +70,27 @@ def check_up_front(cfg: TrainConfig) -> None:
     check_env_ids(envs)
     if uses_subgoals(cfg.method):
         check_plannable(envs)
+
+
+ARCHITECTURE_FIELDS = ("word_embedding", "text_hidden", "image_embedding", "memory_hidden", "head_hidden",
+                      "max_text_tokens", "text_layout", "text_fusion")  # ModelConfig's, less the vocabulary's and actions'
+
+
+def check_init_from(cfg: TrainConfig) -> None:
+    """--init-from names a run directory with a checkpoint whose model has this run's architecture
+    (UsageError naming what differs otherwise)."""
+    source = Path(cfg.init_from)
+    if not (source / RUN_FILE).exists():
+        raise UsageError(f"--init-from: {source} is not a run directory (no {RUN_FILE})")
+    if not (source / CHECKPOINT_NAME).exists():
+        raise UsageError(f"--init-from: {source} has no {CHECKPOINT_NAME} yet: nothing to start from")
+    src_model = config_from_dict(read_run_file(source)["settings"]).model
+    differ = [f for f in ARCHITECTURE_FIELDS if getattr(src_model, f) != getattr(cfg.model, f)]
+    if differ:
+        theirs = ", ".join(f"{f}={getattr(src_model, f)}" for f in differ)
+        ours = ", ".join(f"{f}={getattr(cfg.model, f)}" for f in differ)
+        raise UsageError(f"--init-from {source}: its model has {theirs}, this run's flags give {ours}; "
+                         "pass the source run's architecture flags")
 
 
 def build_model(cfg: TrainConfig) -> ACModel:
@@ -106,23 +128,15 @@ class Trainer:
         self.model = build_model(cfg)
         self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches)
         self.state = TrainState()
-        if resume and not (self.run_dir / CHECKPOINT_NAME).exists():
-            # Stopped before its first checkpoint (run.json is written first): nothing to load,
-            # so the run starts again from update 0 under its own id and settings.
-            log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
-        elif resume:
-            ckpt = load_checkpoint(self.run_dir)
-            check_vocab(ckpt, self.run_dir, allow_growth=False)
-            if "optimizer" not in ckpt:
-                raise ValueError(f"{self.run_dir} holds a published agent (no optimizer state): it can be evaluated, "
-                                 "not resumed; train a new run instead")
-            self.model.load_state_dict(ckpt["model"])
-            self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
-            self.state = ckpt["state"]
-            set_rng_states(ckpt["rng"])
-            if "ppo_generator" in ckpt["extra"]:
-                self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
-            log.info("resumed %s at update %d, %d frames, stage %d", run_id, self.state.update, self.state.frames, self.state.stage)
+        if resume and (self.run_dir / CHECKPOINT_NAME).exists():
+            self._resume()
+        else:
+            if resume:
+                # Stopped before its first checkpoint (run.json is written first): nothing to load,
+                # so the run starts again from update 0 under its own id and settings.
+                log.warning("%s has no checkpoint yet: starting run %s again from update 0", self.run_dir, run_id)
+            if cfg.init_from:
+                self._load_initial_weights(Path(cfg.init_from))
         self.curriculum = (
             Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage,
                        cfg.curriculum_stage_frames, self.state.stage_start_frames, cfg.curriculum_final_threshold)
@@ -224,6 +238,28 @@ class Trainer:
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
                          "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
                          "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after})
+
+    def _resume(self) -> None:
+        ckpt = load_checkpoint(self.run_dir)
+        check_vocab(ckpt, self.run_dir, allow_growth=False)
+        if "optimizer" not in ckpt:
+            raise ValueError(f"{self.run_dir} holds a published agent (no optimizer state): it can be evaluated, "
+                             "not resumed; train a new run instead (--init-from starts one from its weights)")
+        self.model.load_state_dict(ckpt["model"])
+        self.ppo.optimizer.load_state_dict(ckpt["optimizer"])
+        self.state = ckpt["state"]
+        set_rng_states(ckpt["rng"])
+        if "ppo_generator" in ckpt["extra"]:
+            self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
+        log.info("resumed %s at update %d, %d frames, stage %d", self.run_id, self.state.update, self.state.frames,
+                 self.state.stage)
+
+    def _load_initial_weights(self, source: Path) -> None:
+        """A new run's weights from another run's checkpoint; optimizer and counters start afresh."""
+        ckpt = load_checkpoint(source)
+        check_vocab(ckpt, source, allow_growth=True)
+        self.model.load_state_dict(ckpt["model"])
+        log.info("run %s starts from the weights of %s (%d frames there)", self.run_id, source, ckpt["state"].frames)
 
     def run(self) -> int:
         cfg = self.cfg
@@ -396,6 +432,8 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:  # settings that do not fit together: say which, no traceback
             raise UsageError(str(exc)) from None
         check_up_front(cfg)
+        if cfg.init_from:
+            check_init_from(cfg)
         run_id = new_run_id()
         write_run_file(run_dir, run_id, cfg.to_dict())
     log.info("run %s in %s: method %s, envs %s, %d frames, %d envs x %d steps per update",

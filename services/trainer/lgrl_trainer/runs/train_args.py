@@ -70,6 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
     p.add_argument("--run-dir", default=d.run_dir)
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--init-from", metavar="RUN_DIR", default=None,
+                   help="start a new run from the weights of RUN_DIR's checkpoint (a published agent will do), with a "
+                        "fresh optimizer; the model flags must give its architecture")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--planner-url", default=None, help="planner service URL, or several replicas comma-separated (spread and failover); "
                         "without it, subgoal methods use the in-process LocalPlanner")
@@ -133,6 +136,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         rollout_len=args.rollout_len,
         seed=args.seed,
         run_dir=args.run_dir,
+        init_from=args.init_from,
         planner_url=args.planner_url,
         planner_deadline_s=args.planner_deadline,
         **planner_options(args),
