@@ -40,6 +40,9 @@ CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "U
 # a change there does not change what a finished diagnostic run was.
 TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-rehearsal", "0.25",
               "--text-layout", "split", "--curriculum-stage-frames", "1000000")
+FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
+CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
+                    "--approach-subgoals", "--lr", "3e-4")
 CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
@@ -125,6 +128,13 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr5-tuned-deficit-doors", "door-subgoals", 3_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit",
        "--door-subgoals", "all", evals=CURRICULUM_5_EVALS),
+    # After the fine curriculum each seed had lost one GoTo stage (s1 GoToDoor 0.54, s3 GoToObject
+    # 0.46): its finished agent trained further on all five stages at once, at a lower lr, with
+    # entropy 0.001 everywhere or only on the GoTo stages. "{seed}" is the job's seed.
+    _d("consolidate-ent0.001", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
+       *CONSOLIDATE_ARGS, "--entropy-coef", "0.001", evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+    _d("consolidate-entgoto", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
+       *CONSOLIDATE_ARGS, "--entropy-coef-env", ENTROPY_GOTO, evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
 )
 
 
@@ -154,7 +164,8 @@ class Job:
     def train_argv(self) -> list[str]:
         resume = ["--resume"] if (self.run_dir / "run.json").exists() else []
         return [*_trainer(), "train", "--run-dir", str(self.run_dir), "--seed", str(self.seed),
-                "--frames", str(self.diag.frames), "--no-tensorboard", *resume, *self.diag.args]
+                "--frames", str(self.diag.frames), "--no-tensorboard", *resume,
+                *(a.format(seed=self.seed) for a in self.diag.args)]
 
     def eval_argv(self, env: str) -> list[str]:
         return [*_trainer(), "eval", "--checkpoint", str(self.run_dir), "--env", env, "--episodes", str(EVAL_EPISODES),
@@ -220,8 +231,23 @@ def job_summary(job: Job) -> dict:
     }
 
 
+def _stored_rows() -> dict[tuple[str, int], dict]:
+    """The committed summary's rows by (name, seed): what a run no longer on disk last showed."""
+    path = RESULTS / "diagnosis.json"
+    if not path.exists():
+        return {}
+    try:
+        runs = json.loads(path.read_text())["runs"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise SystemExit(f"{path}: not a diagnosis summary ({e}); fix or remove it before rewriting the table") from e
+    return {(r["name"], r["seed"]): r for r in runs}
+
+
 def write_table(jobs: list[Job]) -> None:
-    rows = [job_summary(j) for j in jobs]
+    """Rewrite the summary; a run whose directory is gone (a fresh machine) keeps its stored row."""
+    stored = _stored_rows()
+    rows = [job_summary(j) if j.run_dir.exists() or (j.diag.name, j.seed) not in stored
+            else stored[(j.diag.name, j.seed)] for j in jobs]
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "diagnosis.json").write_text(json.dumps({"eval_episodes": EVAL_EPISODES, "runs": rows}, indent=2) + "\n")
     lines = ["| run | seed | frames | final rolling success | frames to 0.5 / 0.9 | evaluations (success / steps) |",
