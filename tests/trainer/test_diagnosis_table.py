@@ -20,7 +20,7 @@ def dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def _stored(name: str, seed: int, frames: int) -> dict:
     return {"name": name, "question": "q", "seed": seed, "args": [], "frames": frames, "budget": frames,
-            "done": True, "final_rolling_success": 0.9, "frames_to_0.5": 1024, "frames_to_0.9": 2048,
+            "done": True, "final_rolling_success": 0.9, "frames_to_0.5": 1024, "frames_to_0.9": 2048, "final_env_success": {"GoToDoor": 0.5},
             "evals": {"GoToDoor": {"success_rate": 0.5, "avg_steps": 7.0, "ci95": [0.43, 0.57]}}}
 
 
@@ -30,7 +30,7 @@ def test_missing_run_keeps_its_stored_row_and_present_run_is_read_from_disk(dirs
     stored = {"eval_episodes": 200, "runs": [_stored("gone", 1, 4096), _stored("here", 1, 4096)]}
     (dirs / "results" / "diagnosis.json").write_text(json.dumps(stored))
     here.run_dir.mkdir(parents=True)
-    (here.run_dir / "log.csv").write_text("frames,charts/episodes,charts/success_rate\n512,150,0.25\n1024,300,0.75\n")
+    (here.run_dir / "log.csv").write_text("frames,charts/episodes,charts/success_rate,env/MiniGrid-GoToDoor-5x5-v0/episodes,env/MiniGrid-GoToDoor-5x5-v0/success_rate,env/X-v0/episodes,env/X-v0/success_rate\n512,150,0.25,150,0.25,0,\n1024,300,0.75,300,0.75,0,\n")
 
     diagnosis.write_table([gone, here])
 
@@ -39,8 +39,8 @@ def test_missing_run_keeps_its_stored_row_and_present_run_is_read_from_disk(dirs
     assert rows["here"]["frames"] == 1024 and rows["here"]["final_rolling_success"] == 0.75
     assert rows["here"]["done"] is False and rows["here"]["evals"] == {}
     table = (dirs / "results" / "diagnosis_table.md").read_text()
-    assert "| gone | 1 | 4,096 | 0.900 | 1024 / 2048 | GoToDoor 0.500 / 7.0 |" in table
-    assert "| here | 1 | 1,024 (training) | 0.750 | 1024 / - | - |" in table
+    assert "| gone | 1 | 4,096 | 0.900 | GoToDoor 0.50 | 1024 / 2048 | GoToDoor 0.500 / 7.0 |" in table
+    assert "| here | 1 | 1,024 (training) | 0.750 | GoToDoor 0.75 | 1024 / - | - |" in table
 
 
 def test_corrupt_summary_is_refused_not_overwritten(dirs: Path) -> None:

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from lgrl_trainer.rl.config import ENV_ALIASES
 from lgrl_trainer.runs.run_log import read_rows
 from lgrl_trainer.tools.experiments.convergence import frames_to_success
 
@@ -42,7 +43,7 @@ TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENT
               "--text-layout", "split", "--curriculum-stage-frames", "1000000")
 FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
-                    "--approach-subgoals", "--lr", "3e-4")
+                    "--approach-subgoals")
 CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
@@ -132,9 +133,16 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # 0.46): its finished agent trained further on all five stages at once, at a lower lr, with
     # entropy 0.001 everywhere or only on the GoTo stages. "{seed}" is the job's seed.
     _d("consolidate-ent0.001", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
-       *CONSOLIDATE_ARGS, "--entropy-coef", "0.001", evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+       *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001", evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
     _d("consolidate-entgoto", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
-       *CONSOLIDATE_ARGS, "--entropy-coef-env", ENTROPY_GOTO, evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+       *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef-env", ENTROPY_GOTO, evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+    # Neither brought the lost stage back: each seed stayed in its mode. One change each from
+    # consolidate-entgoto: the default entropy 0.01 on every stage (a near-deterministic wrong
+    # policy needs exploration to leave it), or the curriculum's own lr 1e-3.
+    _d("consolidate-ent0.01", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
+       *CONSOLIDATE_ARGS, "--lr", "3e-4", evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+    _d("consolidate-entgoto-lr1e-3", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
+       *CONSOLIDATE_ARGS, "--lr", "1e-3", "--entropy-coef-env", ENTROPY_GOTO, evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
 )
 
 
@@ -213,6 +221,21 @@ def all_jobs(only: set[str] | None = None) -> list[Job]:
     return sorted(jobs, key=lambda j: j.diag.seeds.index(j.seed))
 
 
+_SHORT = {env_id: short for short, env_id in ENV_ALIASES.items()}
+
+
+def env_success(row: dict[str, str]) -> dict[str, float]:
+    """Per-env rolling success of one log row (short names where there is one), for every env
+    the run has played by then."""
+    out = {}
+    for key, value in row.items():
+        parts = key.split("/")
+        if len(parts) == 3 and parts[0] == "env" and parts[2] == "success_rate" and value not in ("", None):
+            if int(float(row.get(f"env/{parts[1]}/episodes", 0) or 0)) > 0:
+                out[_SHORT.get(parts[1], parts[1])] = float(value)
+    return out
+
+
 def job_summary(job: Job) -> dict:
     log = job.run_dir / "log.csv"
     rows = read_rows(log) if log.exists() else []
@@ -226,6 +249,7 @@ def job_summary(job: Job) -> dict:
         "name": job.diag.name, "question": job.diag.question, "seed": job.seed, "args": list(job.diag.args),
         "frames": int(last.get("frames", 0) or 0), "budget": job.diag.frames, "done": job.trained(),
         "final_rolling_success": float(last.get("charts/success_rate", 0) or 0),
+        "final_env_success": env_success(last),
         "frames_to_0.5": frames_to_success(rows, 0.5), "frames_to_0.9": frames_to_success(rows, 0.9),
         "evals": evals,
     }
@@ -250,14 +274,15 @@ def write_table(jobs: list[Job]) -> None:
             else stored[(j.diag.name, j.seed)] for j in jobs]
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "diagnosis.json").write_text(json.dumps({"eval_episodes": EVAL_EPISODES, "runs": rows}, indent=2) + "\n")
-    lines = ["| run | seed | frames | final rolling success | frames to 0.5 / 0.9 | evaluations (success / steps) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| run | seed | frames | final rolling success | by env | frames to 0.5 / 0.9 | evaluations (success / steps) |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         ev = "; ".join(f"{k} {v['success_rate']:.3f} / {v['avg_steps']:.1f}" for k, v in r["evals"].items()) or "-"
         reach = f"{r['frames_to_0.5'] or '-'} / {r['frames_to_0.9'] or '-'}"
         state = "" if r["done"] else " (training)" if r["frames"] else " (not started)"
         frames = f"{r['frames']:,}{state}"
-        lines.append(f"| {r['name']} | {r['seed']} | {frames} | {r['final_rolling_success']:.3f} | {reach} | {ev} |")
+        by_env = "; ".join(f"{k} {v:.2f}" for k, v in r.get("final_env_success", {}).items()) or "-"
+        lines.append(f"| {r['name']} | {r['seed']} | {frames} | {r['final_rolling_success']:.3f} | {by_env} | {reach} | {ev} |")
     (RESULTS / "diagnosis_table.md").write_text("\n".join(lines) + "\n")
 
 
