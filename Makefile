@@ -50,7 +50,7 @@ llm-prompts: $(LLM_STAMP)
 # The paper's protocol at test time: CHECKPOINT=RUN_DIR (an lgrl agent), subgoals from rule,
 # noisy-rule and the LLM (LLM_BACKEND=local, or deepseek / openai with the key in the environment);
 # LLM_VIEW=full gives every planner the whole world, as the rule planner that trained the agents had.
-CHECKPOINT  ?= results/agents/keycorridor/lgrl-s1
+CHECKPOINT  ?= results/agents/keycorridor-fine/lgrl-s1
 LLM_BACKEND ?= local
 LLM_VIEW    ?= partial
 llm-agents: $(LLM_STAMP)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, percentile, prompt_summary
+from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, main, percentile, prompt_summary
 
 
 def _trace(i: int, *, cached: bool = False, valid: bool = True, backend: str = "local", first_bad: bool = False,
@@ -87,3 +87,11 @@ def test_unit_chunks_cover_the_episodes() -> None:
 
     unit = Unit(out=Path("x.json"), env_id="E", episodes=60, seed=0, backend="rule", planner_env={}, labels={})
     assert unit.chunks() == [(0, 25), (25, 25), (50, 10)]
+
+
+def test_agents_refuses_a_directory_without_a_checkpoint_before_starting_anything(tmp_path: Path,
+                                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["agents", "--checkpoint", str(tmp_path / "nope"), "--episodes", "1"])
+    assert exc.value.code == 2
+    assert "nope: not a trained run directory (no checkpoint.pt)" in capsys.readouterr().err

@@ -379,7 +379,11 @@ def run_tables(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    checkpoint = getattr(args, "checkpoint", None)
+    if checkpoint is not None and not (checkpoint / "checkpoint.pt").exists():  # before any server starts
+        parser.error(f"--checkpoint {checkpoint}: not a trained run directory (no checkpoint.pt)")
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     return int(args._run(args) or 0)
 
