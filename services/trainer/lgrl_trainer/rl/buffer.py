@@ -57,6 +57,8 @@ class Batch(NamedTuple):
     advantages: torch.Tensor
     returns: torch.Tensor
     entropy_coef: torch.Tensor | None = None  # per frame; None: PPOConfig.entropy_coef for all
+    teacher_log_probs: torch.Tensor | None = None  # (C*R, A): a stage teacher's (lgrl_trainer.rl.distill)
+    distill_weight: torch.Tensor | None = None  # per frame: 1 where a teacher's KL applies, else 0
 
 
 
@@ -87,13 +89,14 @@ class RolloutBuffer:
 
     def minibatches(
         self, recurrence: int, batch_size: int, epochs: int, gamma: float, lam: float, generator: torch.Generator | None = None,
-        entropy_coef: torch.Tensor | None = None,
+        entropy_coef: torch.Tensor | None = None, teacher: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> Iterator[Batch]:
         """`epochs` passes of minibatches in random order; each is batch_size/recurrence whole chunks.
 
         A chunk is `recurrence` consecutive steps of one env, kept in order, with the memory the
         behaviour policy had before its first step. `entropy_coef` (one per env slot) goes with
-        each frame of the slot's chunks.
+        each frame of the slot's chunks, as does `teacher`'s weight (one per slot) with its
+        log-probabilities (T, N, A) (StageTeachers.targets).
         """
         adv, ret = self.advantages(gamma, lam)
         per_env = self.steps // recurrence
@@ -108,6 +111,7 @@ class RolloutBuffer:
         mask = by_chunk(self.mask)
         flat = [by_chunk(x) for x in (self.action, self.log_prob, self.value, adv, ret)]
         coef = None if entropy_coef is None else by_chunk(entropy_coef.expand(self.steps, self.num_envs))
+        teach = None if teacher is None else (by_chunk(teacher[0]), by_chunk(teacher[1].expand(self.steps, self.num_envs)))
         per_batch = batch_size // recurrence
         for _ in range(epochs):
             order = torch.randperm(chunks, generator=generator)
@@ -115,4 +119,4 @@ class RolloutBuffer:
                 ids = order[start : start + per_batch]
                 rows = lambda x: x[ids].reshape(-1, *x.shape[2:])  # noqa: E731
                 yield Batch(Obs(rows(image), rows(text), rows(text_id)), memory[ids], mask[ids], *(rows(x) for x in flat),
-                            None if coef is None else rows(coef))
+                            None if coef is None else rows(coef), *((None, None) if teach is None else map(rows, teach)))

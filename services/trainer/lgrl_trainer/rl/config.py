@@ -184,6 +184,10 @@ class TrainConfig:
     """how the rehearsal slots are shared among the stages left: "even", or "deficit": in
     proportion to how far each stage's rolling success is below the threshold, re-weighed as the
     run goes (lgrl_trainer.runs.curriculum.deficit_weights)."""
+    curriculum_distill: float = 0.0
+    """weight of the stage teachers' KL on rehearsal frames (0: off): at each promotion the policy
+    is frozen as the left stage's teacher, and the update pulls the policy towards it on that
+    stage's rehearsal episodes (lgrl_trainer.rl.distill). Needs a rehearsal share."""
     method: Method = "base"
     subgoals: Literal["full", "partial"] = "full"
     door_subgoals: Literal["goal", "all"] = "goal"
@@ -251,6 +255,9 @@ class TrainConfig:
             raise ValueError(f"--curriculum-rehearsal-after must be a success rate in [0, 1] and needs a "
                              f"--curriculum-rehearsal share; got {self.curriculum_rehearsal_after:g} with share "
                              f"{self.curriculum_rehearsal:g}")
+        if self.curriculum_distill < 0 or (self.curriculum_distill and not self.curriculum_rehearsal):
+            raise ValueError(f"--curriculum-distill must be >= 0 and needs a --curriculum-rehearsal share (the teachers "
+                             f"act on rehearsal episodes); got {self.curriculum_distill:g} with share {self.curriculum_rehearsal:g}")
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

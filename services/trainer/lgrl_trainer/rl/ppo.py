@@ -23,6 +23,7 @@ from torch import nn
 
 from lgrl_trainer.rl.buffer import Batch, RolloutBuffer
 from lgrl_trainer.rl.config import PPOConfig
+from lgrl_trainer.rl.distill import distill_kl
 from lgrl_trainer.rl.model import ACModel, Obs
 
 
@@ -34,12 +35,14 @@ class UpdateStats:
     approx_kl: float
     clip_fraction: float
     grad_norm: float
+    distill_kl: float = 0.0
 
 
 class PPO:
-    def __init__(self, model: ACModel, cfg: PPOConfig, parallel_branches: bool = False) -> None:
+    def __init__(self, model: ACModel, cfg: PPOConfig, parallel_branches: bool = False, distill_coef: float = 0.0) -> None:
         self.model = model
         self.cfg = cfg
+        self.distill_coef = distill_coef  # weight of the stage teachers' KL (lgrl_trainer.rl.distill)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="text-branch") if parallel_branches and model.use_text else None
         # fused: one kernel for all parameters instead of a Python loop over them
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
@@ -74,8 +77,13 @@ class PPO:
         value_loss = torch.max((values - batch.returns).pow(2), (clipped_values - batch.returns).pow(2)).mean()
 
         loss = policy_loss + cfg.value_coef * value_loss - entropy_bonus
+        extra = {}
+        if batch.teacher_log_probs is not None and self.distill_coef > 0:
+            kl = distill_kl(all_log_probs, batch.teacher_log_probs, batch.distill_weight)
+            loss = loss + self.distill_coef * kl
+            extra["distill_kl"] = kl.detach()
         with torch.no_grad():
-            info = {
+            info = extra | {
                 "policy_loss": policy_loss.detach(),
                 "value_loss": value_loss.detach(),
                 "entropy": entropy.detach(),
@@ -84,14 +92,16 @@ class PPO:
             }
         return loss, info
 
-    def update(self, buffer: RolloutBuffer, entropy_coef: torch.Tensor | None = None) -> UpdateStats:
+    def update(self, buffer: RolloutBuffer, entropy_coef: torch.Tensor | None = None,
+               teacher: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
         """One PPO update on the buffer's rollout; `entropy_coef`: one coefficient per env slot in
-        place of cfg.entropy_coef (PPOConfig.entropy_coef_env)."""
+        place of cfg.entropy_coef (PPOConfig.entropy_coef_env); `teacher`: the stage teachers'
+        targets on this rollout (StageTeachers.targets), pulled towards with `distill_coef`."""
         cfg = self.cfg
         sums: dict[str, torch.Tensor] = {}
         grad_norms = []
         count = 0
-        batches = buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator, entropy_coef)
+        batches = buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator, entropy_coef, teacher)
         for batch in batches:
             self.optimizer.zero_grad(set_to_none=True)
             info = self._backward(batch)

@@ -75,6 +75,7 @@ COLUMNS: tuple[str, ...] = (
     "planner/provisional",
     "planner/dropped",
     "planner/standby",
+    "losses/distill_kl",
 )
 
 PER_ENV_METRICS: tuple[str, ...] = ("episodes", "success_rate", "return", "episode_length")

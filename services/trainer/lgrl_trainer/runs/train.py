@@ -29,6 +29,7 @@ import torch
 from lgrl_planner.backends.rule import RuleOptions
 from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_trainer.rl.config import TrainConfig, uses_subgoals
+from lgrl_trainer.rl.distill import StageTeachers
 from lgrl_trainer.rl.model import ACModel
 from lgrl_trainer.rl.ppo import PPO
 from lgrl_trainer.rl.rollout import CollectorProcess, CollectorSpec, InlineCollector, PlannerSpec, RolloutStats, is_planner_outage
@@ -126,7 +127,8 @@ class Trainer:
         np.random.seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg)
-        self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches)
+        self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches, distill_coef=cfg.curriculum_distill)
+        self.teachers = StageTeachers(self.model) if cfg.curriculum_distill > 0 else None
         self.state = TrainState()
         if resume and (self.run_dir / CHECKPOINT_NAME).exists():
             self._resume()
@@ -237,7 +239,8 @@ class Trainer:
         save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
                          "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
-                         "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after})
+                         "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after,
+                         **({"teachers": self.teachers.state_dict()} if self.teachers is not None else {})})
 
     def _resume(self) -> None:
         ckpt = load_checkpoint(self.run_dir)
@@ -251,6 +254,8 @@ class Trainer:
         set_rng_states(ckpt["rng"])
         if "ppo_generator" in ckpt["extra"]:
             self.ppo.generator.set_state(ckpt["extra"]["ppo_generator"])
+        if self.teachers is not None:
+            self.teachers.load_state_dict(ckpt["extra"].get("teachers", {}))
         log.info("resumed %s at update %d, %d frames, stage %d", self.run_id, self.state.update, self.state.frames,
                  self.state.stage)
 
@@ -296,7 +301,8 @@ class Trainer:
                 collector.start(1 - cur, env_ids)
                 played[1 - cur] = env_ids
             t0 = time.perf_counter()
-            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]))
+            teacher = self.teachers.targets(self.buffers[cur], played[cur]) if self.teachers is not None else None
+            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher)
             update_s = time.perf_counter() - t0
             state.update += 1
             state.frames += stats.frames
@@ -309,8 +315,12 @@ class Trainer:
             for e in settled:
                 if e.env_id in self.recent_by_env:
                     self.recent_by_env[e.env_id].append(e)
+            left = self.curriculum.env_id if self.curriculum is not None else None
             if self.curriculum is not None and self.curriculum.record(settled, state.frames):
                 state.stage, state.stage_start_frames = self.curriculum.stage, self.curriculum.stage_start_frames
+                if self.teachers is not None:
+                    self.teachers.add(left, self.model)
+                    log.info("stage teacher for %s: the policy as it left the stage", left)
                 env_ids = self.slot_env_ids()
                 log.info("curriculum: promoted to stage %d (%s) at %d frames, by %s; slots %s", state.stage,
                          self.curriculum.env_id, state.frames, self.curriculum.promoted_by, _slot_counts(env_ids))
@@ -378,6 +388,7 @@ class Trainer:
             "losses/approx_kl": upd.approx_kl,
             "losses/clip_fraction": upd.clip_fraction,
             "losses/grad_norm": upd.grad_norm,
+            "losses/distill_kl": upd.distill_kl,
             "time/fps": stats.frames / wall_s,
             "time/collect_s": stats.collect_s,
             "time/update_s": update_s,

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-rehearsal-weighting", choices=REHEARSAL_WEIGHTINGS, default=d.curriculum_rehearsal_weighting,
                    help="how the rehearsal slots are shared among the stages left: evenly (default), or by each stage's "
                         "deficit below the threshold, re-weighed every %d updates" % REWEIGH_EVERY_UPDATES)
+    p.add_argument("--curriculum-distill", type=float, default=d.curriculum_distill, metavar="COEF",
+                   help="on rehearsal episodes, pull the policy towards the one that left their stage, with this "
+                        "weight on the KL (default 0: off; needs --curriculum-rehearsal)")
     p.add_argument("--method", choices=METHODS, default=d.method)
     p.add_argument("--subgoals", choices=("full", "partial"), default=d.subgoals, help="what the planner is shown")
     p.add_argument("--door-subgoals", choices=DOOR_SUBGOALS, default=d.door_subgoals,
@@ -127,6 +130,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_rehearsal=args.curriculum_rehearsal,
         curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
         curriculum_rehearsal_after=args.curriculum_rehearsal_after,
+        curriculum_distill=args.curriculum_distill,
         method=args.method,
         subgoals=args.subgoals,
         door_subgoals=args.door_subgoals,

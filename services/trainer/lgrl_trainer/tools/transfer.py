@@ -125,14 +125,14 @@ def agents(methods: list[str]) -> list[Agent]:
 
 
 def slim_checkpoint(run_dir: Path) -> bool:
-    """Rewrite a finished run's checkpoint without the optimizer and RNG state (a third of the
-    size, no resume); True when it changed."""
+    """Rewrite a finished run's checkpoint without the optimizer, RNG state and stage teachers (a
+    third of the size or less, no resume); True when it changed."""
     path = run_dir / "checkpoint.pt"
     payload = torch.load(path, map_location="cpu", weights_only=False)
     if "optimizer" not in payload:
         return False
     slim = {k: v for k, v in payload.items() if k not in ("optimizer", "rng")}
-    slim["extra"] = {k: v for k, v in payload.get("extra", {}).items() if k != "ppo_generator"}
+    slim["extra"] = {k: v for k, v in payload.get("extra", {}).items() if k not in ("ppo_generator", "teachers")}
     tmp = path.with_name(".checkpoint.pt.slim")
     torch.save(slim, tmp)
     tmp.replace(path)
