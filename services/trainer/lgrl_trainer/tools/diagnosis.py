@@ -44,6 +44,9 @@ TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENT
 FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
                     "--approach-subgoals")
+# The fine protocol's settings (lgrl_trainer.tools.transfer.FINE), written out for the same reason.
+FINE_ARGS = (*TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
+             "--door-subgoals", "all", "--approach-subgoals", "--curriculum-final-threshold", "0.99")
 CURRICULUM_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R1", "GoToObj", "UnlockPickup")
 
 
@@ -143,6 +146,10 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
        *CONSOLIDATE_ARGS, "--lr", "3e-4", evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
     _d("consolidate-entgoto-lr1e-3", "consolidation", 500_000, "--init-from", FINE_AGENT, "--env", CURRICULUM_5,
        *CONSOLIDATE_ARGS, "--lr", "1e-3", "--entropy-coef-env", ENTROPY_GOTO, evals=CURRICULUM_5_EVALS, seeds=(1, 3)),
+    # A lost stage does not come back, so keep it from being lost: the fine protocol with each
+    # stage's policy, frozen when it was left, as a teacher on that stage's rehearsal frames.
+    _d("curr5-fine-distill1", "distillation", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", evals=CURRICULUM_5_EVALS),
 )
 
 
