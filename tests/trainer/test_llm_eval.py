@@ -95,3 +95,26 @@ def test_agents_refuses_a_directory_without_a_checkpoint_before_starting_anythin
         main(["agents", "--checkpoint", str(tmp_path / "nope"), "--episodes", "1"])
     assert exc.value.code == 2
     assert "nope: not a trained run directory (no checkpoint.pt)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("settings,rules", [
+    ({"door_subgoals": "all", "approach_subgoals": True},
+     {"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all", "LGRL_PLANNER_RULE_APPROACH_SUBGOALS": "true"}),
+    ({"door_subgoals": "goal", "approach_subgoals": False}, {}),
+])
+def test_agent_units_plan_with_the_agents_own_rules_and_name_its_experiment(tmp_path: Path, settings: dict,
+                                                                              rules: dict) -> None:
+    import json
+
+    from lgrl_trainer.tools.llm_eval import agent_units
+
+    run = tmp_path / "agents" / "keycorridor-fine" / "lgrl-s1"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"run_id": "r", "settings": settings}))
+    args = build_parser().parse_args(["agents", "--checkpoint", str(run), "--episodes", "5", "--envs", "GoToObj"])
+    units = agent_units(args, "http://127.0.0.1:1")
+    assert [u.backend for u in units] == ["rule", "noisy-rule", "local"]
+    for u in units:
+        assert {k: u.planner_env[k] for k in rules} == rules
+        assert not any(k.startswith("LGRL_PLANNER_RULE_") for k in set(u.planner_env) - set(rules))
+        assert u.out.name.startswith("keycorridor-fine-lgrl-s1__")

@@ -274,14 +274,36 @@ def write_prompts_table(folder: Path) -> None:
 # --- agents: the paper's protocol ---------------------------------------------------------------
 
 
+def checkpoint_rule_env(checkpoint: Path) -> dict[str, str]:
+    """The planner service's rule settings that the agent was trained with (its run.json), where
+    they are not the defaults: the rule and noisy-rule rows, and the LLM's rule fallback, must
+    plan as the agent's training planner did."""
+    settings = json.loads((Path(checkpoint) / "run.json").read_text())["settings"]
+    env = {}
+    if settings.get("door_subgoals", "goal") != "goal":
+        env["LGRL_PLANNER_RULE_DOOR_SUBGOALS"] = settings["door_subgoals"]
+    if settings.get("approach_subgoals"):
+        env["LGRL_PLANNER_RULE_APPROACH_SUBGOALS"] = "true"
+    return env
+
+
+def agent_name(checkpoint: str | Path) -> str:
+    """A published agent's name with its experiment (results/agents/keycorridor-fine/lgrl-s1:
+    keycorridor-fine-lgrl-s1), since each experiment has its own lgrl-s1; else the run's folder name."""
+    path = Path(checkpoint)
+    return f"{path.parent.name}-{path.name}" if path.parent.parent.name == "agents" else path.name
+
+
 def agent_units(args: argparse.Namespace, llm_url: str | None) -> list[Unit]:
-    name = Path(args.checkpoint).name
+    name = agent_name(args.checkpoint)
+    rules = checkpoint_rule_env(args.checkpoint)
     units = []
     for env_id in args.envs:
         for backend in ("rule", "noisy-rule", args.llm_backend):
             env = Cell(args.mode, args.prompt).planner_env(llm_url, fallback=True) if backend == "local" else {}
             if backend in ("deepseek", "openai"):
                 env = {"LGRL_PLANNER_STRUCTURED_OUTPUT": args.mode}
+            env = {**env, **rules}
             view = "" if args.observability == "partial" else f"__{args.observability}"  # partial: the first tables' names
             units.append(Unit(
                 out=args.out / "agents" / f"{name}__{backend}__{env_id}{view}.json", env_id=env_id, episodes=args.episodes,
@@ -307,7 +329,7 @@ def write_agents_table(out: Path) -> None:
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         share = _pct(r["model_share"]) if r["fallback"] else "-"
-        lines.append(f"| {Path(r['checkpoint']).name} | {r['env']} | {r.get('view', 'partial')} | {r['planner']} | {r['episodes']} "
+        lines.append(f"| {agent_name(r['checkpoint'])} | {r['env']} | {r.get('view', 'partial')} | {r['planner']} | {r['episodes']} "
                      f"| {r['success_rate']:.3f} | {r['avg_steps']:.2f} | {share} |")
     (out / "agents.md").write_text("\n".join(lines) + "\n")
     (out / "agents.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
