@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -33,6 +33,12 @@ the door diagnostic never toggled in 1.2M frames of S3R1), so rehearsal starts o
 once it pays (`--curriculum-rehearsal-after 0.5`). It also trains S3R3 on to 0.99 rolling success
 (`--curriculum-final-threshold 0.99`, the target) instead of stopping at 0.95. Its agents are under `results/agents/keycorridor-fine/`
 and its tables under `results/keycorridor/fine/`.
+
+The `teachers` protocol is the fine one with stage teachers (`--curriculum-distill 1.0`): each
+stage's policy, frozen when the stage is left, pulls the policy back towards itself on that
+stage's rehearsal frames. A stage lost meanwhile came back under it, where further PPO training
+on all stages did not bring it back (diagnosis.md, "Consolidation" and "Stage teachers"). Agents
+under `results/agents/keycorridor-teachers/`, tables under `results/keycorridor/teachers/`.
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -86,7 +92,9 @@ FINE = Protocol("fine", "keycorridor-fine", "ours (tuned, finer subgoals)",
                 (*TRAIN_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
                  "--door-subgoals", "all", "--approach-subgoals", "--curriculum-final-threshold", "0.99"),
                 (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"), ("LGRL_PLANNER_RULE_APPROACH_SUBGOALS", "true")))
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE)}
+TEACHERS = Protocol("teachers", "keycorridor-teachers", "ours (finer subgoals, stage teachers)",
+                    (*FINE.train_args, "--curriculum-distill", "1.0"), FINE.planner_env)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a pr
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_NAMES = ("tuned", "fine")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
+PROTOCOL_NAMES = ("tuned", "fine", "teachers")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
 def transfer_runs(s: Settings, protocol: "Protocol") -> list[TrainRun]:
