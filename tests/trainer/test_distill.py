@@ -91,12 +91,16 @@ def test_no_teacher_for_any_slot_gives_no_targets() -> None:
     assert teachers.targets(bufs[0], env_ids) is None
 
 
-def test_loss_adds_coef_times_the_teachers_kl_on_the_weighted_frames() -> None:
+def _taught_rollout():
+    """One rollout and the targets of a GoToDoor teacher with other weights than the policy's."""
     cfg, model, env_ids, bufs = _rollouts(count=1)
-    teacher_model = build_model(cfg)
     teachers = StageTeachers(model)
-    teachers.add(DOOR, teacher_model)
-    targets = teachers.targets(bufs[0], env_ids)
+    teachers.add(DOOR, build_model(cfg))
+    return cfg, model, bufs, teachers.targets(bufs[0], env_ids)
+
+
+def test_loss_adds_coef_times_the_teachers_kl_on_the_weighted_frames() -> None:
+    cfg, model, bufs, targets = _taught_rollout()
     ppo = PPO(model, cfg.ppo, distill_coef=0.5)
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     plain = next(bufs[0].minibatches(4, 32, 1, 0.99, 0.95, gen()))
@@ -114,11 +118,7 @@ def test_loss_adds_coef_times_the_teachers_kl_on_the_weighted_frames() -> None:
 
 
 def test_updates_with_the_teacher_pull_the_policy_towards_it() -> None:
-    cfg, model, env_ids, bufs = _rollouts(count=1)
-    teacher_model = build_model(cfg)
-    teachers = StageTeachers(model)
-    teachers.add(DOOR, teacher_model)
-    targets = teachers.targets(bufs[0], env_ids)
+    cfg, model, bufs, targets = _taught_rollout()
     before = _kl_on(bufs[0], model, targets)
     ppo = PPO(model, cfg.ppo, distill_coef=10.0)
     for _ in range(3):
