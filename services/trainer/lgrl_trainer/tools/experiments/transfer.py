@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from lgrl_trainer.rl.config import METHODS
 from lgrl_trainer.tools.experiments.keycorridor import keycorridor_rows
 from lgrl_trainer.tools.experiments.publish import _finish, _plot_curves
 from lgrl_trainer.tools.experiments.settings import (
@@ -30,7 +32,8 @@ log = logging.getLogger(__name__)
 PROTOCOL_NAMES = ("tuned", "fine", "teachers")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
-def transfer_runs(s: Settings, protocol: "Protocol") -> list[TrainRun]:
+def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | None = None) -> list[TrainRun]:
+    """The protocol's runs of `methods` (default: --methods)."""
     from lgrl_trainer.tools import transfer
 
     transfer.check_zero_shot()
@@ -40,7 +43,7 @@ def transfer_runs(s: Settings, protocol: "Protocol") -> list[TrainRun]:
                  ["--curriculum", ",".join(transfer.STAGES), "--curriculum-threshold", str(s.curriculum_threshold),
                   "--method", a.method, "--seed", str(a.seed), "--threads", "1", *protocol.train_args,
                   *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
-        for a in transfer.agents(s.methods)
+        for a in transfer.agents(list(s.methods if methods is None else methods))
     ]
 
 
@@ -86,6 +89,9 @@ def run_transfer(s: Settings, protocol_name: str = "tuned", check: bool = False)
             failed = s.tasks_runner().run(tasks, url)
     if s.dry_run:
         return 0
+    # The tables and curves cover every method's runs: a pass that trained only some (--methods)
+    # must not drop the others' rows.
+    runs = transfer_runs(s, protocol, METHODS)
     for run in runs:
         if run.done and transfer.slim_checkpoint(run.run_dir):
             log.info("%s: published without its optimizer state", run.run_dir)
