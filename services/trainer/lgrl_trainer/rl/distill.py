@@ -35,10 +35,7 @@ class StageTeachers:
 
     def add(self, env_id: str, model: ACModel) -> None:
         """Freeze a copy of `model` as `env_id`'s teacher (a later promotion from it replaces it)."""
-        teacher = copy.deepcopy(model).eval()
-        for p in teacher.parameters():
-            p.requires_grad_(False)
-        self.teachers[env_id] = teacher
+        self.teachers[env_id] = _frozen(copy.deepcopy(model))
 
     @torch.no_grad()
     def targets(self, buf: RolloutBuffer, env_ids: list[str]) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -72,8 +69,14 @@ class StageTeachers:
         for env_id, weights in state.items():
             teacher = copy.deepcopy(self._template)
             teacher.load_state_dict(weights)
-            self.add(env_id, teacher)
+            self.teachers[env_id] = _frozen(teacher)
         log.info("stage teachers restored for %s", ", ".join(state) or "no stage")
+
+
+def _frozen(teacher: ACModel) -> ACModel:
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher.eval()
 
 
 def distill_kl(all_log_probs: torch.Tensor, teacher_log_probs: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
