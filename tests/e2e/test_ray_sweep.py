@@ -113,6 +113,22 @@ with RayTasks(1, address=sys.argv[1] or None) as runner:
 """
 
 
+def _driver_state(driver: subprocess.Popen, tmp_path: Path) -> str:
+    """What a failed wait has to go on: whether the driver is still up (it is stopped to read its
+    stderr) and what the task's log holds."""
+    running = driver.poll() is None
+    masks = ""
+    if running:
+        status = Path(f"/proc/{driver.pid}/status")
+        if status.exists():  # a blocked or ignored SIGTERM shows here
+            masks = " ".join(line for line in status.read_text().splitlines() if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
+        driver.kill()
+    _, err = driver.communicate(timeout=10)
+    log_file = tmp_path / "long.log"
+    task_log = log_file.read_text() if log_file.exists() else "(no task log)"
+    return f"driver {'still running ' + masks if running else f'exited {driver.returncode}'}; stderr: {err[-2000:]!r}; task log: {task_log[-1000:]!r}"
+
+
 @pytest.mark.parametrize("where", ["cluster", "local"])
 def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path, ray_cluster: str, where: str) -> None:
     script = tmp_path / "driver.py"
@@ -128,7 +144,7 @@ def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path,
         # The task's command gets SIGTERM at once (a trainer then checkpoints), not when it ends.
         deadline = time.monotonic() + 30
         while not (tmp_path / "got-sigterm").exists():
-            assert time.monotonic() < deadline, "the running command never got SIGTERM"
+            assert time.monotonic() < deadline, f"the running command never got SIGTERM; {_driver_state(driver, tmp_path)}"
             time.sleep(0.2)
         assert driver.wait(timeout=60) != 0
         assert (tmp_path / "finished").read_text() == "130"

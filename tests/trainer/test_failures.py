@@ -7,9 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
+import minigrid  # noqa: F401
 import pytest
+from minigrid.core.world_object import Key
 
-from lgrl_trainer.tools.failures import ending
+from lgrl_shared.grammar import subgoal_of
+from lgrl_shared.schemas import ObjectRef
+from lgrl_trainer.tools.failures import ending, subgoal_object_state
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -30,6 +35,22 @@ def test_each_ending_has_its_category(success: bool, steps: int, last: tuple, ex
     assert ending(MISSION, success, steps, 180, last) == expected
 
 
+@pytest.mark.parametrize("agent_at,key_at,expected", [
+    ((1, 1), (3, 2), (3, True)),  # ahead of the agent, which faces east: in view
+    ((3, 2), (1, 1), (3, False)),  # behind it: the view cone looks ahead only
+])
+def test_the_object_of_a_timed_out_subgoal_is_placed_and_seen_or_not(
+        agent_at: tuple[int, int], key_at: tuple[int, int], expected: tuple[int, bool]) -> None:
+    env = gym.make("MiniGrid-Empty-5x5-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    u.agent_pos, u.agent_dir = agent_at, 0
+    u.grid.set(*key_at, Key("red"))
+    assert subgoal_object_state(env, subgoal_of("go_to", ObjectRef(type="key", color="red"))) == expected
+    assert subgoal_object_state(env, subgoal_of("go_to", ObjectRef(type="key", color="blue"))) is None
+    assert subgoal_object_state(env, None) is None
+
+
 def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     out = tmp_path / "report.json"
     done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(RUN),
@@ -41,6 +62,8 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     assert report["success_rate"] == report["endings"].get("success", 0) / 6
     assert sum(int(v.split("/")[1]) for v in report["success_by_start_distance"].values()) == 6
     assert json.loads(done.stdout) == report
+    for how, where in report["timeouts_object_at_the_end"].items():
+        assert how.startswith("timeout on") and sum(where["in_view"].values()) == sum(where["distance"].values()) <= report["endings"][how]
 
 
 def test_failures_without_a_run_dir_is_one_line(tmp_path: Path) -> None:

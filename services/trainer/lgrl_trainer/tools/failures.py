@@ -14,6 +14,9 @@ in-process rule planner with the view the run trained with), and is sorted by ho
 For each failure it also counts the distinct cells the agent stood on (a policy that turns in
 place covers one or two) and the actions it took, and for every episode the Manhattan distance
 from the agent to the nearest object at the start, so that success can be read against distance.
+A timeout on a subgoal that names an object in the grid (`go to the box`) also says where that
+object was when time ran out: its Manhattan distance from the agent and whether it was in view,
+which tells an agent that stops short of a visible object from one that never finds it.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* and BabyAI-* envs)
 from minigrid.core.actions import Actions
 
+from lgrl_shared.schemas import Subgoal
+from lgrl_trainer.grounding.completion import current_view
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.grounding.world import base_env
 from lgrl_trainer.planning.local_planner import LocalPlanner, run_rule_options
@@ -45,9 +50,11 @@ class _Watched:
 
     inner: Any
     steps: list[tuple[int, tuple[int, int], str | None, str | None]] = field(default_factory=list)
+    subgoal: Subgoal | None = None  # the last one acted on
 
     def reset(self, env, obs) -> None:
         self.steps = []
+        self.subgoal = None
         self.inner.reset(env, obs)
 
     def act(self, env, obs, subgoal, plan) -> int:
@@ -56,7 +63,25 @@ class _Watched:
         front = u.grid.get(*u.front_pos)
         faced = None if front is None else f"{front.color} {front.type}"
         self.steps.append((int(action), (int(u.agent_pos[0]), int(u.agent_pos[1])), faced, subgoal.text if subgoal else None))
+        self.subgoal = subgoal
         return action
+
+
+def subgoal_object_state(env: gym.Env, subgoal: Subgoal | None) -> tuple[int, bool] | None:
+    """(Manhattan distance from the agent, in view now) of the nearest object in the grid that
+    `subgoal` names; None when it names none there (carried, or no such object)."""
+    if subgoal is None:
+        return None
+    u = base_env(env)
+    ref = subgoal.object
+    cells = [(x, y) for x in range(u.width) for y in range(u.height)
+             if (c := u.grid.get(x, y)) is not None and c.type == ref.type and (ref.color is None or c.color == ref.color)]
+    if not cells:
+        return None
+    ax, ay = int(u.agent_pos[0]), int(u.agent_pos[1])
+    view = current_view(u)
+    x, y = min(cells, key=lambda c: abs(c[0] - ax) + abs(c[1] - ay))
+    return abs(x - ax) + abs(y - ay), bool(any(view[cx, cy] for cx, cy in cells))
 
 
 def nearest_object_distance(env: gym.Env) -> int | None:
@@ -98,13 +123,18 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
     cells: list[int] = []
     actions: Counter[str] = Counter()
     by_distance: dict[int, list[int]] = defaultdict(lambda: [0, 0])
+    at_timeout: dict[str, dict[str, Counter[str]]] = defaultdict(lambda: {"in_view": Counter(), "distance": Counter()})
     for s in range(seed, seed + episodes):
         env.reset(seed=s)
         distance = nearest_object_distance(env)
         tracker = SubgoalTracker(reward_mode="minigrid", observability=agent.inner.cfg.subgoals)
         result = run_episode(env, s, agent, tracker, planner, run_id=f"failures-{run_dir.name}")
         u = base_env(env)
-        endings[ending(u.mission, result.success, result.steps, u.max_steps, agent.steps[-1])] += 1
+        how = ending(u.mission, result.success, result.steps, u.max_steps, agent.steps[-1])
+        endings[how] += 1
+        if how.startswith("timeout on") and (where := subgoal_object_state(env, agent.subgoal)) is not None:
+            at_timeout[how]["distance"][str(where[0])] += 1
+            at_timeout[how]["in_view"]["yes" if where[1] else "no"] += 1
         if distance is not None:
             by_distance[distance][0] += int(result.success)
             by_distance[distance][1] += 1
@@ -119,6 +149,10 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
         "failures_distinct_cells_mean": sum(cells) / len(cells) if cells else None,
         "failures_actions": dict(actions.most_common()),
         "success_by_start_distance": {str(d): f"{w}/{n}" for d, (w, n) in sorted(by_distance.items())},
+        "timeouts_object_at_the_end": {
+            how: {"in_view": dict(v["in_view"]), "distance": dict(sorted(v["distance"].items(), key=lambda kv: int(kv[0])))}
+            for how, v in sorted(at_timeout.items())
+        },
     }
 
 
