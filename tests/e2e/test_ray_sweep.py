@@ -152,3 +152,29 @@ def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path,
         if driver.poll() is None:
             driver.kill()
 
+
+
+def test_the_wait_after_sigterm_lets_repeated_cancels_pass() -> None:
+    # The driver repeats its cancel; in the worker each repeat is a KeyboardInterrupt, raised here
+    # every 0.1 s by a timer. The wait must sit them out and return the command's own exit code.
+    from lgrl_trainer.tools.ray_tasks import _wait_ignoring_interrupts
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time, sys; time.sleep(1.0); sys.exit(7)"])
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 0.1, 0.1)
+    try:
+        t0 = time.monotonic()
+        code = _wait_ignoring_interrupts(proc, 30.0)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert code == 7 and time.monotonic() - t0 >= 0.9
+    stuck = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert _wait_ignoring_interrupts(stuck, 0.5) is None  # past its time: the caller kills it
+    finally:
+        stuck.kill()
+        stuck.wait()

@@ -35,6 +35,7 @@ from lgrl_trainer.planning.planner_process import free_port
 log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 120.0  # what a trainer gets to write its checkpoint after SIGTERM
+CANCEL_REPEAT_S = 5.0  # how often the driver repeats its cancel to a task that still runs
 LOCAL_OBJECT_STORE_BYTES = 80 * 1024 * 1024  # tasks pass a few numbers: Ray's minimum is plenty
 
 
@@ -93,12 +94,23 @@ def run_command(argv: list[str], log_file: str, cwd: str) -> tuple[int, float]:
         return _wait_interruptibly(proc), time.monotonic() - t0
     except KeyboardInterrupt:
         proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=STOP_GRACE_S)
-        except subprocess.TimeoutExpired:
+        if _wait_ignoring_interrupts(proc, STOP_GRACE_S) is None:
             proc.kill()
             proc.wait(timeout=10)
         raise
+
+
+def _wait_ignoring_interrupts(proc: subprocess.Popen, timeout_s: float) -> int | None:
+    """The command's exit code within timeout_s, or None. The driver repeats its cancel until the
+    task ends (one can be lost while the task starts), so further KeyboardInterrupts land here and
+    are let pass: the command has had its one SIGTERM."""
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            return proc.wait(timeout=min(0.5, left))
+        except (subprocess.TimeoutExpired, KeyboardInterrupt):
+            continue
+    return proc.poll()
 
 
 class RayTasks:
@@ -210,10 +222,15 @@ class RayTasks:
 
     def _cancel(self, ray: Any, refs: list[Any]) -> None:
         """Ray's cancel, which run_command turns into one SIGTERM to its command (a trainer then
-        checkpoints) and a wait for the command's exit."""
-        for ref in refs:
-            ray.cancel(ref)
-        ray.wait(refs, num_returns=len(refs), timeout=STOP_GRACE_S + 15)
+        checkpoints), and a wait for the commands' exit. The cancel is sent again every
+        CANCEL_REPEAT_S to the tasks still running: on a loaded host one sent just as a task
+        started was seen to get lost, and the task then ran on; run_command ignores the repeats."""
+        deadline = time.monotonic() + STOP_GRACE_S + 15
+        pending = list(refs)
+        while pending and (left := deadline - time.monotonic()) > 0:
+            for ref in pending:
+                ray.cancel(ref)
+            _, pending = ray.wait(pending, num_returns=len(pending), timeout=min(CANCEL_REPEAT_S, left))
 
     def _submit(self, remote: Any, task: Task, planner_url: str) -> Any:
         task.prepare()
