@@ -126,10 +126,11 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)
-# Re-make both protocols' Table 2 rows from the published agents (eval --batch) and check the committed JSONs.
+# Re-make each protocol's Table 2 rows from the published agents (eval --batch) and check the committed JSONs.
 table: install
 	$(EXP) transfer --protocol tuned --check
 	$(EXP) transfer --protocol fine --check
+	$(EXP) transfer --protocol teachers --check
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
