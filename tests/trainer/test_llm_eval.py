@@ -118,3 +118,17 @@ def test_agent_units_plan_with_the_agents_own_rules_and_name_its_experiment(tmp_
         assert {k: u.planner_env[k] for k in rules} == rules
         assert not any(k.startswith("LGRL_PLANNER_RULE_") for k in set(u.planner_env) - set(rules))
         assert u.out.name.startswith("keycorridor-fine-lgrl-s1__")
+
+
+def test_chunk_episodes_reaches_every_unit_and_a_bad_one_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from lgrl_trainer.tools.llm_eval import measure_units
+
+    args = build_parser().parse_args(["measure", "--modes", "off", "--prompts", "compact", "--other-episodes", "12",
+                                      "--full-cell", "none,none", "--envs", "GoToObj,UnlockPickup", "--chunk-episodes", "5"])
+    units = measure_units(args, "http://127.0.0.1:1")
+    assert [u.env_id for u in units] == ["BabyAI-GoToObj-v0", "MiniGrid-UnlockPickup-v0"]
+    assert all(u.chunks() == [(0, 5), (5, 5), (10, 2)] for u in units)
+    assert build_parser().parse_args(["measure"]).chunk_episodes == 25
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["agents", "--checkpoint", str(tmp_path), "--chunk-episodes", "0"])
+    assert exc.value.code == 2 and "--chunk-episodes: must be >= 1, got 0" in capsys.readouterr().err

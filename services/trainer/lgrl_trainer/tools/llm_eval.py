@@ -46,7 +46,7 @@ import httpx
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 from lgrl_trainer.planning.planner_process import PlannerProcess
 from lgrl_trainer.tools.llm_units import (  # noqa: F401  (decision_stats, percentile: this module's API too)
-    FIRST_ANSWER_UNUSABLE, Unit, decision_stats, model_attempt, percentile, read_json,
+    CHUNK_EPISODES, FIRST_ANSWER_UNUSABLE, Unit, decision_stats, model_attempt, percentile, read_json,
 )
 
 log = logging.getLogger(__name__)
@@ -112,6 +112,7 @@ def measure_units(args: argparse.Namespace, llm_url: str) -> list[Unit]:
                     out=args.out / "measure" / f"{cell.name}__{env_id}.json", env_id=env_id, episodes=episodes,
                     seed=args.seed, backend="local", planner_env=cell.planner_env(llm_url, fallback=False),
                     labels={"mode": mode, "prompt": PROMPTS[prompt], "fallback": False, "model": args.model},
+                    chunk_episodes=args.chunk_episodes,
                 ))
     return units
 
@@ -310,6 +311,7 @@ def agent_units(args: argparse.Namespace, llm_url: str | None) -> list[Unit]:
                 seed=args.seed, backend=backend, planner_env=env, checkpoint=str(args.checkpoint), observability=args.observability,
                 labels={"checkpoint": str(args.checkpoint), "planner": backend, "fallback": backend not in ("rule", "noisy-rule"),
                         "view": args.observability},
+                chunk_episodes=args.chunk_episodes,
             ))
     return units
 
@@ -348,6 +350,20 @@ def _envs(value: str) -> list[str]:
     return [resolve_env_id(v) for v in _names(value)]
 
 
+def _positive(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def _chunks(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--chunk-episodes", type=_positive, default=CHUNK_EPISODES,
+                   help=f"episodes per resumable chunk (default {CHUNK_EPISODES}): a run cut off keeps its finished chunks, "
+                        "so a cell whose episodes take minutes each is better run in small ones; the chunk size is part of "
+                        "each chunk's file name, so a finished unit is read back only with the size it ran with")
+
+
 def _common(p: argparse.ArgumentParser, envs: Sequence[str], episodes: int) -> None:
     p.add_argument("--envs", type=_envs, default=list(envs), help="envs (ids or short names), comma-separated")
     p.add_argument("--episodes", type=int, default=episodes)
@@ -368,6 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--prompts", type=_names, default=list(PROMPTS))
     m.add_argument("--full-cell", type=_names, default=["json_schema", "compact"], help="MODE,PROMPT run with --episodes")
     m.add_argument("--other-episodes", type=int, default=200, help="episodes of every other cell")
+    _chunks(m)
     m.set_defaults(_run=run_measure)
     p = sub.add_parser("prompts", help="each prompt (and mode) on the same decisions")
     _common(p, DEMO_ENVS, 10)
@@ -377,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("agents", help="a trained agent with rule, noisy-rule and LLM subgoals")
     _common(a, AGENT_ENVS, 100)
     a.add_argument("--checkpoint", type=Path, required=True, metavar="RUN_DIR")
+    _chunks(a)
     a.add_argument("--llm-backend", default="local", choices=("local", "deepseek", "openai", "openai-compatible"))
     a.add_argument("--mode", default="auto", help="structured output of the LLM row (auto: json_schema for local, JSON mode for deepseek)")
     a.add_argument("--prompt", default="compact", choices=tuple(PROMPTS), help="prompt of the local LLM row")
