@@ -63,7 +63,9 @@ def ray_cluster() -> Iterator[str]:
              "--include-dashboard", "false", "--dashboard-port", str(free_port()), *_NODE],
             [ray, "start", "--address", address, "--node-ip-address", WORKER_IP, *_NODE],
         ):  # fmt: skip
-            out = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=240)
+            # SIGINT ignored, as for `ray start ... &` from a shell: the nodes' workers inherit it.
+            out = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=240,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
             assert out.returncode == 0, f"{' '.join(argv[1:3])} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
         yield address
     finally:

@@ -113,6 +113,10 @@ with RayTasks(1, address=sys.argv[1] or None) as runner:
 """
 
 
+def _as_a_background_job() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _driver_state(driver: subprocess.Popen, tmp_path: Path) -> str:
     """What a failed wait has to go on: whether the driver is still up (it is stopped to read its
     stderr) and what the task's log holds."""
@@ -134,7 +138,10 @@ def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path,
     script = tmp_path / "driver.py"
     script.write_text(_DRIVER_SCRIPT)
     address = ray_cluster if where == "cluster" else ""  # local: the driver's own Ray instance
-    driver = subprocess.Popen([sys.executable, str(script), address, str(tmp_path)], stderr=subprocess.PIPE, text=True)
+    # Started as a shell starts `cmd &`: SIGINT ignored, which Ray's processes inherit and which
+    # turns Ray's cancel (an interrupt of the task's main thread) into nothing unless the task undoes it.
+    driver = subprocess.Popen([sys.executable, str(script), address, str(tmp_path)], stderr=subprocess.PIPE, text=True,
+                              preexec_fn=_as_a_background_job)
     try:
         deadline = time.monotonic() + 120
         while not (tmp_path / "started").exists():

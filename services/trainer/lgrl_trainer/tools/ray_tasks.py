@@ -26,6 +26,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -78,6 +79,16 @@ def _wait_interruptibly(proc: subprocess.Popen) -> int:
             continue
 
 
+def _let_cancels_in() -> None:
+    """Ray's cancel is `_thread.interrupt_main()`, which does nothing while SIGINT is ignored. A
+    shell ignores SIGINT for a job it starts with `&` (and nohup keeps it so), Python then leaves it
+    ignored, and Ray's processes inherit that: a driver or `ray start` run in the background would
+    have workers that no cancel reaches. The task runs in the worker's main thread, where the
+    handler can be put back."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def run_command(argv: list[str], log_file: str, cwd: str) -> tuple[int, float]:
     """Run one command to its end, output appended to log_file: (exit code, wall seconds).
 
@@ -85,6 +96,7 @@ def run_command(argv: list[str], log_file: str, cwd: str) -> tuple[int, float]:
     STOP_GRACE_S to exit (a second signal would stop a trainer without its checkpoint)."""
     import ray
 
+    _let_cancels_in()
     t0 = time.monotonic()
     with open(log_file, "ab") as out:
         out.write(f"# on Ray node {ray.util.get_node_ip_address()}, pid {os.getpid()}\n".encode())
@@ -223,8 +235,9 @@ class RayTasks:
     def _cancel(self, ray: Any, refs: list[Any]) -> None:
         """Ray's cancel, which run_command turns into one SIGTERM to its command (a trainer then
         checkpoints), and a wait for the commands' exit. The cancel is sent again every
-        CANCEL_REPEAT_S to the tasks still running: on a loaded host one sent just as a task
-        started was seen to get lost, and the task then ran on; run_command ignores the repeats."""
+        CANCEL_REPEAT_S to the tasks still running, in case one arrives before the task's
+        run_command has made itself cancellable (_let_cancels_in); run_command ignores the
+        repeats."""
         deadline = time.monotonic() + STOP_GRACE_S + 15
         pending = list(refs)
         while pending and (left := deadline - time.monotonic()) > 0:
