@@ -160,7 +160,6 @@ def test_sigterm_to_the_driver_stops_a_running_task_with_sigterm(tmp_path: Path,
             driver.kill()
 
 
-
 def test_the_wait_after_sigterm_lets_repeated_cancels_pass() -> None:
     # The driver repeats its cancel; in the worker each repeat is a KeyboardInterrupt, raised here
     # every 0.1 s by a timer. The wait must sit them out and return the command's own exit code.

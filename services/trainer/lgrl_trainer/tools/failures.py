@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 from collections import Counter, defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -67,30 +68,31 @@ class _Watched:
         return action
 
 
+def _objects_by_distance(env: gym.Env, fits: Callable[[Any], bool]) -> list[tuple[int, tuple[int, int]]]:
+    """(Manhattan distance from the agent, cell) of each object in the grid that `fits`, nearest first."""
+    u = base_env(env)
+    ax, ay = int(u.agent_pos[0]), int(u.agent_pos[1])
+    return sorted((abs(x - ax) + abs(y - ay), (x, y)) for x in range(u.width) for y in range(u.height)
+                  if (c := u.grid.get(x, y)) is not None and fits(c))
+
+
 def subgoal_object_state(env: gym.Env, subgoal: Subgoal | None) -> tuple[int, bool] | None:
     """(Manhattan distance from the agent, in view now) of the nearest object in the grid that
     `subgoal` names; None when it names none there (carried, or no such object)."""
     if subgoal is None:
         return None
-    u = base_env(env)
     ref = subgoal.object
-    cells = [(x, y) for x in range(u.width) for y in range(u.height)
-             if (c := u.grid.get(x, y)) is not None and c.type == ref.type and (ref.color is None or c.color == ref.color)]
-    if not cells:
+    found = _objects_by_distance(env, lambda c: c.type == ref.type and (ref.color is None or c.color == ref.color))
+    if not found:
         return None
-    ax, ay = int(u.agent_pos[0]), int(u.agent_pos[1])
-    view = current_view(u)
-    x, y = min(cells, key=lambda c: abs(c[0] - ax) + abs(c[1] - ay))
-    return abs(x - ax) + abs(y - ay), bool(any(view[cx, cy] for cx, cy in cells))
+    view = current_view(base_env(env))
+    return found[0][0], bool(any(view[x, y] for _, (x, y) in found))
 
 
 def nearest_object_distance(env: gym.Env) -> int | None:
     """Manhattan distance from the agent to the nearest key, ball or box (None: there is none)."""
-    u = base_env(env)
-    ax, ay = int(u.agent_pos[0]), int(u.agent_pos[1])
-    dists = [abs(x - ax) + abs(y - ay) for x in range(u.width) for y in range(u.height)
-             if (c := u.grid.get(x, y)) is not None and c.type in OBJECTS]
-    return min(dists) if dists else None
+    found = _objects_by_distance(env, lambda c: c.type in OBJECTS)
+    return found[0][0] if found else None
 
 
 def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple) -> str:
