@@ -116,6 +116,42 @@ def test_resume_restores_the_curriculum_stage(tmp_path: Path) -> None:
     trainer.runlog.close()
 
 
+def test_resume_goes_on_with_the_windows_and_the_rehearsal_of_the_checkpoint(tmp_path: Path) -> None:
+    # Without them a resumed run would start every rolling window empty: rehearsal that had
+    # opened on the stage (--curriculum-rehearsal-after) would close until the stage paid again,
+    # the deficit weighting would read every left stage as never passed, and the per-env log
+    # would read 0.0 for stages it no longer plays.
+    from lgrl_trainer.rl.vec_env import Episode
+
+    cfg = TrainConfig(curriculum=["GoToDoor", "GoToObject", "KeyCorridorS3R1"], run_dir=str(tmp_path), curriculum_window=4,
+                      curriculum_rehearsal=0.25, curriculum_rehearsal_after=0.5)
+    door, obj = "MiniGrid-GoToDoor-5x5-v0", "MiniGrid-GoToObject-6x6-N2-v0"
+    model = build_model(cfg)
+    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, TrainState(frames=2048, update=2, stage=1))
+    first = Trainer(cfg, "run-x", resume=True, tensorboard=False)
+    assert first._per_env_row()[f"env/{door}/success_rate"] is None  # an empty window is blank, not 0.0
+    played = [Episode(door, 0.9, 5, True, 1), Episode(obj, 0.0, 64, False, 2), Episode(obj, 0.8, 9, True, 1),
+              Episode(door, 0.7, 12, True, 1), Episode(door, 0.0, 30, False, 1), Episode(door, 0.9, 4, True, 1),
+              Episode(door, 0.9, 4, True, 1)]
+    for e in played:
+        first.recent.append(e)
+        first.recent_by_env[e.env_id].append(e)
+    first.curriculum.record(played)
+    first._rehearsal_open_stage = 1
+    first.save()
+    first.runlog.close()
+
+    again = Trainer(cfg, "run-x", resume=True, tensorboard=False)
+    assert list(again.recent) == played[-4:]
+    assert list(again.recent_by_env[door]) == [e for e in played if e.env_id == door][-4:]
+    assert list(again.recent_by_env[obj]) == [e for e in played if e.env_id == obj]
+    assert again.curriculum.results == [False, True] and again.curriculum.success_rate == 0.5
+    assert again._rehearsal_open() and again._rehearsal_open_stage == 1
+    row = again._per_env_row()
+    assert row[f"env/{door}/success_rate"] == 0.75 and row[f"env/{obj}/episode_length"] == pytest.approx(36.5)
+    again.runlog.close()
+
+
 def test_new_run_refuses_a_used_run_dir(tmp_path: Path) -> None:
     (tmp_path / "run.json").write_text("{}")
     out = subprocess.run(TRAIN + ["--frames", "256", "--run-dir", str(tmp_path)], capture_output=True, timeout=120)

@@ -62,7 +62,9 @@ def test_subgoal_methods_train_with_the_local_planner_on_mixed_tasks(tmp_path: P
     assert early
     for r, n in early:
         for metric in ("success_rate", "return", "episode_length"):
-            weighted = sum(n[e] * float(r[f"env/{e}/{metric}"]) for e in envs) / max(sum(n.values()), 1)
+            # an env with no episodes yet has blank means
+            assert all((r[f"env/{e}/{metric}"] == "") == (n[e] == 0) for e in envs)
+            weighted = sum(n[e] * float(r[f"env/{e}/{metric}"]) for e in envs if n[e]) / max(sum(n.values()), 1)
             assert weighted == pytest.approx(float(r[f"charts/{metric}"]))
     assert int(rows[-1][f"env/{envs[1]}/episodes"]) > 0
 

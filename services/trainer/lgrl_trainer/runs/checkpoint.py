@@ -42,6 +42,14 @@ class TrainState:
     env_episodes: dict[str, int] = field(default_factory=dict)
     """episodes ended per env, in a run that logs each env on its own (checkpoints from before
     this field: counted from the resume)."""
+    windows: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    """the rolling windows of settled episodes at the checkpoint, oldest first, each episode as
+    `Episode`'s fields: "" for the run's own, and each env id for that env's (checkpoints from
+    before this field: the windows start empty on resume)."""
+    stage_results: list[bool] = field(default_factory=list)
+    """the curriculum's window of the current stage's successes, oldest first."""
+    rehearsal_open_stage: int | None = None
+    """the stage on which rehearsal has opened (--curriculum-rehearsal-after)."""
 
 
 def new_run_id() -> str:

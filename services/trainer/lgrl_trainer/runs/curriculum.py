@@ -31,7 +31,9 @@ class Curriculum:
     def __init__(
         self, stages: list[str], threshold: float = 0.9, window: int = 200, stage: int = 0,
         stage_frames: int = 0, stage_start_frames: int = 0, final_threshold: float | None = None,
+        results: Iterable[bool] = (),
     ) -> None:
+        """`results`: the current stage's window so far, oldest first (a resumed run's)."""
         if not stages:
             raise ValueError("a curriculum needs at least one stage")
         check_curriculum_numbers(threshold, window, stage_frames)
@@ -50,7 +52,7 @@ class Curriculum:
         """the run's frame count when the current stage began."""
         self.promoted_by: str | None = None
         """why the last promotion happened: "threshold" or "frames"."""
-        self._results: deque[bool] = deque(maxlen=window)
+        self._results: deque[bool] = deque((bool(r) for r in results), maxlen=window)
 
     @property
     def env_id(self) -> str:
@@ -76,14 +78,18 @@ class Curriculum:
         """Rehearsal weight of each stage already left: how far its rolling success (`success`,
         env id -> rate, None while too few episodes) is below the threshold, and at least
         DEFICIT_FLOOR, so a stage that is kept still keeps its slot and a stage that slips gets
-        the slots back. A stage with no rate yet weighs as one never passed (after a resume every
-        window starts empty, so the slots start out even)."""
+        the slots back. A stage with no rate yet weighs as one never passed."""
         return {e: max(DEFICIT_FLOOR, self.threshold - (success.get(e) or 0.0)) for e in self.stages[: self.stage]}
 
     def reached(self, rate: float, min_episodes: int = MIN_EPISODES_TO_WEIGH) -> bool:
         """The current stage's rolling success is at least `rate`, over at least `min_episodes`
         of its episodes (fewer when the window is smaller)."""
         return len(self._results) >= min(min_episodes, self.window) and self.success_rate >= rate
+
+    @property
+    def results(self) -> list[bool]:
+        """The current stage's window, oldest first (what a checkpoint keeps)."""
+        return list(self._results)
 
     @property
     def success_rate(self) -> float:

@@ -20,7 +20,7 @@ import random
 import signal
 import time
 from collections import Counter, deque
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +141,8 @@ class Trainer:
                 self._load_initial_weights(Path(cfg.init_from))
         self.curriculum = (
             Curriculum(cfg.curriculum, cfg.curriculum_threshold, cfg.curriculum_window, self.state.stage,
-                       cfg.curriculum_stage_frames, self.state.stage_start_frames, cfg.curriculum_final_threshold)
+                       cfg.curriculum_stage_frames, self.state.stage_start_frames, cfg.curriculum_final_threshold,
+                       self.state.stage_results)
             if cfg.curriculum
             else None
         )
@@ -149,14 +150,17 @@ class Trainer:
         # settled: a window of episodes in the order they finish reads high after the slots start
         # together (lgrl_trainer.runs.settled).
         self.settled = SettledEpisodes()
-        self.recent: deque[Episode] = deque(maxlen=cfg.curriculum_window)
-        self._rehearsal_open_stage: int | None = None  # the stage rehearsal has opened on (--curriculum-rehearsal-after)
+        # A resumed run goes on with the windows (and the rehearsal) it had at its checkpoint, so
+        # a stop and a resume do not change what it plays or when it is promoted.
+        self.recent: deque[Episode] = _window(self.state.windows.get(""), cfg.curriculum_window)
+        self._rehearsal_open_stage: int | None = self.state.rehearsal_open_stage  # (--curriculum-rehearsal-after)
         # A mixed run's overall window is mostly its shortest env's episodes, and a curriculum's
         # holds the previous stage's (and rehearsal's) episodes: each env gets its own window too,
         # so the log says what the agent does on each.
         envs = list(dict.fromkeys(cfg.curriculum or cfg.envs))
         per_env = envs if len(envs) > 1 else []
-        self.recent_by_env: dict[str, deque[Episode]] = {e: deque(maxlen=cfg.curriculum_window) for e in per_env}
+        self.recent_by_env: dict[str, deque[Episode]] = {e: _window(self.state.windows.get(e), cfg.curriculum_window)
+                                                         for e in per_env}
         # On resume, rows past the checkpoint's update (all of them, without a checkpoint) are dropped.
         self.runlog = RunLog(self.run_dir, tensorboard=tensorboard, resume_update=self.state.update if resume else None,
                              extra_columns=per_env_columns(per_env), progress=progress)
@@ -172,8 +176,8 @@ class Trainer:
 
     def _rehearsal_open(self) -> bool:
         """Rehearsal takes slots on this stage: at once, or (--curriculum-rehearsal-after) from the
-        update its rolling success reaches the rate; it then stays open for the stage. After a
-        resume the stage's window starts empty, so it is closed until the rate is met again."""
+        update its rolling success reaches the rate; it then stays open for the stage (a resumed
+        run's too: the checkpoint keeps the stage it opened on)."""
         after, cur = self.cfg.curriculum_rehearsal_after, self.curriculum
         if after <= 0 or cur is None or self._rehearsal_open_stage == cur.stage:
             return True
@@ -236,6 +240,10 @@ class Trainer:
     def save(self) -> None:
         if self.curriculum is not None:
             self.state.stage = self.curriculum.stage
+            self.state.stage_results = self.curriculum.results
+        self.state.windows = {"": [asdict(e) for e in self.recent]} | {
+            env_id: [asdict(e) for e in eps] for env_id, eps in self.recent_by_env.items()}
+        self.state.rehearsal_open_stage = self._rehearsal_open_stage
         save_checkpoint(self.run_dir, self.model, self.ppo.optimizer, self.state, {"ppo_generator": self.ppo.generator.get_state(), "run_id": self.run_id,
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
                          "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
@@ -395,12 +403,20 @@ class Trainer:
             "time/elapsed_s": elapsed_s,
         } | self._per_env_row()
 
-    def _per_env_row(self) -> dict[str, float]:
-        row = {}
+    def _per_env_row(self) -> dict[str, float | None]:
+        """Each env's episode count and rolling means; the means are blank (None) while its window
+        is empty: an env not played yet has no success rate, which 0.0 would misreport."""
+        row: dict[str, float | None] = {}
         for env_id, eps in self.recent_by_env.items():
-            means = window_means(eps) | {"episodes": self.state.env_episodes.get(env_id, 0)}
-            row |= {f"env/{env_id}/{m}": means[m] for m in PER_ENV_METRICS}
+            means = window_means(eps) if eps else {}
+            means["episodes"] = self.state.env_episodes.get(env_id, 0)
+            row |= {f"env/{env_id}/{m}": means.get(m) for m in PER_ENV_METRICS}
         return row
+
+
+def _window(episodes: list[dict] | None, size: int) -> deque[Episode]:
+    """A rolling window of settled episodes, from a checkpoint's list of them (or empty)."""
+    return deque((Episode(**e) for e in episodes or ()), maxlen=size)
 
 
 def window_means(eps: deque[Episode]) -> dict[str, float]:

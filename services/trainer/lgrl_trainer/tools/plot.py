@@ -103,8 +103,9 @@ def read_curve(run: Path, metric: str, min_episodes: int = 0) -> Curve:
     count = episodes_column(metric)
     if min_episodes and count not in reader.fieldnames:
         raise PlotError(f"{path} has no {count!r} column, which --min-episodes needs")
+    # A blank is a per-env mean while that env's window is still empty: no point to draw.
     rows = [(float(r["frames"]), float(r[metric])) for r in reader
-            if not min_episodes or int(r[count]) >= min_episodes]
+            if r[metric] != "" and (not min_episodes or int(r[count]) >= min_episodes)]
     if not rows:
         raise PlotError(f"{path} has no rows yet" + (f" with {min_episodes} episodes ended" if min_episodes else ""))
     # Later rows win on equal frames (a resumed run rewrites updates after its checkpoint).
