@@ -14,7 +14,11 @@ from minigrid.core.world_object import Key
 
 from lgrl_shared.grammar import subgoal_of
 from lgrl_shared.schemas import ObjectRef
-from lgrl_trainer.tools.failures import ending, subgoal_object_state
+from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.grounding.tracker import SubgoalTracker
+from lgrl_trainer.planning.local_planner import LocalPlanner
+from lgrl_trainer.runs.episodes import run_episode
+from lgrl_trainer.tools.failures import _AgainstScripted, _Watched, ending, subgoal_object_state
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -62,8 +66,34 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     assert report["success_rate"] == report["endings"].get("success", 0) / 6
     assert sum(int(v.split("/")[1]) for v in report["success_by_start_distance"].values()) == 6
     assert json.loads(done.stdout) == report
+    against = report["successes_against_scripted"]
+    assert (against is None) == (report["endings"].get("success", 0) == 0)
     for how, where in report["timeouts_object_at_the_end"].items():
         assert how.startswith("timeout on") and sum(where["in_view"].values()) == sum(where["distance"].values()) <= report["endings"][how]
+
+
+@pytest.mark.parametrize("env_id", ["MiniGrid-GoToObject-6x6-N2-v0", "BabyAI-GoToObj-v0", "MiniGrid-KeyCorridorS3R1-v0"])
+def test_the_scripted_executor_against_itself_takes_no_extra_step(env_id: str) -> None:
+    # Its own successes fed in as the policy's: the same steps and actions, seed for seed.
+    planner = LocalPlanner()
+    env = gym.make(env_id)
+    against = _AgainstScripted(planner, "partial")
+    played = []
+    for seed in range(3):
+        me = _Watched(ScriptedExecutor(observability="partial"))
+        result = run_episode(env, seed, me, SubgoalTracker(reward_mode="minigrid", observability="partial"), planner)
+        assert result.success
+        played.append(result.steps)
+        against.add(env, seed, result.steps, [a for a, *_ in me.steps])
+    env.close()
+    report = against.report()
+    assert report["successes"] == 3 and report["agent_steps_mean"] == report["scripted_steps_mean"] == sum(played) / 3
+    assert report["extra_steps_quartiles"] == [0, 0, 0] and report["extra_steps_max"] == 0
+    assert report["agent_actions_per_success"] == report["scripted_actions_per_success"]
+    # every step is an action; a stuck executor's action that runs.episodes sets aside for a new
+    # subgoal (KeyCorridor: a search with nothing left) is counted too
+    assert sum(report["agent_actions_per_success"].values()) >= sum(played) / 3 - 0.01
+    assert _AgainstScripted(planner, "partial").report() is None
 
 
 def test_failures_without_a_run_dir_is_one_line(tmp_path: Path) -> None:

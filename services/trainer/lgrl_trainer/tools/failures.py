@@ -17,6 +17,11 @@ from the agent to the nearest object at the start, so that success can be read a
 A timeout on a subgoal that names an object in the grid (`go to the box`) also says where that
 object was when time ran out: its Manhattan distance from the agent and whether it was in view,
 which tells an agent that stops short of a visible object from one that never finds it.
+
+A success can still be slow. Each successful seed is also played by the scripted executor
+(`lgrl_trainer.grounding.executor`, shortest paths over what it has seen, the same planner and
+view): `successes_against_scripted` gives both mean step counts over those seeds, the quartiles
+of the agent's extra steps, and both action counts per success (turns against walks).
 """
 
 from __future__ import annotations
@@ -57,6 +62,11 @@ class _Watched:
         self.steps = []
         self.subgoal = None
         self.inner.reset(env, obs)
+
+    @property
+    def stuck(self) -> bool:
+        """The scripted executor's "no way to do this subgoal" (runs.episodes asks again on it)."""
+        return bool(getattr(self.inner, "stuck", False))
 
     def act(self, env, obs, subgoal, plan) -> int:
         action = self.inner.act(env, obs, subgoal, plan)
@@ -114,6 +124,49 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
     return f"other ({name})"
 
 
+def _quartiles(values: list[int]) -> list[int]:
+    ordered = sorted(values)
+    return [ordered[len(ordered) * q // 4] for q in (1, 2, 3)]
+
+
+@dataclass
+class _AgainstScripted:
+    """The steps of a policy's successes next to the scripted executor's on the same seeds."""
+
+    planner: LocalPlanner
+    observability: str
+    agent_steps: list[int] = field(default_factory=list)
+    scripted_steps: list[int] = field(default_factory=list)
+    agent_actions: Counter[str] = field(default_factory=Counter)
+    scripted_actions: Counter[str] = field(default_factory=Counter)
+
+    def add(self, env: gym.Env, seed: int, steps: int, actions: list[int]) -> None:
+        from lgrl_trainer.grounding.executor import ScriptedExecutor
+
+        scripted = _Watched(ScriptedExecutor(observability=self.observability))
+        tracker = SubgoalTracker(reward_mode="minigrid", observability=self.observability)
+        result = run_episode(env, seed, scripted, tracker, self.planner, run_id="failures-scripted")
+        self.agent_steps.append(steps)
+        self.scripted_steps.append(result.steps)
+        self.agent_actions.update(Actions(a).name for a in actions)
+        self.scripted_actions.update(Actions(a).name for a, *_ in scripted.steps)
+
+    def report(self) -> dict[str, Any] | None:
+        n = len(self.agent_steps)
+        if not n:
+            return None
+        extra = [a - b for a, b in zip(self.agent_steps, self.scripted_steps)]
+        return {
+            "successes": n,
+            "agent_steps_mean": sum(self.agent_steps) / n,
+            "scripted_steps_mean": sum(self.scripted_steps) / n,
+            "extra_steps_quartiles": _quartiles(extra),
+            "extra_steps_max": max(extra),
+            "agent_actions_per_success": {k: round(v / n, 2) for k, v in self.agent_actions.most_common()},
+            "scripted_actions_per_success": {k: round(v / n, 2) for k, v in self.scripted_actions.most_common()},
+        }
+
+
 def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
     from lgrl_trainer.runs.checkpoint import read_run_file
     from lgrl_trainer.runs.policy_agent import PolicyAgent
@@ -126,6 +179,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
     actions: Counter[str] = Counter()
     by_distance: dict[int, list[int]] = defaultdict(lambda: [0, 0])
     at_timeout: dict[str, dict[str, Counter[str]]] = defaultdict(lambda: {"in_view": Counter(), "distance": Counter()})
+    against = _AgainstScripted(planner, agent.inner.cfg.subgoals)
     for s in range(seed, seed + episodes):
         env.reset(seed=s)
         distance = nearest_object_distance(env)
@@ -143,6 +197,8 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
         if not result.success:
             cells.append(len({cell for _, cell, _, _ in agent.steps}))
             actions.update(Actions(a).name for a, *_ in agent.steps)
+        else:
+            against.add(env, s, result.steps, [a for a, *_ in agent.steps])  # replays the seed: last
     env.close()
     return {
         "checkpoint": str(run_dir), "env": env_id, "episodes": episodes, "seed": seed,
@@ -155,6 +211,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
             how: {"in_view": dict(v["in_view"]), "distance": dict(sorted(v["distance"].items(), key=lambda kv: int(kv[0])))}
             for how, v in sorted(at_timeout.items())
         },
+        "successes_against_scripted": against.report(),
     }
 
 
