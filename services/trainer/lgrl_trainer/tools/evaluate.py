@@ -390,8 +390,11 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
     args.approach_subgoals = bool(args.approach_subgoals)
     args.rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
     if args.planner_url and args.rules != DEFAULT_RULES:
-        log.warning("the rule options %s are the in-process planner's; the service at %s answers with its own "
-                    "LGRL_PLANNER_RULE_* settings", args.rules, args.planner_url)
+        # The service plans with its own settings; say which ones give these subgoals.
+        log.warning("the service at %s plans with its own rule settings: for these subgoals (the agent's, or "
+                    "--door-subgoals / --approach-subgoals) it must run with LGRL_PLANNER_RULE_DOOR_SUBGOALS=%s "
+                    "LGRL_PLANNER_RULE_APPROACH_SUBGOALS=%s", args.planner_url, args.rules.door_subgoals,
+                    str(args.rules.approach).lower())
     return env_ids, lanes
 
 
