@@ -150,7 +150,61 @@ def test_distill_needs_a_rehearsal_share() -> None:
         TrainConfig(curriculum=[DOOR, OBJ], curriculum_rehearsal=0.5, curriculum_distill=-1.0)
 
 
+def test_rehearsal_closed_distill_needs_a_rate_and_teachers() -> None:
+    base = dict(curriculum=[DOOR, OBJ], curriculum_rehearsal=0.5, curriculum_rehearsal_closed="distill")
+    for extra in ({}, {"curriculum_rehearsal_after": 0.5}, {"curriculum_distill": 1.0}):
+        with pytest.raises(ValueError, match="--curriculum-rehearsal-closed distill needs --curriculum-rehearsal-after"):
+            TrainConfig(**base, **extra)
+    with pytest.raises(ValueError, match="--curriculum-rehearsal-closed must be one of none, distill"):
+        TrainConfig(curriculum=[DOOR, OBJ], curriculum_rehearsal_closed="kl")
+    TrainConfig(**base, curriculum_rehearsal_after=0.5, curriculum_distill=1.0)
+
+
+@pytest.mark.parametrize("closed", ["none", "distill"])
+def test_before_rehearsal_opens_its_slots_are_distill_only_or_absent(tmp_path: Path, closed: str) -> None:
+    from collections import Counter
+
+    from lgrl_trainer.rl.vec_env import Episode
+    from lgrl_trainer.runs.checkpoint import TrainState, save_checkpoint
+    from lgrl_trainer.runs.train import Trainer
+
+    cfg = TrainConfig(curriculum=[DOOR, OBJ], run_dir=str(tmp_path), num_envs=8, curriculum_window=4, curriculum_rehearsal=0.5,
+                      curriculum_rehearsal_after=0.5, curriculum_distill=1.0, curriculum_rehearsal_closed=closed)
+    model = build_model(cfg)
+    save_checkpoint(tmp_path, model, PPO(model, cfg.ppo).optimizer, TrainState(frames=2048, update=2, stage=1))
+    trainer = Trainer(cfg, "run-x", resume=True, tensorboard=False)
+    closed_slots = trainer.slot_env_ids()
+    if closed == "distill":
+        assert Counter(closed_slots) == {DOOR: 4, OBJ: 4}
+        assert trainer._ppo_weights(closed_slots).tolist() == [float(e == OBJ) for e in closed_slots]
+    else:
+        assert closed_slots == [OBJ] * 8 and trainer._ppo_weights(closed_slots) is None
+    trainer.curriculum.record([Episode(OBJ, 0.9, 5, True, 1)] * 4)  # the stage pays: rehearsal opens, PPO on every slot
+    open_slots = trainer.slot_env_ids()
+    assert Counter(open_slots) == {DOOR: 4, OBJ: 4} and trainer._ppo_weights(open_slots) is None
+    trainer.runlog.close()
+
+
 TRAINER = [sys.executable, "-m", "lgrl_trainer.cli", "train", "--no-tensorboard"]
+
+
+def test_a_run_with_distill_only_rehearsal_plays_the_left_stage_under_its_teacher(tmp_path: Path) -> None:
+    # GoToObject never pays 0.99 in four updates, so rehearsal stays closed after the promotion:
+    # GoToDoor goes on being played, under its teacher's KL only.
+    run_dir = tmp_path / "closed"
+    out = subprocess.run([*TRAINER, "--curriculum", "GoToDoor,GoToObject", "--curriculum-stage-frames", "512",
+                          "--curriculum-rehearsal", "0.5", "--curriculum-rehearsal-after", "0.99", "--curriculum-distill", "1.0",
+                          "--curriculum-rehearsal-closed", "distill", "--method", "lgrl", "--num-envs", "8", "--rollout-len", "64",
+                          "--no-concurrent", "--frames", "2048", "--run-dir", str(run_dir)], capture_output=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads((run_dir / "run.json").read_text())["settings"]["curriculum_rehearsal_closed"] == "distill"
+    assert b"rehearsal opens" not in out.stderr
+    rows = (run_dir / "log.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    col = lambda name: [r.split(",")[header.index(name)] for r in rows[1:]]  # noqa: E731
+    kl, door = [float(k) for k in col("losses/distill_kl")], [int(n) for n in col(f"env/{DOOR}/episodes")]
+    assert kl[0] == 0.0 and all(k > 0 for k in kl[1:])
+    assert door[-1] > door[1] > 0  # GoToDoor episodes go on ending after the promotion
 
 
 def test_curriculum_run_freezes_a_teacher_at_promotion_and_keeps_it_on_resume(tmp_path: Path) -> None:

@@ -128,3 +128,34 @@ def test_per_slot_entropy_coefficients_weight_each_frames_entropy() -> None:
                                 torch.full((4,), cfg.ppo.entropy_coef)))
     with torch.no_grad():
         assert torch.allclose(ppo.loss(same)[0], base_loss, atol=1e-7)
+
+
+@pytest.mark.parametrize("entropy_coef", [None, torch.tensor([0.01, 0.0, 0.5, 0.02])])
+def test_ppo_terms_skip_distill_only_frames_and_are_ppo_on_the_others(entropy_coef) -> None:
+    # A slot of weight 0 (a rehearsal slot under --curriculum-rehearsal-closed distill) adds
+    # nothing to the policy, value and entropy terms, and the loss is then exactly PPO's on the
+    # other frames alone: advantages normalised over them, every mean over them.
+    cfg, model, buf = _collect(ENVS[0])
+    ppo = PPO(model, cfg.ppo)
+    keep = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    whole = next(buf.minibatches(4, 128, 1, 0.99, 0.95, torch.Generator().manual_seed(0), entropy_coef, None, keep))
+    assert whole.ppo_weight is not None and whole.ppo_weight.sum() == 64
+    kept = whole.ppo_weight.bool()
+    with torch.no_grad():
+        logits, values = model.forward_sequence(whole.obs, whole.memory, whole.masks)
+    sub = whole._replace(obs=None, memory=None, masks=None, actions=whole.actions[kept], old_log_probs=whole.old_log_probs[kept],
+                         old_values=whole.old_values[kept], advantages=whole.advantages[kept], returns=whole.returns[kept],
+                         entropy_coef=None if entropy_coef is None else whole.entropy_coef[kept], ppo_weight=None)
+    logits = logits.clone().requires_grad_()
+    loss, info = ppo.loss_from_outputs(whole, logits, values)
+    expected, expected_info = ppo.loss_from_outputs(sub, logits.detach()[kept], values[kept])
+    assert torch.allclose(loss, expected, atol=1e-6)
+    for k in ("policy_loss", "value_loss"):  # (the logged entropy, approx_kl, clip_fraction stay over all frames)
+        assert torch.allclose(info[k], expected_info[k], atol=1e-6)
+    loss.backward()
+    assert logits.grad[~kept].abs().max() == 0 and logits.grad[kept].abs().max() > 0
+    # All ones is the plain loss.
+    ones = next(buf.minibatches(4, 128, 1, 0.99, 0.95, torch.Generator().manual_seed(0), entropy_coef, None, torch.ones(4)))
+    plain = next(buf.minibatches(4, 128, 1, 0.99, 0.95, torch.Generator().manual_seed(0), entropy_coef))
+    with torch.no_grad():
+        assert torch.allclose(ppo.loss(ones)[0], ppo.loss(plain)[0], atol=1e-6)

@@ -59,6 +59,7 @@ class Batch(NamedTuple):
     entropy_coef: torch.Tensor | None = None  # per frame; None: PPOConfig.entropy_coef for all
     teacher_log_probs: torch.Tensor | None = None  # (C*R, A): a stage teacher's (lgrl_trainer.rl.distill)
     distill_weight: torch.Tensor | None = None  # per frame: 1 where a teacher's KL applies, else 0
+    ppo_weight: torch.Tensor | None = None  # per frame: 1 where the PPO terms apply, 0 on distill-only frames; None: 1
 
 
 
@@ -90,13 +91,15 @@ class RolloutBuffer:
     def minibatches(
         self, recurrence: int, batch_size: int, epochs: int, gamma: float, lam: float, generator: torch.Generator | None = None,
         entropy_coef: torch.Tensor | None = None, teacher: tuple[torch.Tensor, torch.Tensor] | None = None,
+        ppo_weight: torch.Tensor | None = None,
     ) -> Iterator[Batch]:
         """`epochs` passes of minibatches in random order; each is batch_size/recurrence whole chunks.
 
         A chunk is `recurrence` consecutive steps of one env, kept in order, with the memory the
         behaviour policy had before its first step. `entropy_coef` (one per env slot) goes with
         each frame of the slot's chunks, as does `teacher`'s weight (one per slot) with its
-        log-probabilities (T, N, A) (StageTeachers.targets).
+        log-probabilities (T, N, A) (StageTeachers.targets), and `ppo_weight` (one per slot: 0
+        for a slot whose frames carry the teachers' KL only).
         """
         adv, ret = self.advantages(gamma, lam)
         per_env = self.steps // recurrence
@@ -112,6 +115,7 @@ class RolloutBuffer:
         flat = [by_chunk(x) for x in (self.action, self.log_prob, self.value, adv, ret)]
         coef = None if entropy_coef is None else by_chunk(entropy_coef.expand(self.steps, self.num_envs))
         teach = None if teacher is None else (by_chunk(teacher[0]), by_chunk(teacher[1].expand(self.steps, self.num_envs)))
+        weight = None if ppo_weight is None else by_chunk(ppo_weight.expand(self.steps, self.num_envs))
         per_batch = batch_size // recurrence
         for _ in range(epochs):
             order = torch.randperm(chunks, generator=generator)
@@ -119,4 +123,5 @@ class RolloutBuffer:
                 ids = order[start : start + per_batch]
                 rows = lambda x: x[ids].reshape(-1, *x.shape[2:])  # noqa: E731
                 yield Batch(Obs(rows(image), rows(text), rows(text_id)), memory[ids], mask[ids], *(rows(x) for x in flat),
-                            None if coef is None else rows(coef), *((None, None) if teach is None else map(rows, teach)))
+                            None if coef is None else rows(coef), *((None, None) if teach is None else map(rows, teach)),
+                            None if weight is None else rows(weight))

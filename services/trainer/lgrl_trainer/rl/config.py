@@ -78,6 +78,7 @@ def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -
 
 
 REHEARSAL_WEIGHTINGS = ("even", "deficit")
+REHEARSAL_CLOSED = ("none", "distill")
 
 
 def check_rehearsal(share: float, stages: int, weighting: str = "even") -> None:
@@ -180,6 +181,12 @@ class TrainConfig:
     """the rolling success a stage must reach before rehearsal takes slots from it (0: at once).
     Until then every slot plays the new stage: the GoTo stages end an episode on `toggle` with
     nothing, so their rehearsal can keep `toggle` from ever being tried on S3R1, which needs it."""
+    curriculum_rehearsal_closed: str = "none"
+    """what the rehearsal slots do on a stage before it reaches curriculum_rehearsal_after: "none"
+    (there are none: every slot plays the new stage), or "distill": they play the stages left, and
+    their frames carry the stage teachers' KL only, no PPO terms. The left stages are then held
+    by their teachers without a reward signal from them, which is what kept `toggle` from being
+    tried on S3R1."""
     curriculum_rehearsal_weighting: str = "even"
     """how the rehearsal slots are shared among the stages left: "even", or "deficit": in
     proportion to how far each stage's rolling success is below the threshold, re-weighed as the
@@ -255,6 +262,13 @@ class TrainConfig:
             raise ValueError(f"--curriculum-rehearsal-after must be a success rate in [0, 1] and needs a "
                              f"--curriculum-rehearsal share; got {self.curriculum_rehearsal_after:g} with share "
                              f"{self.curriculum_rehearsal:g}")
+        if self.curriculum_rehearsal_closed not in REHEARSAL_CLOSED:
+            raise ValueError(f"--curriculum-rehearsal-closed must be one of {', '.join(REHEARSAL_CLOSED)}, "
+                             f"got {self.curriculum_rehearsal_closed!r}")
+        if self.curriculum_rehearsal_closed == "distill" and not (self.curriculum_rehearsal_after and self.curriculum_distill):
+            raise ValueError("--curriculum-rehearsal-closed distill needs --curriculum-rehearsal-after RATE (rehearsal "
+                             "is closed only until then) and --curriculum-distill COEF (the teachers whose KL those "
+                             f"frames carry); got RATE {self.curriculum_rehearsal_after:g}, COEF {self.curriculum_distill:g}")
         if self.curriculum_distill < 0 or (self.curriculum_distill and not self.curriculum_rehearsal):
             raise ValueError(f"--curriculum-distill must be >= 0 and needs a --curriculum-rehearsal share (the teachers "
                              f"act on rehearsal episodes); got {self.curriculum_distill:g} with share {self.curriculum_rehearsal:g}")

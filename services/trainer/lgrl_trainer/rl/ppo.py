@@ -63,18 +63,25 @@ class PPO:
         log_probs = all_log_probs.gather(1, batch.actions.unsqueeze(1)).squeeze(1)
         entropies = -(all_log_probs.exp() * all_log_probs).sum(1)
         entropy = entropies.mean()
-        entropy_bonus = cfg.entropy_coef * entropy if batch.entropy_coef is None else (batch.entropy_coef * entropies).mean()
+        # The PPO terms are means over the frames that carry them (all, unless some are
+        # distill-only): on those frames alone they are exactly PPO's.
+        keep = batch.ppo_weight
+        mean = (lambda x: x.mean()) if keep is None else (lambda x: (keep * x).sum() / keep.sum().clamp(min=1.0))
+        if batch.entropy_coef is None and keep is None:
+            entropy_bonus = cfg.entropy_coef * entropy
+        else:
+            entropy_bonus = mean((cfg.entropy_coef if batch.entropy_coef is None else batch.entropy_coef) * entropies)
 
         adv = batch.advantages
         if cfg.norm_adv:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            adv = (adv - mean(adv)) / (_std(adv, keep) + 1e-8)
         log_ratio = log_probs - batch.old_log_probs
         ratio = log_ratio.exp()
         surrogate = torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv)
-        policy_loss = -surrogate.mean()
+        policy_loss = -mean(surrogate)
 
         clipped_values = batch.old_values + (values - batch.old_values).clamp(-cfg.clip, cfg.clip)
-        value_loss = torch.max((values - batch.returns).pow(2), (clipped_values - batch.returns).pow(2)).mean()
+        value_loss = mean(torch.max((values - batch.returns).pow(2), (clipped_values - batch.returns).pow(2)))
 
         loss = policy_loss + cfg.value_coef * value_loss - entropy_bonus
         extra = {}
@@ -93,15 +100,18 @@ class PPO:
         return loss, info
 
     def update(self, buffer: RolloutBuffer, entropy_coef: torch.Tensor | None = None,
-               teacher: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
+               teacher: tuple[torch.Tensor, torch.Tensor] | None = None,
+               ppo_weight: torch.Tensor | None = None) -> UpdateStats:
         """One PPO update on the buffer's rollout; `entropy_coef`: one coefficient per env slot in
         place of cfg.entropy_coef (PPOConfig.entropy_coef_env); `teacher`: the stage teachers'
-        targets on this rollout (StageTeachers.targets), pulled towards with `distill_coef`."""
+        targets on this rollout (StageTeachers.targets), pulled towards with `distill_coef`;
+        `ppo_weight`: one per slot, 0 where the slot's frames carry the teachers' KL only."""
         cfg = self.cfg
         sums: dict[str, torch.Tensor] = {}
         grad_norms = []
         count = 0
-        batches = buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator, entropy_coef, teacher)
+        batches = buffer.minibatches(cfg.recurrence, cfg.batch_size, cfg.epochs, cfg.gamma, cfg.gae_lambda, self.generator,
+                                     entropy_coef, teacher, ppo_weight)
         for batch in batches:
             self.optimizer.zero_grad(set_to_none=True)
             info = self._backward(batch)
@@ -136,6 +146,16 @@ class PPO:
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
+
+
+def _std(x: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
+    """The sample standard deviation (Bessel's correction, as torch.std) of x over the frames
+    `keep` marks (all for None)."""
+    if keep is None:
+        return x.std()
+    n = keep.sum()
+    centred = x - (keep * x).sum() / n.clamp(min=1.0)
+    return ((keep * centred.pow(2)).sum() / (n - 1).clamp(min=1.0)).sqrt()
 
 
 def _text_branch(model: ACModel, obs: Obs) -> torch.Tensor:

@@ -170,7 +170,8 @@ class Trainer:
             weights = None
             if self.cfg.curriculum_rehearsal_weighting == "deficit":
                 weights = self.curriculum.deficit_weights({e: self._env_success(e) for e in self.recent_by_env})
-            rehearsal = self.cfg.curriculum_rehearsal if self._rehearsal_open() else 0.0
+            held = self._rehearsal_open() or self.cfg.curriculum_rehearsal_closed == "distill"
+            rehearsal = self.cfg.curriculum_rehearsal if held else 0.0
             return self.curriculum.slot_env_ids(self.cfg.num_envs, rehearsal, weights)
         return assign_env_ids(self.cfg.envs, self.cfg.env_weights, self.cfg.num_envs)
 
@@ -185,6 +186,15 @@ class Trainer:
             self._rehearsal_open_stage = cur.stage
             return True
         return False
+
+    def _ppo_weights(self, env_ids: list[str]) -> torch.Tensor | None:
+        """Per slot, 1 where the PPO terms apply; 0 for a rehearsal slot while rehearsal is closed
+        under --curriculum-rehearsal-closed distill (its frames carry the teachers' KL only).
+        None: every slot is PPO's."""
+        if self.cfg.curriculum_rehearsal_closed != "distill" or self.curriculum is None or self._rehearsal_open():
+            return None
+        current = self.curriculum.env_id
+        return torch.tensor([float(e == current) for e in env_ids])
 
     def _env_success(self, env_id: str) -> float | None:
         """An env's rolling success, once its window holds enough episodes to weigh it by."""
@@ -205,7 +215,9 @@ class Trainer:
                 env_ids = self.slot_env_ids()
                 log.info("rehearsal opens on stage %d at rolling success %.3f: slots %s", stage,
                          self.curriculum.success_rate, _slot_counts(env_ids))
-            return env_ids
+                return env_ids
+            if self.cfg.curriculum_rehearsal_closed != "distill":
+                return env_ids  # no rehearsal slots to weigh yet
         if self.cfg.curriculum_rehearsal_weighting != "deficit" or self.state.update % REWEIGH_EVERY_UPDATES:
             return env_ids
         new = self.slot_env_ids()
@@ -248,6 +260,7 @@ class Trainer:
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
                          "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
                          "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after,
+                         "curriculum_rehearsal_closed": self.cfg.curriculum_rehearsal_closed,
                          **({"teachers": self.teachers.state_dict()} if self.teachers is not None else {})})
 
     def _resume(self) -> None:
@@ -301,16 +314,17 @@ class Trainer:
         cur = 0
         collector.start(cur, env_ids)
         played = {cur: env_ids}  # buffer -> the slots' envs of the rollout it holds
+        kl_only = {cur: self._ppo_weights(env_ids)}  # buffer -> its slots' PPO weights (as it was collected)
         t_start = t_last = time.perf_counter()
         while state.frames < cfg.frames:
             stats = collector.wait()
             if cfg.concurrent:
                 self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
                 collector.start(1 - cur, env_ids)
-                played[1 - cur] = env_ids
+                played[1 - cur], kl_only[1 - cur] = env_ids, self._ppo_weights(env_ids)
             t0 = time.perf_counter()
             teacher = self.teachers.targets(self.buffers[cur], played[cur]) if self.teachers is not None else None
-            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher)
+            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher, kl_only[cur])
             update_s = time.perf_counter() - t0
             state.update += 1
             state.frames += stats.frames
@@ -353,7 +367,7 @@ class Trainer:
                 cur = 1 - cur
             else:
                 collector.start(cur, env_ids)
-                played[cur] = env_ids
+                played[cur], kl_only[cur] = env_ids, self._ppo_weights(env_ids)
         self.save()
         return 0
 

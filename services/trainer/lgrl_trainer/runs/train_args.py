@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from lgrl_planner.backends.rule import DOOR_SUBGOALS
-from lgrl_trainer.rl.config import METHODS, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
+from lgrl_trainer.rl.config import METHODS, REHEARSAL_CLOSED, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
 from lgrl_trainer.rl.model import TEXT_FUSIONS
 from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.runs.curriculum import MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES
@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-rehearsal-after", type=float, default=d.curriculum_rehearsal_after, metavar="RATE",
                    help="rehearsal starts on a stage once its rolling success reaches RATE (over at least %d of its "
                         "episodes); until then every slot plays it (default 0: at once)" % MIN_EPISODES_TO_WEIGH)
+    p.add_argument("--curriculum-rehearsal-closed", choices=REHEARSAL_CLOSED, default=d.curriculum_rehearsal_closed,
+                   help="before --curriculum-rehearsal-after is reached: no rehearsal slots (none, the default), or "
+                        "rehearsal slots whose frames carry only the stage teachers' KL (distill; needs --curriculum-distill)")
     p.add_argument("--curriculum-rehearsal-weighting", choices=REHEARSAL_WEIGHTINGS, default=d.curriculum_rehearsal_weighting,
                    help="how the rehearsal slots are shared among the stages left: evenly (default), or by each stage's "
                         "deficit below the threshold, re-weighed every %d updates" % REWEIGH_EVERY_UPDATES)
@@ -130,6 +133,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_rehearsal=args.curriculum_rehearsal,
         curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
         curriculum_rehearsal_after=args.curriculum_rehearsal_after,
+        curriculum_rehearsal_closed=args.curriculum_rehearsal_closed,
         curriculum_distill=args.curriculum_distill,
         method=args.method,
         subgoals=args.subgoals,
