@@ -150,6 +150,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # stage's policy, frozen when it was left, as a teacher on that stage's rehearsal frames.
     _d("curr5-fine-distill1", "distillation", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", evals=CURRICULUM_5_EVALS),
+    # The teachers still lose the GoTo stages while rehearsal is closed on S3R1 and S3R2: keep the
+    # rehearsal slots there, under the teachers' KL only (no PPO signal against `toggle`).
+    _d("curr5-fine-distill1-closed", "distillation", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--curriculum-rehearsal-closed", "distill",
+       evals=CURRICULUM_5_EVALS),
 )
 
 
