@@ -91,7 +91,9 @@ def test_ten_sigkills_lose_at_most_one_checkpoint_interval_each(tmp_path: Path) 
         for child in children:
             assert _gone(child, 15), f"kill {kill}: the collector {child} outlived its learner"
         if not (run_dir / CHECKPOINT_NAME).exists():
-            assert logged_frames < INTERVAL_FRAMES, f"kill {kill}: {logged_frames} frames logged, no checkpoint"
+            # killed before its first checkpoint landed: the row of the update that writes it
+            # comes first, so at most one interval is logged, as below
+            assert logged_frames <= INTERVAL_FRAMES, f"kill {kill}: {logged_frames} frames logged, no checkpoint"
             continue
         saved = load_checkpoint(run_dir)["state"]  # raises if the kill left a half-written file
         assert saved.frames == saved.update * FRAMES_PER_UPDATE
