@@ -314,17 +314,17 @@ class Trainer:
         cur = 0
         collector.start(cur, env_ids)
         played = {cur: env_ids}  # buffer -> the slots' envs of the rollout it holds
-        kl_only = {cur: self._ppo_weights(env_ids)}  # buffer -> its slots' PPO weights (as it was collected)
+        ppo_weights = {cur: self._ppo_weights(env_ids)}  # buffer -> its slots' PPO weights, as collected
         t_start = t_last = time.perf_counter()
         while state.frames < cfg.frames:
             stats = collector.wait()
             if cfg.concurrent:
                 self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
                 collector.start(1 - cur, env_ids)
-                played[1 - cur], kl_only[1 - cur] = env_ids, self._ppo_weights(env_ids)
+                played[1 - cur], ppo_weights[1 - cur] = env_ids, self._ppo_weights(env_ids)
             t0 = time.perf_counter()
             teacher = self.teachers.targets(self.buffers[cur], played[cur]) if self.teachers is not None else None
-            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher, kl_only[cur])
+            upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher, ppo_weights[cur])
             update_s = time.perf_counter() - t0
             state.update += 1
             state.frames += stats.frames
@@ -367,7 +367,7 @@ class Trainer:
                 cur = 1 - cur
             else:
                 collector.start(cur, env_ids)
-                played[cur], kl_only[cur] = env_ids, self._ppo_weights(env_ids)
+                played[cur], ppo_weights[cur] = env_ids, self._ppo_weights(env_ids)
         self.save()
         return 0
 
