@@ -66,7 +66,8 @@ class PPO:
         # The PPO terms are means over the frames that carry them (all, unless some are
         # distill-only): on those frames alone they are exactly PPO's.
         keep = batch.ppo_weight
-        mean = (lambda x: x.mean()) if keep is None else (lambda x: (keep * x).sum() / keep.sum().clamp(min=1.0))
+        kept = None if keep is None else keep.sum()  # frames that carry the PPO terms
+        mean = torch.mean if keep is None else (lambda x: (keep * x).sum() / kept.clamp(min=1.0))
         if batch.entropy_coef is None and keep is None:
             entropy_bonus = cfg.entropy_coef * entropy
         else:
@@ -74,7 +75,11 @@ class PPO:
 
         adv = batch.advantages
         if cfg.norm_adv:
-            adv = (adv - mean(adv)) / (_std(adv, keep) + 1e-8)
+            if keep is None:
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            else:  # over the kept frames, Bessel-corrected as torch.std
+                centred = adv - mean(adv)
+                adv = centred / (((keep * centred.pow(2)).sum() / (kept - 1).clamp(min=1.0)).sqrt() + 1e-8)
         log_ratio = log_probs - batch.old_log_probs
         ratio = log_ratio.exp()
         surrogate = torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv)
@@ -146,16 +151,6 @@ class PPO:
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
-
-
-def _std(x: torch.Tensor, keep: torch.Tensor | None) -> torch.Tensor:
-    """The sample standard deviation (Bessel's correction, as torch.std) of x over the frames
-    `keep` marks (all for None)."""
-    if keep is None:
-        return x.std()
-    n = keep.sum()
-    centred = x - (keep * x).sum() / n.clamp(min=1.0)
-    return ((keep * centred.pow(2)).sum() / (n - 1).clamp(min=1.0)).sqrt()
 
 
 def _text_branch(model: ACModel, obs: Obs) -> torch.Tensor:

@@ -311,17 +311,21 @@ class Trainer:
     def _loop(self, collector, stop: _StopFlag) -> int:
         cfg, state = self.cfg, self.state
         env_ids = self.slot_env_ids()
+        played: dict[int, list[str]] = {}  # buffer -> the slots' envs of the rollout it holds
+        ppo_weights: dict[int, torch.Tensor | None] = {}  # buffer -> its slots' PPO weights, as collected
+
+        def start(buf: int, env_ids: list[str]) -> None:
+            collector.start(buf, env_ids)
+            played[buf], ppo_weights[buf] = env_ids, self._ppo_weights(env_ids)
+
         cur = 0
-        collector.start(cur, env_ids)
-        played = {cur: env_ids}  # buffer -> the slots' envs of the rollout it holds
-        ppo_weights = {cur: self._ppo_weights(env_ids)}  # buffer -> its slots' PPO weights, as collected
+        start(cur, env_ids)
         t_start = t_last = time.perf_counter()
         while state.frames < cfg.frames:
             stats = collector.wait()
             if cfg.concurrent:
                 self.acting_model.load_state_dict(self.model.state_dict())  # collector idle: safe to publish
-                collector.start(1 - cur, env_ids)
-                played[1 - cur], ppo_weights[1 - cur] = env_ids, self._ppo_weights(env_ids)
+                start(1 - cur, env_ids)
             t0 = time.perf_counter()
             teacher = self.teachers.targets(self.buffers[cur], played[cur]) if self.teachers is not None else None
             upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher, ppo_weights[cur])
@@ -366,8 +370,7 @@ class Trainer:
             if cfg.concurrent:
                 cur = 1 - cur
             else:
-                collector.start(cur, env_ids)
-                played[cur], ppo_weights[cur] = env_ids, self._ppo_weights(env_ids)
+                start(cur, env_ids)
         self.save()
         return 0
 
