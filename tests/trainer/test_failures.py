@@ -5,24 +5,26 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import minigrid  # noqa: F401
 import pytest
-from minigrid.core.world_object import Key
+import torch
+from minigrid.core.world_object import Door, Key
 
 from lgrl_shared.grammar import subgoal_of
 from lgrl_shared.schemas import ObjectRef
-from lgrl_trainer.grounding.executor import ScriptedExecutor
+from lgrl_trainer.grounding.executor import ScriptedExecutor, shortest_first_actions
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.episodes import run_episode
-from lgrl_trainer.tools.failures import _AgainstScripted, _Watched, ending, subgoal_object_state
+from lgrl_trainer.tools.failures import _AgainstScripted, _ClosingIn, _Watched, ending, subgoal_object_state
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
-DONE, TOGGLE, FORWARD = 6, 5, 2
+LEFT, RIGHT, FORWARD, TOGGLE, DONE = 0, 1, 2, 5, 6
 
 
 @pytest.mark.parametrize("success,steps,last,expected", [
@@ -55,6 +57,74 @@ def test_the_object_of_a_timed_out_subgoal_is_placed_and_seen_or_not(
     assert subgoal_object_state(env, None) is None
 
 
+@pytest.mark.parametrize("agent_at,facing,expected", [
+    ((1, 1), 0, {FORWARD}),  # key two cells east, facing it: one step then facing it
+    ((1, 1), 1, {LEFT}),  # facing south: turn first (forward then left then forward is one more)
+    ((1, 2), 0, {FORWARD}),  # under it and to the left: forward twice, turn left (4 the other way)
+    ((1, 3), 3, {FORWARD}),  # facing north two rows down: forward, forward, right, forward
+    ((3, 3), 2, {RIGHT}),  # two rows below it, facing west: turn right to face north, then forward
+    ((2, 1), 0, None),  # already facing it
+])
+def test_the_first_actions_of_a_cheapest_way_to_face_an_object(
+        agent_at: tuple[int, int], facing: int, expected: set[int] | None) -> None:
+    env = gym.make("MiniGrid-Empty-5x5-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    u.grid.set(3, 1, Key("red"))
+    u.agent_pos, u.agent_dir = agent_at, facing
+    got = shortest_first_actions(env, ObjectRef(type="key", color="red"))
+    assert (None if got is None else set(got)) == expected
+
+
+def test_no_cheapest_way_through_a_closed_door_or_to_an_object_not_there() -> None:
+    env = gym.make("MiniGrid-Empty-5x5-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    for y in range(1, 4):  # a wall across the room at x = 2, a closed door in it
+        u.grid.set(2, y, Door("blue") if y == 2 else u.grid.get(0, 0))
+    u.grid.set(3, 1, Key("red"))
+    u.agent_pos, u.agent_dir = (1, 1), 0
+    assert shortest_first_actions(env, ObjectRef(type="key", color="red")) is None
+    u.grid.get(2, 2).is_open = True
+    assert shortest_first_actions(env, ObjectRef(type="key", color="red")) == {RIGHT}
+    assert shortest_first_actions(env, ObjectRef(type="ball")) is None
+
+
+@dataclass
+class _OneHot:
+    """The scripted executor with a distribution that puts all its weight on the action it takes."""
+
+    inner: ScriptedExecutor
+    last_probs: torch.Tensor | None = None
+
+    def reset(self, env, obs) -> None:
+        self.inner.reset(env, obs)
+
+    @property
+    def stuck(self) -> bool:
+        return self.inner.stuck
+
+    def act(self, env, obs, subgoal, plan) -> int:
+        action = self.inner.act(env, obs, subgoal, plan)
+        self.last_probs = torch.nn.functional.one_hot(torch.tensor(action), 7).float()
+        return action
+
+
+@pytest.mark.parametrize("env_id", ["BabyAI-GoToObj-v0", "MiniGrid-GoToObject-6x6-N2-v0", "MiniGrid-UnlockPickup-v0"])
+def test_the_scripted_executor_closes_in_on_what_it_sees_by_shortest_paths(env_id: str) -> None:
+    planner = LocalPlanner()
+    env = gym.make(env_id)
+    closing = _ClosingIn()
+    for seed in range(4):
+        me = _Watched(_OneHot(ScriptedExecutor(observability="full")), closing_in=closing)
+        assert run_episode(env, seed, me, SubgoalTracker(reward_mode="minigrid", observability="full"), planner).success
+    env.close()
+    report = closing.report()
+    assert report["steps"] >= 4
+    assert report["p_shortest_path_mean"] == report["taken_on_a_shortest_path"] == report["most_likely_on_a_shortest_path"] == 1.0
+    assert _ClosingIn().report() is None
+
+
 def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     out = tmp_path / "report.json"
     done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(RUN),
@@ -68,6 +138,9 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     assert json.loads(done.stdout) == report
     against = report["successes_against_scripted"]
     assert (against is None) == (report["endings"].get("success", 0) == 0)
+    closing = report["closing_in_on_a_visible_object"]
+    assert closing is not None and closing["steps"] > 0  # GoToObject's objects are in view from the start
+    assert all(0.0 <= closing[k] <= 1.0 for k in ("p_shortest_path_mean", "taken_on_a_shortest_path", "most_likely_on_a_shortest_path"))
     for how, where in report["timeouts_object_at_the_end"].items():
         assert how.startswith("timeout on") and sum(where["in_view"].values()) == sum(where["distance"].values()) <= report["endings"][how]
 

@@ -408,3 +408,30 @@ def _region(g: _Grid, start: int, blocked: int | None) -> set[int]:
             seen.add(n)
             stack.append(n)
     return seen
+
+
+def shortest_first_actions(env, ref: ObjectRef) -> frozenset[int] | None:
+    """The actions (of turn left, turn right, forward) that begin a cheapest way, over the whole
+    grid, to stand facing an object that fits `ref`: what a policy closing in on that object
+    would do now. Closed doors count as walls, so that every way is turns and steps of cost 1.
+    None when no such object can be reached that way, or the agent already faces one."""
+    grid = _known_grid(env, None)
+    grid.kind = [BLOCKED if k in (CLOSED, LOCKED) else k for k in grid.kind]
+    targets = _matching_cells(grid, ref)
+    if not targets:
+        return None
+    u = base_env(env)
+    x, y, d = int(u.agent_pos[0]), int(u.agent_pos[1]), int(u.agent_dir)
+    search = _Search(grid, None, 0)
+
+    def cost(state: tuple[int, int, int]) -> int | None:
+        return next((c for c, _, front in search.explore(state) if front is not None and front in targets), None)
+
+    now = cost((x, y, d))
+    if not now:  # unreachable (None) or facing one already (0)
+        return None
+    successors = {LEFT: (x, y, (d - 1) % 4), RIGHT: (x, y, (d + 1) % 4)}
+    front = search._front(x, y, d)
+    if front is not None and grid.kind[front] == FREE:
+        successors[FORWARD] = (front % grid.width, front // grid.width, d)
+    return frozenset(a for a, s in successors.items() if cost(s) == now - 1)

@@ -57,6 +57,8 @@ class PolicyAgent:
         self._text_feat: torch.Tensor | None = None
         self.unknown_words: set[str] = set()
         """Words met that the vocabulary does not have (each warned about once)."""
+        self.last_probs: torch.Tensor | None = None
+        """The action distribution of the last act, (7,): what a diagnostic reads of the policy."""
 
     def reset(self, env, obs) -> None:
         self._memory = torch.zeros(1, self.model.memory_size)
@@ -87,9 +89,10 @@ class PolicyAgent:
             self._text, self._text_feat = self.encode_text(text)
         image = torch.from_numpy(obs["image"]).unsqueeze(0)
         logits, _, self._memory = self.model(Obs(image, self._text), self._memory, self._text_feat)
+        probs = torch.softmax(logits, dim=1)
+        self.last_probs = probs[0]
         if self.greedy:
             return int(logits.argmax(1))
-        probs = torch.softmax(logits, dim=1)
         return int(torch.multinomial(probs, 1, generator=self._gen))
 
 

@@ -18,6 +18,13 @@ A timeout on a subgoal that names an object in the grid (`go to the box`) also s
 object was when time ran out: its Manhattan distance from the agent and whether it was in view,
 which tells an agent that stops short of a visible object from one that never finds it.
 
+Whether the agent closes in on what it can see (`closing_in_on_a_visible_object`): at every
+step where the current subgoal names an object (go to, pick up, open, close) that is in view,
+the actions that begin a cheapest way to face it are worked out over the whole grid
+(`lgrl_trainer.grounding.executor.shortest_first_actions`), and the report gives the policy's mean
+probability on them, and how often the action it took, and its most likely one, was one of them.
+A shortest-path agent scores 1 on all three.
+
 A success can still be slow. Each successful seed is also played by the scripted executor
 (`lgrl_trainer.grounding.executor`, shortest paths over what it has seen, the same planner and
 view): `successes_against_scripted` gives both mean step counts over those seeds, the quartiles
@@ -40,6 +47,7 @@ from minigrid.core.actions import Actions
 
 from lgrl_shared.schemas import Subgoal
 from lgrl_trainer.grounding.completion import current_view
+from lgrl_trainer.grounding.executor import shortest_first_actions
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.grounding.world import base_env
 from lgrl_trainer.planning.local_planner import LocalPlanner, run_rule_options
@@ -50,6 +58,41 @@ log = logging.getLogger(__name__)
 OBJECTS = ("key", "ball", "box")
 
 
+VERBS_THAT_FACE = ("go_to", "pick_up", "open", "close")
+
+
+@dataclass
+class _ClosingIn:
+    """How closely a policy walks to the object of its subgoal while that object is in view."""
+
+    steps: int = 0
+    p_shortest: float = 0.0
+    taken: int = 0
+    most_likely: int = 0
+
+    def add(self, env: gym.Env, subgoal: Subgoal | None, action: int, probs: Any) -> None:
+        """One step, before `action` is taken; `probs` is the policy's distribution (None: not a policy)."""
+        if probs is None or subgoal is None or subgoal.verb not in VERBS_THAT_FACE or subgoal.object.type == "goal":
+            return
+        where = subgoal_object_state(env, subgoal)
+        if where is None or not where[1]:
+            return
+        best = shortest_first_actions(env, subgoal.object)
+        if not best:
+            return
+        self.steps += 1
+        self.p_shortest += float(sum(float(probs[a]) for a in best))
+        self.taken += int(action in best)
+        self.most_likely += int(int(probs.argmax()) in best)
+
+    def report(self) -> dict[str, Any] | None:
+        if not self.steps:
+            return None
+        return {"steps": self.steps, "p_shortest_path_mean": self.p_shortest / self.steps,
+                "taken_on_a_shortest_path": self.taken / self.steps,
+                "most_likely_on_a_shortest_path": self.most_likely / self.steps}
+
+
 @dataclass
 class _Watched:
     """An Agent that keeps, for each step, the action, the agent's cell and what it faced."""
@@ -57,6 +100,7 @@ class _Watched:
     inner: Any
     steps: list[tuple[int, tuple[int, int], str | None, str | None]] = field(default_factory=list)
     subgoal: Subgoal | None = None  # the last one acted on
+    closing_in: _ClosingIn | None = None  # fed at each step when set
 
     def reset(self, env, obs) -> None:
         self.steps = []
@@ -70,6 +114,8 @@ class _Watched:
 
     def act(self, env, obs, subgoal, plan) -> int:
         action = self.inner.act(env, obs, subgoal, plan)
+        if self.closing_in is not None:
+            self.closing_in.add(env, subgoal, int(action), getattr(self.inner, "last_probs", None))
         u = base_env(env)
         front = u.grid.get(*u.front_pos)
         faced = None if front is None else f"{front.color} {front.type}"
@@ -171,7 +217,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
     from lgrl_trainer.runs.checkpoint import read_run_file
     from lgrl_trainer.runs.policy_agent import PolicyAgent
 
-    agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed))
+    agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed), closing_in=_ClosingIn())
     planner = LocalPlanner(run_rule_options(read_run_file(run_dir)["settings"]))  # the subgoals it was trained with
     env = gym.make(env_id)
     endings: Counter[str] = Counter()
@@ -212,6 +258,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
             for how, v in sorted(at_timeout.items())
         },
         "successes_against_scripted": against.report(),
+        "closing_in_on_a_visible_object": agent.closing_in.report(),
     }
 
 
