@@ -20,7 +20,8 @@ from lgrl_trainer.grounding.executor import ScriptedExecutor, shortest_first_act
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.episodes import run_episode
-from lgrl_trainer.tools.failures import _AgainstScripted, _ClosingIn, _Watched, ending, subgoal_object_state
+from lgrl_trainer.tools.failures import (_AgainstScripted, _ClosingIn, _Watched, ending, parse_replace, reworded,
+                                         subgoal_object_state)
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -122,6 +123,10 @@ def test_the_scripted_executor_closes_in_on_what_it_sees_by_shortest_paths(env_i
     report = closing.report()
     assert report["steps"] >= 4
     assert report["p_shortest_path_mean"] == report["taken_on_a_shortest_path"] == report["most_likely_on_a_shortest_path"] == 1.0
+    assert sum(c["steps"] for c in report["by_subgoal"].values()) == report["steps"]
+    assert all(c["taken_on_a_shortest_path"] == 1.0 for c in report["by_subgoal"].values())
+    if env_id == "MiniGrid-UnlockPickup-v0":  # key, door, box: each walked to in view
+        assert {"pick up the ... key", "open the ... door", "pick up the ... box"} <= set(report["by_subgoal"])
     assert _ClosingIn().report() is None
 
 
@@ -173,3 +178,28 @@ def test_failures_without_a_run_dir_is_one_line(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(tmp_path),
                            "--env", "GoToObject"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "not a run directory" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("box=ball", ("box", "ball")),
+    ("red box=", ("red box", "")),  # a word can be taken out
+    ("a=b=c", ("a", "b=c")),
+    (None, None),
+])
+def test_mission_replace_reads_old_equals_new(text: str | None, expected: tuple[str, str] | None) -> None:
+    assert parse_replace(text) == expected
+
+
+def test_a_reworded_policy_reads_the_new_mission_and_the_same_subgoal() -> None:
+    from lgrl_trainer.runs.policy_agent import PolicyAgent
+
+    policy = reworded(PolicyAgent(RUN, greedy=False), "ball", "box")
+    subgoal = subgoal_of("go_to", ObjectRef(type="ball", color="red"))
+    assert policy.text_key({"mission": "go to the red ball"}, subgoal) == ("go to the red box", "go to the red ball")
+
+
+@pytest.mark.parametrize("bad", ["box", "=ball"])
+def test_a_mission_replace_without_old_equals_new_is_refused(bad: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(RUN),
+                           "--env", "GoToObject", "--mission-replace", bad], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "expected OLD=NEW" in done.stderr and "Traceback" not in done.stderr

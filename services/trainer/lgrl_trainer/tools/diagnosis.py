@@ -310,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--episodes", type=int, default=100, help="episodes, seeds --seed.. (default 100)")
     f.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     f.add_argument("--json", default=None, help="write the report to this file too")
+    f.add_argument("--mission-replace", metavar="OLD=NEW", default=None,
+                   help="reword the mission the policy reads (not the planner's), e.g. box=ball")
     args = p.parse_args(argv)
     if args.command == "failures":
         if not args.checkpoint or not args.env:
@@ -318,7 +320,11 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--checkpoint {args.checkpoint}: not a run directory (no run.json)")
         from lgrl_trainer.tools import failures
 
-        return failures.run(args.checkpoint, args.env, args.episodes, args.seed, args.json)
+        try:
+            replace = failures.parse_replace(args.mission_replace)
+        except ValueError as e:
+            p.error(str(e))
+        return failures.run(args.checkpoint, args.env, args.episodes, args.seed, args.json, replace)
     only = {n for n in args.only.split(",") if n} or None
     unknown = (only or set()) - {d.name for d in DIAGNOSTICS}
     if unknown:

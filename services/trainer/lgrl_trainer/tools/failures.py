@@ -25,6 +25,10 @@ the actions that begin a cheapest way to face it are worked out over the whole g
 probability on them, and how often the action it took, and its most likely one, was one of them.
 A shortest-path agent scores 1 on all three.
 
+`--mission-replace OLD=NEW` rewords the mission the policy reads (the planner and the env keep
+theirs): `box=ball` asks whether an agent that never saw "box" in a KeyCorridor mission is
+thrown by the word, as opposed to by the layout.
+
 A success can still be slow. Each successful seed is also played by the scripted executor
 (`lgrl_trainer.grounding.executor`, shortest paths over what it has seen, the same planner and
 view): `successes_against_scripted` gives both mean step counts over those seeds, the quartiles
@@ -62,13 +66,25 @@ VERBS_THAT_FACE = ("go_to", "pick_up", "open", "close")
 
 
 @dataclass
-class _ClosingIn:
-    """How closely a policy walks to the object of its subgoal while that object is in view."""
-
+class _Closeness:
     steps: int = 0
     p_shortest: float = 0.0
     taken: int = 0
     most_likely: int = 0
+
+    def report(self) -> dict[str, Any]:
+        return {"steps": self.steps, "p_shortest_path_mean": self.p_shortest / self.steps,
+                "taken_on_a_shortest_path": self.taken / self.steps,
+                "most_likely_on_a_shortest_path": self.most_likely / self.steps}
+
+
+@dataclass
+class _ClosingIn:
+    """How closely a policy walks to the object of its subgoal while that object is in view, over
+    all steps and by subgoal (its colour left out: `go to the ... box`)."""
+
+    total: _Closeness = field(default_factory=_Closeness)
+    by_subgoal: dict[str, _Closeness] = field(default_factory=lambda: defaultdict(_Closeness))
 
     def add(self, env: gym.Env, subgoal: Subgoal | None, action: int, probs: Any) -> None:
         """One step, before `action` is taken; `probs` is the policy's distribution (None: not a policy)."""
@@ -80,17 +96,18 @@ class _ClosingIn:
         best = shortest_first_actions(env, subgoal.object)
         if not best:
             return
-        self.steps += 1
-        self.p_shortest += float(sum(float(probs[a]) for a in best))
-        self.taken += int(action in best)
-        self.most_likely += int(int(probs.argmax()) in best)
+        p = float(sum(float(probs[a]) for a in best))
+        for c in (self.total, self.by_subgoal[f"{subgoal.verb.replace('_', ' ')} the ... {subgoal.object.type}"]):
+            c.steps += 1
+            c.p_shortest += p
+            c.taken += int(action in best)
+            c.most_likely += int(int(probs.argmax()) in best)
 
     def report(self) -> dict[str, Any] | None:
-        if not self.steps:
+        if not self.total.steps:
             return None
-        return {"steps": self.steps, "p_shortest_path_mean": self.p_shortest / self.steps,
-                "taken_on_a_shortest_path": self.taken / self.steps,
-                "most_likely_on_a_shortest_path": self.most_likely / self.steps}
+        return {**self.total.report(),
+                "by_subgoal": {k: v.report() for k, v in sorted(self.by_subgoal.items(), key=lambda kv: -kv[1].steps)}}
 
 
 @dataclass
@@ -213,11 +230,27 @@ class _AgainstScripted:
         }
 
 
-def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -> dict[str, Any]:
+def reworded(policy: Any, old: str, new: str) -> Any:
+    """`policy` reading every mission with `old` replaced by `new`; its subgoals as they are."""
+    text_key = policy.text_key
+
+    def key(obs, subgoal):
+        mission, sub = text_key(obs, subgoal)
+        return mission.replace(old, new), sub
+
+    policy.text_key = key
+    return policy
+
+
+def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
+                     mission_replace: tuple[str, str] | None = None) -> dict[str, Any]:
     from lgrl_trainer.runs.checkpoint import read_run_file
     from lgrl_trainer.runs.policy_agent import PolicyAgent
 
-    agent = _Watched(PolicyAgent(run_dir, greedy=False, seed=seed), closing_in=_ClosingIn())
+    policy = PolicyAgent(run_dir, greedy=False, seed=seed)
+    if mission_replace is not None:
+        policy = reworded(policy, *mission_replace)
+    agent = _Watched(policy, closing_in=_ClosingIn())
     planner = LocalPlanner(run_rule_options(read_run_file(run_dir)["settings"]))  # the subgoals it was trained with
     env = gym.make(env_id)
     endings: Counter[str] = Counter()
@@ -248,6 +281,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
     env.close()
     return {
         "checkpoint": str(run_dir), "env": env_id, "episodes": episodes, "seed": seed,
+        "mission_replace": "=".join(mission_replace) if mission_replace else None,
         "success_rate": endings["success"] / episodes,
         "endings": dict(endings.most_common()),
         "failures_distinct_cells_mean": sum(cells) / len(cells) if cells else None,
@@ -262,10 +296,21 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0) -
     }
 
 
-def run(checkpoint: str, env: str, episodes: int, seed: int, json_out: str | None) -> int:
+def parse_replace(text: str | None) -> tuple[str, str] | None:
+    """`OLD=NEW` as (OLD, NEW); a ValueError that says what is wrong otherwise."""
+    if text is None:
+        return None
+    old, sep, new = text.partition("=")
+    if not sep or not old.strip():
+        raise ValueError(f"--mission-replace {text!r}: expected OLD=NEW, e.g. box=ball")
+    return old, new
+
+
+def run(checkpoint: str, env: str, episodes: int, seed: int, json_out: str | None,
+        mission_replace: tuple[str, str] | None = None) -> int:
     from lgrl_trainer.rl.config import resolve_env_id
 
-    report = episode_failures(Path(checkpoint), resolve_env_id(env), episodes, seed)
+    report = episode_failures(Path(checkpoint), resolve_env_id(env), episodes, seed, mission_replace)
     text = json.dumps(report, indent=2)
     print(text)
     if json_out:
