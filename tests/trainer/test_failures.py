@@ -125,8 +125,10 @@ def test_the_scripted_executor_closes_in_on_what_it_sees_by_shortest_paths(env_i
     assert report["p_shortest_path_mean"] == report["taken_on_a_shortest_path"] == report["most_likely_on_a_shortest_path"] == 1.0
     assert sum(c["steps"] for c in report["by_subgoal"].values()) == report["steps"]
     assert all(c["taken_on_a_shortest_path"] == 1.0 for c in report["by_subgoal"].values())
-    if env_id == "MiniGrid-UnlockPickup-v0":  # key, door, box: each walked to in view
+    if env_id == "MiniGrid-UnlockPickup-v0":  # key, door, box: each walked to in view, then acted on at once
         assert {"pick up the ... key", "open the ... door", "pick up the ... box"} <= set(report["by_subgoal"])
+        assert {k: (v["steps"], v["p_action_mean"], v["taken"]) for k, v in report["facing_it"].items()} == {
+            k: (4, 1.0, 1.0) for k in ("pick up the ... key", "open the ... door", "pick up the ... box")}
     assert _ClosingIn().report() is None
 
 

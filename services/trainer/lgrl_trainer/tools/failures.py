@@ -23,7 +23,9 @@ step where the current subgoal names an object (go to, pick up, open, close) tha
 the actions that begin a cheapest way to face it are worked out over the whole grid
 (`lgrl_trainer.grounding.executor.shortest_first_actions`), and the report gives the policy's mean
 probability on them, and how often the action it took, and its most likely one, was one of them.
-A shortest-path agent scores 1 on all three.
+A shortest-path agent scores 1 on all three. Once the object is in front, `facing_it` gives, by
+subgoal, the probability of the action that finishes it (pickup for a pick-up, toggle for an
+open or close) and how often it was taken.
 
 `--mission-replace OLD=NEW` rewords the mission the policy reads (the planner and the env keep
 theirs): `box=ball` asks whether an agent that never saw "box" in a KeyCorridor mission is
@@ -63,6 +65,8 @@ OBJECTS = ("key", "ball", "box")
 
 
 VERBS_THAT_FACE = ("go_to", "pick_up", "open", "close")
+ACTION_WHEN_FACING = {"pick_up": Actions.pickup, "open": Actions.toggle, "close": Actions.toggle}
+"""What finishes a subgoal once its object is in front (a go_to is finished by facing it)."""
 
 
 @dataclass
@@ -79,16 +83,40 @@ class _Closeness:
 
 
 @dataclass
+class _Finishing:
+    steps: int = 0
+    p_action: float = 0.0
+    taken: int = 0
+
+    def report(self) -> dict[str, Any]:
+        return {"steps": self.steps, "p_action_mean": self.p_action / self.steps, "taken": self.taken / self.steps}
+
+
+def _faces(env: gym.Env, subgoal: Subgoal) -> bool:
+    u = base_env(env)
+    front, ref = u.grid.get(*u.front_pos), subgoal.object
+    return front is not None and front.type == ref.type and ref.color in (None, front.color)
+
+
+@dataclass
 class _ClosingIn:
     """How closely a policy walks to the object of its subgoal while that object is in view, over
     all steps and by subgoal (its colour left out: `go to the ... box`)."""
 
     total: _Closeness = field(default_factory=_Closeness)
     by_subgoal: dict[str, _Closeness] = field(default_factory=lambda: defaultdict(_Closeness))
+    facing: dict[str, _Finishing] = field(default_factory=lambda: defaultdict(_Finishing))
 
     def add(self, env: gym.Env, subgoal: Subgoal | None, action: int, probs: Any) -> None:
         """One step, before `action` is taken; `probs` is the policy's distribution (None: not a policy)."""
         if probs is None or subgoal is None or subgoal.verb not in VERBS_THAT_FACE or subgoal.object.type == "goal":
+            return
+        name = f"{subgoal.verb.replace('_', ' ')} the ... {subgoal.object.type}"
+        if subgoal.verb in ACTION_WHEN_FACING and _faces(env, subgoal):
+            finish = self.facing[name]
+            finish.steps += 1
+            finish.p_action += float(probs[ACTION_WHEN_FACING[subgoal.verb]])
+            finish.taken += int(action == ACTION_WHEN_FACING[subgoal.verb])
             return
         where = subgoal_object_state(env, subgoal)
         if where is None or not where[1]:
@@ -97,7 +125,7 @@ class _ClosingIn:
         if not best:
             return
         p = float(sum(float(probs[a]) for a in best))
-        for c in (self.total, self.by_subgoal[f"{subgoal.verb.replace('_', ' ')} the ... {subgoal.object.type}"]):
+        for c in (self.total, self.by_subgoal[name]):
             c.steps += 1
             c.p_shortest += p
             c.taken += int(action in best)
@@ -107,7 +135,8 @@ class _ClosingIn:
         if not self.total.steps:
             return None
         return {**self.total.report(),
-                "by_subgoal": {k: v.report() for k, v in sorted(self.by_subgoal.items(), key=lambda kv: -kv[1].steps)}}
+                "by_subgoal": {k: v.report() for k, v in sorted(self.by_subgoal.items(), key=lambda kv: -kv[1].steps)},
+                "facing_it": {k: v.report() for k, v in sorted(self.facing.items(), key=lambda kv: -kv[1].steps)}}
 
 
 @dataclass
