@@ -8,13 +8,18 @@ without them every test here skips and says so), and `lgrl-planner serve --backe
   names response_format: its request validation error escapes as a 500): the
   planner asks again without response_format, once, and the trace says so;
 - the server killed with SIGKILL in the middle of a scripted evaluation, then restarted: the
-  evaluation goes on under the rule fallback and the model answers again after the restart.
+  evaluation goes on under the rule fallback and the model answers again after the restart;
+- `llm_eval measure` stopped with SIGTERM mid-unit: the llama.cpp server, the planner and the
+  evaluation it started stop with it.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -136,3 +141,53 @@ def test_server_killed_mid_evaluation_and_restarted(tmp_path: Path, llm: LocalLL
     fell_back = [t for t in traces if t["backend"] == "rule" and "local" in t.get("fallbacks", [])]
     assert fell_back and all(t["valid"] for t in traces if not t["cached"] and t["backend"] in ("rule", "local"))
     assert "Traceback" not in err
+
+
+def _children(pid: int) -> set[int]:
+    """The live processes whose parent is `pid` (from /proc; zombies count as gone)."""
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
+        except (OSError, ValueError):
+            continue
+        if int(ppid) == pid and state != "Z":
+            found.add(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def test_measure_stopped_with_sigterm_stops_its_servers(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "lgrl_trainer.llm_eval", "--log-level", "INFO", "measure", "--modes", "json_schema",
+           "--prompts", "compact", "--envs", "GoToObj", "--episodes", "200", "--out", str(tmp_path / "out"),
+           "--work", str(tmp_path / "work")]  # fmt: skip
+    log = tmp_path / "measure.log"  # a file, not a pipe: children left running would hold a pipe open
+    children: set[int] = set()
+    with open(log, "w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        # the llama.cpp server, the planner and the scripted evaluation
+        _wait_for(lambda: len(_children(proc.pid)) >= 3, 240, "the three child processes", proc)
+        children = _children(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while any(_alive(p) for p in children) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = [p for p in children if _alive(p)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in children:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
+    text = log.read_text()
+    assert proc.returncode == 128 + signal.SIGTERM, text[-2000:]
+    assert not left, f"left running after SIGTERM: {left}"
+    assert "SIGTERM: stopping" in text and "Traceback" not in text

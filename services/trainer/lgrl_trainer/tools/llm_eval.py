@@ -33,6 +33,7 @@ import argparse
 import contextlib
 import json
 import logging
+import signal
 import statistics
 import sys
 import time
@@ -418,6 +419,18 @@ def run_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+def _unwind_on_sigterm() -> None:
+    """SIGTERM unwinds as Ctrl-C does, so that the `with` blocks stop what they started: the
+    llama.cpp server (in a session of its own, which no signal to this process reaches), the
+    planner and the evaluation in flight. Python's default would exit at once and leave all three
+    running. A chunk cut off is run again on the next start."""
+    def stop(signum: int, frame: Any) -> None:
+        log.warning("SIGTERM: stopping the servers and the evaluation this run started; rerun the same command to go on")
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -425,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     if checkpoint is not None and not (checkpoint / "checkpoint.pt").exists():  # before any server starts
         parser.error(f"--checkpoint {checkpoint}: not a trained run directory (no checkpoint.pt)")
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    _unwind_on_sigterm()
     return int(args._run(args) or 0)
 
 
