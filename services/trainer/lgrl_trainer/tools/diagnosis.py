@@ -10,14 +10,19 @@ entropy, the GoToObject stage, the text path), 2 seeds, subgoals from the in-pro
 envs its question needs (`eval --batch`, seeds 0.., rule subgoals). A rerun skips finished
 trainings and evaluations and resumes unfinished ones. Runs live under runs/diagnosis/ (not
 committed); the summary goes to results/keycorridor/diagnosis.{json,md-table}.
+
+SIGTERM or Ctrl-C stops `run` and the trainings and evaluations it started: each gets one SIGTERM
+(a trainer saves its checkpoint and exits), and no new one starts. The next `run` resumes them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,15 +201,59 @@ def _trainer() -> list[str]:
     return [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING"]
 
 
+STOP_GRACE_S = 120.0  # a trainer finishes its update and writes its checkpoint in well under this
+
+
+class _Children:
+    """The commands running for `run`'s jobs, so that a stop reaches them all (they would run on
+    unattended otherwise, and a rerun would start a second trainer on the same run directory)."""
+
+    def __init__(self) -> None:
+        self._procs: set[subprocess.Popen] = set()
+        self._lock = threading.Lock()
+        self.stopping = threading.Event()
+
+    def call(self, argv: list[str], log_file: Path) -> int:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        with open(log_file, "a") as out, self._lock:
+            if self.stopping.is_set():
+                return 128 + signal.SIGTERM
+            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
+            self._procs.add(proc)
+        try:
+            return proc.wait()
+        finally:
+            with self._lock:
+                self._procs.discard(proc)
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> None:
+        """One SIGTERM to each, then SIGKILL to any still running after `grace_s`."""
+        with self._lock:
+            self.stopping.set()
+            procs = list(self._procs)
+        for proc in procs:
+            proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for proc in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+CHILDREN = _Children()
+
+
 def _run(argv: list[str], log_file: Path) -> int:
-    log_file.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_file, "a") as out:
-        return subprocess.call(argv, stdout=out, stderr=subprocess.STDOUT)
+    return CHILDREN.call(argv, log_file)
 
 
 def run_job(job: Job) -> str:
     """Train (or resume) the job's run, then evaluate it; the status line."""
     t0 = time.time()
+    if CHILDREN.stopping.is_set():
+        return f"{job.key}: not started (stopping)"
     if not job.trained():
         code = _run(job.train_argv(), job.log_file)
         if code != 0:
@@ -218,13 +267,26 @@ def run_job(job: Job) -> str:
     return f"{job.key}: done in {time.time() - t0:.0f} s"
 
 
+def _raise_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def run_all(jobs: list[Job], parallel: int) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(parallel) as pool:
+    signal.signal(signal.SIGTERM, _raise_on_sigterm)  # unwinds as Ctrl-C does, into the stop below
+    pool = ThreadPoolExecutor(parallel)
+    try:
         for line in pool.map(run_job, jobs):
             print(line, flush=True)
             write_table(all_jobs())
+    except (KeyboardInterrupt, SystemExit):
+        print("stopping: one SIGTERM to each running command; rerun the same command to resume", file=sys.stderr, flush=True)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one would cut the trainers' checkpoints short
+        CHILDREN.stop()
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 def all_jobs(only: set[str] | None = None) -> list[Job]:
