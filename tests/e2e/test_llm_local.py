@@ -16,7 +16,6 @@ without them every test here skips and says so), and `lgrl-planner serve --backe
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -30,6 +29,7 @@ import pytest
 
 from lgrl_planner.llm_server import LLMServerError, LocalLLMServer, llama_cpp_available, model_path
 from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
+from procs import children, left_running, reap  # tests/e2e helper
 
 WORLDS = json.loads((Path(__file__).parents[1] / "fixtures" / "worlds.json").read_text())["worlds"]
 DEMO_ENVS = {"MiniGrid-UnlockPickup-v0", "MiniGrid-KeyCorridorS3R3-v0", "MiniGrid-DoorKey-8x8-v0", "BabyAI-GoToObj-v0"}
@@ -143,50 +143,23 @@ def test_server_killed_mid_evaluation_and_restarted(tmp_path: Path, llm: LocalLL
     assert "Traceback" not in err
 
 
-def _children(pid: int) -> set[int]:
-    """The live processes whose parent is `pid` (from /proc; zombies count as gone)."""
-    found = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
-        except (OSError, ValueError):
-            continue
-        if int(ppid) == pid and state != "Z":
-            found.add(int(stat.parent.name))
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
-
-
 def test_measure_stopped_with_sigterm_stops_its_servers(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "lgrl_trainer.llm_eval", "--log-level", "INFO", "measure", "--modes", "json_schema",
            "--prompts", "compact", "--envs", "GoToObj", "--episodes", "200", "--out", str(tmp_path / "out"),
            "--work", str(tmp_path / "work")]  # fmt: skip
     log = tmp_path / "measure.log"  # a file, not a pipe: children left running would hold a pipe open
-    children: set[int] = set()
+    started: set[int] = set()
     with open(log, "w") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
     try:
         # the llama.cpp server, the planner and the scripted evaluation
-        _wait_for(lambda: len(_children(proc.pid)) >= 3, 240, "the three child processes", proc)
-        children = _children(proc.pid)
+        _wait_for(lambda: len(children(proc.pid)) >= 3, 240, "the three child processes", proc)
+        started = children(proc.pid)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
-        deadline = time.monotonic() + 30
-        while any(_alive(p) for p in children) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        left = [p for p in children if _alive(p)]
+        left = left_running(started)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        for p in children:
-            if _alive(p):
-                os.kill(p, signal.SIGKILL)
+        reap(proc, started)
     text = log.read_text()
     assert proc.returncode == 128 + signal.SIGTERM, text[-2000:]
     assert not left, f"left running after SIGTERM: {left}"

@@ -10,24 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def _children(pid: int) -> set[int]:
-    found = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
-        except (OSError, ValueError):
-            continue
-        if int(ppid) == pid and state != "Z":
-            found.add(int(stat.parent.name))
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+from procs import children, left_running, reap  # tests/e2e helper
 
 
 def test_sigterm_stops_the_training_it_started_with_its_checkpoint(tmp_path: Path) -> None:
@@ -44,18 +27,15 @@ def test_sigterm_stops_the_training_it_started_with_its_checkpoint(tmp_path: Pat
             assert proc.poll() is None, err_log.read_text()[-2000:]
             assert time.monotonic() < end, "no PPO update logged in 240 s"
             time.sleep(0.5)
-        trainer = _children(proc.pid)
+        trainer = children(proc.pid)
         assert len(trainer) == 1
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=180)
+        left = left_running(trainer)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        for pid in trainer:
-            if _alive(pid):
-                subprocess.run(["kill", "-9", str(pid)], check=False)
+        reap(proc, trainer)
     text = err_log.read_text()
     assert proc.returncode == 128 + signal.SIGTERM, text[-2000:]
-    assert not [p for p in trainer if _alive(p)], "the trainer was left running"
+    assert not left, f"the trainer was left running: {left}"
     assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "done.json").exists()
     assert "rerun the same command to resume" in text and "Traceback" not in text
