@@ -92,10 +92,15 @@ class _Finishing:
         return {"steps": self.steps, "p_action_mean": self.p_action / self.steps, "taken": self.taken / self.steps}
 
 
+def _named_by(obj: Any, subgoal: Subgoal) -> bool:
+    """`obj` (a grid cell's WorldObj, or None) is of the type and colour the subgoal names."""
+    ref = subgoal.object
+    return obj is not None and obj.type == ref.type and ref.color in (None, obj.color)
+
+
 def _faces(env: gym.Env, subgoal: Subgoal) -> bool:
     u = base_env(env)
-    front, ref = u.grid.get(*u.front_pos), subgoal.object
-    return front is not None and front.type == ref.type and ref.color in (None, front.color)
+    return _named_by(u.grid.get(*u.front_pos), subgoal)
 
 
 @dataclass
@@ -183,8 +188,7 @@ def subgoal_object_state(env: gym.Env, subgoal: Subgoal | None) -> tuple[int, bo
     `subgoal` names; None when it names none there (carried, or no such object)."""
     if subgoal is None:
         return None
-    ref = subgoal.object
-    found = _objects_by_distance(env, lambda c: c.type == ref.type and (ref.color is None or c.color == ref.color))
+    found = _objects_by_distance(env, lambda c: _named_by(c, subgoal))
     if not found:
         return None
     view = current_view(base_env(env))
