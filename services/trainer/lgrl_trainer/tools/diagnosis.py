@@ -30,6 +30,7 @@ from pathlib import Path
 from lgrl_trainer.rl.config import ENV_ALIASES
 from lgrl_trainer.runs.run_log import read_rows
 from lgrl_trainer.tools.experiments.convergence import frames_to_success
+from lgrl_trainer.tools.stopping import unwind_on_sigterm
 
 RUNS = Path("runs/diagnosis")
 RESULTS = Path("results/keycorridor")
@@ -267,14 +268,10 @@ def run_job(job: Job) -> str:
     return f"{job.key}: done in {time.time() - t0:.0f} s"
 
 
-def _raise_on_sigterm(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)
-
-
 def run_all(jobs: list[Job], parallel: int) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    signal.signal(signal.SIGTERM, _raise_on_sigterm)  # unwinds as Ctrl-C does, into the stop below
+    unwind_on_sigterm("stopping the running commands")  # into the stop below
     pool = ThreadPoolExecutor(parallel)
     try:
         for line in pool.map(run_job, jobs):

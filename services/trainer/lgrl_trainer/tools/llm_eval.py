@@ -33,7 +33,6 @@ import argparse
 import contextlib
 import json
 import logging
-import signal
 import statistics
 import sys
 import time
@@ -46,6 +45,7 @@ import httpx
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 from lgrl_trainer.planning.planner_process import PlannerProcess
+from lgrl_trainer.tools.stopping import unwind_on_sigterm
 from lgrl_trainer.tools.llm_units import (  # noqa: F401  (decision_stats, percentile: this module's API too)
     CHUNK_EPISODES, FIRST_ANSWER_UNUSABLE, Unit, decision_stats, model_attempt, percentile, read_json,
 )
@@ -419,18 +419,6 @@ def run_tables(args: argparse.Namespace) -> int:
     return 0
 
 
-def _unwind_on_sigterm() -> None:
-    """SIGTERM unwinds as Ctrl-C does, so that the `with` blocks stop what they started: the
-    llama.cpp server (in a session of its own, which no signal to this process reaches), the
-    planner and the evaluation in flight. Python's default would exit at once and leave all three
-    running. A chunk cut off is run again on the next start."""
-    def stop(signum: int, frame: Any) -> None:
-        log.warning("SIGTERM: stopping the servers and the evaluation this run started; rerun the same command to go on")
-        raise SystemExit(128 + signum)
-
-    signal.signal(signal.SIGTERM, stop)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -438,7 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     if checkpoint is not None and not (checkpoint / "checkpoint.pt").exists():  # before any server starts
         parser.error(f"--checkpoint {checkpoint}: not a trained run directory (no checkpoint.pt)")
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    _unwind_on_sigterm()
+    # the `with` blocks then stop the llama.cpp server (in a session of its own, which no signal to
+    # this process reaches), the planner and the evaluation in flight; a chunk cut off runs again
+    unwind_on_sigterm("stopping the servers and the evaluation this run started; rerun the same command to go on")
     return int(args._run(args) or 0)
 
 
