@@ -186,6 +186,12 @@ class SubgoalTracker:
         return self._held
 
     @property
+    def backing_off(self) -> bool:
+        """The planner's last answer at a boundary was an error, and it is not asked again until
+        the wait `plan_failed` set has passed."""
+        return self._retry_at is not None
+
+    @property
     def done(self) -> bool:
         """The episode ended (or none began): reset before the next step."""
         return self._done

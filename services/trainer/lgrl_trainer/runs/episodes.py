@@ -14,7 +14,8 @@ purple door" while the agent faces another purple door it just walked through) i
 without a completion check, and the planner is asked again after the step.
 
 A subgoal the agent reports it cannot do (`agent.stuck`, e.g. a search with nothing left to
-explore) is a boundary as well: the planner is asked again, at most once per step.
+explore) is a boundary as well: the planner is asked again, at most once per step, and not while
+it is backing off after an error (`SubgoalTracker.plan_failed`: 4, 8, 16, ... steps).
 
 `episode_steps` is the episode with the planner left out: it yields each PlanRequest too and is
 sent the answer, so a caller can keep many episodes going while a slow planner answers
@@ -109,9 +110,12 @@ def episode_steps(
         if tracker.needs_plan:
             current, plan = yield from asker.ask(env)
         action = yield obs, current, plan
-        if getattr(agent, "stuck", False) and current is not None and not asked_again and not tracker.held:
+        stuck = getattr(agent, "stuck", False) and current is not None and not asked_again and not tracker.held
+        if stuck and not tracker.backing_off:
             # The agent sees no way to do this subgoal (a search with nothing left to explore,
-            # a target walled off): the subgoal has failed, which is a boundary too.
+            # a target walled off): the subgoal has failed, which is a boundary too. Not while
+            # the planner's last answer was an error: it waits its turn (plan_failed), or a
+            # planner that cannot answer would be asked at every step the agent stays stuck.
             tracker.needs_plan = True
             asked_again = True
             continue
