@@ -189,3 +189,20 @@ def test_bad_curriculum_settings_refuse_the_run_and_write_nothing(tmp_path: Path
                          capture_output=True, timeout=120)
     assert out.returncode == 2 and b"curriculum" in out.stderr and b"Traceback" not in out.stderr
     assert not (run_dir / "run.json").exists()
+
+
+def test_a_linear_lr_schedule_is_saved_and_goes_on_after_resume(tmp_path: Path) -> None:
+    """The lr is a function of the frames done and the budget, so a resumed run goes on where the
+    stopped one was: the checkpoint holds the last update's lr, and run.json the schedule."""
+    run_dir = tmp_path / "run"
+    args = ["--env", "DoorKey5x5", "--lr", "1e-3", "--lr-schedule", "linear", "--run-dir", str(run_dir)]
+    for frames, resume in ((512, []), (1024, ["--resume"])):
+        done = subprocess.run(TRAIN + args + ["--frames", str(frames), *resume], capture_output=True, timeout=240)
+        assert done.returncode == 0, done.stderr.decode()[-2000:]
+        saved = load_checkpoint(run_dir)
+        assert saved["state"].frames == frames
+        # the last update began with frames - 256 done, of a budget of `frames`
+        assert saved["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * (1 - (frames - 256) / frames), abs=1e-15)
+    from lgrl_trainer.runs.checkpoint import read_run_file
+
+    assert read_run_file(run_dir)["settings"]["ppo"]["lr_schedule"] == "linear"

@@ -159,3 +159,18 @@ def test_ppo_terms_skip_distill_only_frames_and_are_ppo_on_the_others(entropy_co
     plain = next(buf.minibatches(4, 128, 1, 0.99, 0.95, torch.Generator().manual_seed(0), entropy_coef))
     with torch.no_grad():
         assert torch.allclose(ppo.loss(ones)[0], ppo.loss(plain)[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("schedule, expected", [("constant", [1e-3, 1e-3, 1e-3, 1e-3]), ("linear", [1e-3, 7.5e-4, 2.5e-4, 0.0])])
+def test_the_lr_schedule_is_a_function_of_the_frames_done(schedule: str, expected: list[float]) -> None:
+    cfg = TrainConfig(envs=["MiniGrid-DoorKey-5x5-v0"], ppo=PPOConfig(lr=1e-3, lr_schedule=schedule))
+    ppo = PPO(build_model(cfg), cfg.ppo)
+    got = [ppo.lr_at(f, 4000) for f in (0, 1000, 3000, 5000)]
+    assert got == pytest.approx(expected, abs=1e-15)
+    ppo.set_lr(got[1])
+    assert [g["lr"] for g in ppo.optimizer.param_groups] == [got[1]]
+
+
+def test_an_unknown_lr_schedule_is_refused() -> None:
+    with pytest.raises(ValueError, match="--lr-schedule must be one of constant, linear, got 'cosine'"):
+        TrainConfig(ppo=PPOConfig(lr_schedule="cosine"))

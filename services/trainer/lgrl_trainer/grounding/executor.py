@@ -435,3 +435,55 @@ def shortest_first_actions(env, ref: ObjectRef) -> frozenset[int] | None:
     if front is not None and grid.kind[front] == FREE:
         successors[FORWARD] = (front % grid.width, front // grid.width, d)
     return frozenset(a for a, s in successors.items() if cost(s) == now - 1)
+
+
+# What stepping into a cell costs on the way to an object, for facing_costs: a door is opened
+# first (toggle, forward), an object in the way is picked up and put aside (about three actions).
+_ENTER_COST = {"door": 2, "key": 3, "ball": 3, "box": 3}
+_NO_ENTRY = ("wall", "lava")
+_STEPS = [(int(dx), int(dy)) for dx, dy in DIR_TO_VEC]
+
+
+def facing_costs(env, ref: ObjectRef, verb: str = "go_to") -> dict[tuple[int, int, int], int] | None:
+    """For every (x, y, direction) on the whole grid, the fewest actions to stand facing an
+    object that fits `ref` (0 when facing one): turns and steps cost 1, stepping into a door 2,
+    into a key, ball or box 3 (it has to be moved), walls and lava never. None when no object
+    fits. One search backwards from the facing states answers every start at once, so a caller
+    can look the agent up after each step until the grid changes."""
+    u = base_env(env)
+    w, h = u.width, u.height
+    cells = u.grid.grid
+    targets = {i for i, obj in enumerate(cells) if _fits(obj, ref, None)
+               and not (verb == "open" and obj.type == "door" and obj.is_open)
+               and not (verb == "close" and obj.type == "door" and not obj.is_open)}
+    if not targets:
+        return None
+    enter = [None if obj is not None and obj.type in _NO_ENTRY
+             else 1 if obj is None or obj.can_overlap() or (obj.type == "door" and obj.is_open)
+             else _ENTER_COST.get(obj.type, 3) for obj in cells]
+    cost: dict[tuple[int, int, int], int] = {}
+    heap: list[tuple[int, tuple[int, int, int]]] = []
+    for i in range(w * h):
+        if enter[i] is None:
+            continue
+        x, y = i % w, i // w
+        for d, (dx, dy) in enumerate(_STEPS):
+            fx, fy = x + dx, y + dy
+            if 0 <= fx < w and 0 <= fy < h and fy * w + fx in targets:
+                cost[(x, y, d)] = 0
+                heap.append((0, (x, y, d)))
+    while heap:
+        c, (x, y, d) = heapq.heappop(heap)
+        if c > cost[(x, y, d)]:
+            continue
+        # the states one action before this one: turned the other way, or one step behind it
+        before = [((x, y, (d + 1) % 4), 1), ((x, y, (d - 1) % 4), 1)]
+        dx, dy = _STEPS[d]
+        bx, by = x - dx, y - dy
+        if 0 <= bx < w and 0 <= by < h and enter[by * w + bx] is not None:
+            before.append(((bx, by, d), enter[y * w + x]))
+        for s, step in before:
+            if c + step < cost.get(s, 1 << 30):
+                cost[s] = c + step
+                heapq.heappush(heap, (c + step, s))
+    return cost

@@ -43,11 +43,17 @@ class RewardConfig:
     """R_m: the mission term's value for an instant success."""
     subgoal_weight: float = 0.5
     """R_t: each subgoal term's value for an instant completion, before the 1/n share."""
+    distance_shaping: float = 0.0
+    """coef of the potential-based term for each action's progress towards the subgoal's object
+    (lgrl_trainer.grounding.shaping); 0, the paper's reward, leaves it out."""
+    gamma: float = 0.99
+    """the discount the shaping term is built for: the PPO gamma of the run."""
 
     def __post_init__(self) -> None:
-        if self.mission_weight < 0 or self.subgoal_weight < 0:
+        if self.mission_weight < 0 or self.subgoal_weight < 0 or self.distance_shaping < 0:
             raise ValueError(
-                f"reward weights must be >= 0, got R_m={self.mission_weight}, R_t={self.subgoal_weight}"
+                f"reward weights must be >= 0, got R_m={self.mission_weight}, R_t={self.subgoal_weight}, "
+                f"distance shaping {self.distance_shaping}"
             )
 
 

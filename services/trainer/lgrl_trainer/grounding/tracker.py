@@ -48,6 +48,7 @@ from lgrl_trainer.grounding.completion import CompletionCheck
 from lgrl_trainer.grounding.locations import StartLocations, mentions_location
 from lgrl_trainer.grounding.missions import mission_supported
 from lgrl_trainer.grounding.rewards import REWARD_MODES, RewardConfig, RewardMode, mission_reward, subgoal_reward
+from lgrl_trainer.grounding.shaping import DistanceShaping
 from lgrl_trainer.grounding.world import Observability, SeenMap, base_env, world_state
 
 
@@ -104,6 +105,7 @@ class SubgoalTracker:
         self.planning = planning
         self.env_id = env_id
         self._lgrl = reward_mode == "lgrl"
+        self._shaping = DistanceShaping(reward_cfg.distance_shaping, reward_cfg.gamma) if self._lgrl and reward_cfg.distance_shaping > 0 else None
         self._partial = observability == "partial"
         self._env = None
         self._seen = SeenMap()
@@ -163,6 +165,8 @@ class SubgoalTracker:
         located = self.planning and mentions_location(self._mission)
         self._start = AgentPose(pos=(int(env_u.agent_pos[0]), int(env_u.agent_pos[1])), dir=DIRECTIONS[env_u.agent_dir]) if located else None
         self.locations.reset(env_u, needed=located)
+        if self._shaping is not None:
+            self._shaping.reset()
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -214,6 +218,12 @@ class SubgoalTracker:
         Raises ValueError for a plan that does not start with `subgoal` or a subgoal that cannot
         be completed (see CompletionCheck); the tracker is then unchanged.
         """
+        try:
+            return self._set_plan(subgoal, plan)
+        finally:
+            self._sync_shaping()
+
+    def _set_plan(self, subgoal: Subgoal, plan: Sequence[Subgoal] | None = None) -> bool:
         if not self.needs_plan:
             raise RuntimeError(
                 "set_plan called while no plan is needed (a subgoal is in progress, the episode ended, "
@@ -257,6 +267,7 @@ class SubgoalTracker:
         except ValueError:  # an unusable answer: keep going with the provisional subgoal
             self._check, self._plan, self.needs_plan = provisional, plan_before, False
             self.planner_calls += 1
+            self._sync_shaping()
             raise
 
     def plan_failed(self) -> int:
@@ -304,6 +315,9 @@ class SubgoalTracker:
             i, n = self._deferred
             reward += subgoal_reward(i, n, t_used, env_u.max_steps, self.reward_cfg)
             self._deferred = None
+        if self._shaping is not None:
+            reward += self._shaping.step(env_u, bool(terminated))
+            self._sync_shaping()
         if self._retry_at is not None and t_used >= self._retry_at and completed is None:
             self._retry_at = None
             self.needs_plan = self.planning
@@ -356,6 +370,11 @@ class SubgoalTracker:
         self._check = None
         self.needs_plan = self.planning and self.subgoals_done < self.max_subgoals
         return share
+
+    def _sync_shaping(self) -> None:
+        """Tell the shaping term which subgoal is now in force, in the state the agent acts in."""
+        if self._shaping is not None and self._shaping.subgoal != self.subgoal:
+            self._shaping.set_subgoal(self._env, self.subgoal)
 
     @staticmethod
     def _holds(check: CompletionCheck, env, image: np.ndarray) -> bool:

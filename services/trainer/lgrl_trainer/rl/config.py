@@ -77,6 +77,7 @@ def check_curriculum_numbers(threshold: float, window: int, stage_frames: int) -
         raise ValueError(f"curriculum stage frames must be >= 0 (0: no budget per stage), got {stage_frames}")
 
 
+LR_SCHEDULES = ("constant", "linear")
 REHEARSAL_WEIGHTINGS = ("even", "deficit")
 REHEARSAL_CLOSED = ("none", "distill")
 
@@ -138,6 +139,9 @@ class PPOConfig:
     """PPO with GAE; the paper's values as defaults."""
 
     lr: float = 1e-4
+    lr_schedule: str = "constant"
+    """"constant" (the paper's), or "linear": lr (1 - frames / frame budget), down to 0 at the
+    budget (CleanRL's anneal_lr). PPO.lr_at gives the value."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2
@@ -205,6 +209,10 @@ class TrainConfig:
     approach_subgoals: bool = False
     """the rule planner's "go to X" before each "pick up X" the agent does not face (the planner
     service's LGRL_PLANNER_RULE_APPROACH_SUBGOALS must match it)."""
+    distance_shaping: float = 0.0
+    """coef of the LGRL reward's potential-based term for each action's progress towards the
+    subgoal's object, gamma * Phi(s') - Phi(s) with Phi = -coef * (actions left to face it);
+    0 (the paper's reward) leaves it out. lgrl_trainer.grounding.shaping."""
     frames: int = 300_000
     num_envs: int = 64
     """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""
@@ -272,6 +280,11 @@ class TrainConfig:
         if self.curriculum_distill < 0 or (self.curriculum_distill and not self.curriculum_rehearsal):
             raise ValueError(f"--curriculum-distill must be >= 0 and needs a --curriculum-rehearsal share (the teachers "
                              f"act on rehearsal episodes); got {self.curriculum_distill:g} with share {self.curriculum_rehearsal:g}")
+        if self.ppo.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.ppo.lr_schedule!r}")
+        if self.distance_shaping < 0 or (self.distance_shaping and not uses_lgrl_reward(self.method)):
+            raise ValueError(f"--distance-shaping must be >= 0, and it shapes the LGRL reward: methods lgrl and "
+                             f"no-guidance only; got {self.distance_shaping:g} with method {self.method}")
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

@@ -49,6 +49,16 @@ class PPO:
         self.generator = torch.Generator().manual_seed(0)
         self._params = [p for p in model.parameters() if p.requires_grad]
 
+    def lr_at(self, frames: int, budget: int) -> float:
+        """The learning rate for an update that starts after `frames` of a `budget`."""
+        if self.cfg.lr_schedule == "linear":
+            return self.cfg.lr * max(0.0, 1.0 - frames / budget)
+        return self.cfg.lr
+
+    def set_lr(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         logits, values = self.model.forward_sequence(batch.obs, batch.memory, batch.masks)
         return self.loss_from_outputs(batch, logits, values)

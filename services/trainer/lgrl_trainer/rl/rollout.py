@@ -25,6 +25,7 @@ import torch
 import torch.multiprocessing as mp
 
 from lgrl_planner.backends.rule import DEFAULT_RULES, RuleOptions
+from lgrl_trainer.grounding.rewards import RewardConfig
 from lgrl_trainer.planning.interface import Planner
 from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_trainer.rl.model import ACModel, Obs
@@ -72,6 +73,8 @@ class CollectorSpec:
     text_layout: TextLayout
     gamma: float
     planner: PlannerSpec | None
+    distance_shaping: float = 0.0
+    """TrainConfig.distance_shaping: the LGRL reward's shaping coefficient (0: the paper's reward)."""
 
 
 @dataclass
@@ -134,6 +137,7 @@ class Collector:
         self.slots = EnvSlots(
             list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_layout, self.planner, run_id,
             async_planning=asynchronous, planner_factory=planner.build if asynchronous else None,
+            reward_cfg=RewardConfig(distance_shaping=self.spec.distance_shaping, gamma=self.spec.gamma),
         )
         self._seed += 1
         self._epoch += 1

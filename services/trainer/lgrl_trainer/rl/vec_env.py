@@ -24,7 +24,7 @@ import numpy as np
 from lgrl_shared.schemas import NO_PLAN_ERROR, PlanError, PlanRequest, PlanResponse
 
 from lgrl_trainer.grounding.observation import install_fast_obs
-from lgrl_trainer.grounding.rewards import reward_mode_for
+from lgrl_trainer.grounding.rewards import RewardConfig, reward_mode_for
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.interface import Planner
 from lgrl_trainer.rl.config import policy_sees_subgoal, uses_subgoals
@@ -132,6 +132,8 @@ class EnvSlots:
     """plan off the critical path (lgrl_trainer.rl.slot_planning); needs `planner_factory`."""
     planner_factory: Callable[[], Planner] | None = None
     """builds one planner per PlanPipe worker thread (asynchronous planning)."""
+    reward_cfg: RewardConfig = field(default_factory=RewardConfig)
+    """the LGRL reward's weights and distance shaping (methods lgrl, no-guidance)."""
 
     def __post_init__(self) -> None:
         asynchronous = self.async_planning is not None and self.planner_factory is not None
@@ -169,7 +171,8 @@ class EnvSlots:
             self._async = SlotPlanner(self, pipe, self.async_planning)
 
     def _new_tracker(self, i: int) -> SubgoalTracker:
-        return SubgoalTracker(reward_mode=reward_mode_for(self.method), observability=self.observability, env_id=self.env_ids[i])
+        return SubgoalTracker(reward_mode=reward_mode_for(self.method), observability=self.observability,
+                              reward_cfg=self.reward_cfg, env_id=self.env_ids[i])
 
     def _new_episode_no(self, i: int) -> int:
         self._episodes_begun[i] += 1

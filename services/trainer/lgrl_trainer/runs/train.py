@@ -239,7 +239,8 @@ class Trainer:
             else:
                 log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, %s)", cfg.method, rules)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.
-        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner)
+        spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner,
+                             cfg.distance_shaping)
         shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)
         if cfg.concurrent:
             self.buffers = [RolloutBuffer(*shape, shared=True) for _ in range(2)]
@@ -328,6 +329,7 @@ class Trainer:
                 start(1 - cur, env_ids)
             t0 = time.perf_counter()
             teacher = self.teachers.targets(self.buffers[cur], played[cur]) if self.teachers is not None else None
+            self.ppo.set_lr(self.ppo.lr_at(state.frames, cfg.frames))  # a resumed run computes the same value
             upd = self.ppo.update(self.buffers[cur], self._entropy_coefs(played[cur]), teacher, ppo_weights[cur])
             update_s = time.perf_counter() - t0
             state.update += 1

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from lgrl_planner.backends.rule import DOOR_SUBGOALS
-from lgrl_trainer.rl.config import METHODS, REHEARSAL_CLOSED, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
+from lgrl_trainer.rl.config import LR_SCHEDULES, METHODS, REHEARSAL_CLOSED, REHEARSAL_WEIGHTINGS, ModelConfig, PPOConfig, TrainConfig
 from lgrl_trainer.rl.model import TEXT_FUSIONS
 from lgrl_trainer.rl.text_layout import LEGACY_TEXT_LAYOUT, TEXT_LAYOUTS
 from lgrl_trainer.runs.curriculum import MIN_EPISODES_TO_WEIGH, REWEIGH_EVERY_UPDATES
@@ -71,6 +71,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--approach-subgoals", action=argparse.BooleanOptionalAction, default=d.approach_subgoals,
                    help="\"go to X\" before each \"pick up X\" the agent does not face (default off); a planner "
                         "service must be started with the same LGRL_PLANNER_RULE_APPROACH_SUBGOALS")
+    p.add_argument("--distance-shaping", type=float, default=d.distance_shaping, metavar="COEF",
+                   help="add a potential-based term to the LGRL reward that pays each action's progress towards "
+                        "the subgoal's object, COEF per action saved (default 0: the paper's reward; lgrl and "
+                        "no-guidance only)")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
     p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
@@ -108,6 +112,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for name in ("epochs", "batch_size", "recurrence"):
         g.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(dp, name))
     g.add_argument("--norm-adv", action=argparse.BooleanOptionalAction, default=dp.norm_adv)
+    g.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=dp.lr_schedule,
+                   help="constant (default, the paper's) or linear: from --lr down to 0 at the --frames budget")
     g.add_argument("--entropy-coef-env", type=_env_floats, default={}, metavar="ENV=COEF[,ENV=COEF]",
                    help="entropy coefficient of one env's samples in place of --entropy-coef, e.g. GoToDoor=0.001")
     g = p.add_argument_group("model sizes")
@@ -139,6 +145,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         subgoals=args.subgoals,
         door_subgoals=args.door_subgoals,
         approach_subgoals=args.approach_subgoals,
+        distance_shaping=args.distance_shaping,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
         num_envs=args.num_envs,
         rollout_len=args.rollout_len,
