@@ -67,8 +67,12 @@ stores:
 demo: install
 	$(BIN)/python -m lgrl_trainer.demo
 
+# Two pytest workers, one module each at a time (module fixtures such as the Ray cluster and the
+# llama.cpp server start once): the suite is mostly subprocesses, so on 2 cores it takes about
+# 12 minutes instead of 18. PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= 2
 test: install browser stores llm
-	$(BIN)/pytest -q tests
+	$(BIN)/pytest -q tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile)
 
 bench: bench-planner bench-trainer
 
