@@ -53,6 +53,7 @@ def test_door_subgoals_over_http_match_in_process(tmp_path: Path, approach: bool
         )
         with httpx.Client(base_url=planner.url, timeout=30.0) as client:
             traces = all_traces(client, "eval-full")
+            assert client.get("/readyz").json()["rules"] == {"door_subgoals": "all", "approach_subgoals": approach}
     for default, local, remote in zip(rows["default"], rows["local"], rows["http"]):
         assert {k: remote[k] for k in TABLE} == {k: local[k] for k in TABLE}, local["env"]
         assert local["success_rate"] == default["success_rate"] == 1.0
@@ -79,3 +80,20 @@ def test_door_subgoals_setting_is_checked_at_start(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="rule_door_subgoals"):
         with running_planner(tmp_path, env={"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "some"}):
             pass
+
+
+def test_eval_warns_only_when_the_services_rule_settings_differ_from_its_own(tmp_path: Path) -> None:
+    """The service plans with its own rule settings, which /readyz reports; eval compares them
+    with the subgoals it asks for and says which settings differ, and nothing when they match."""
+    out = tmp_path / "e.json"
+    one = ["--episodes", "1"]
+    with running_planner(tmp_path, env={"LGRL_PLANNER_RULE_DOOR_SUBGOALS": "all"}) as planner:
+        same = subprocess.run(eval_command(out, "--planner-url", planner.url, "--door-subgoals", "all", *one),
+                              capture_output=True, text=True, timeout=300)
+        other = subprocess.run(eval_command(out, "--planner-url", planner.url, "--approach-subgoals", *one),
+                               capture_output=True, text=True, timeout=300)
+    assert same.returncode == 0 and other.returncode == 0, same.stderr[-2000:] + other.stderr[-2000:]
+    assert "rule settings" not in same.stderr and "plans with" not in same.stderr, same.stderr
+    assert (f"planner at {planner.url}: the service plans with LGRL_PLANNER_RULE_DOOR_SUBGOALS=all "
+            "LGRL_PLANNER_RULE_APPROACH_SUBGOALS=false; these subgoals need LGRL_PLANNER_RULE_DOOR_SUBGOALS=goal "
+            "LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true") in other.stderr, other.stderr

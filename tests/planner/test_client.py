@@ -12,7 +12,13 @@ import pytest
 
 from lgrl_shared.schemas import PlanError, PlanRequest, PlanResponse
 
-from lgrl_trainer.planning.planner_client import HttpPlanner, PlannerRequestError, PlannerUnavailable, parse_planner_urls
+from lgrl_trainer.planning.planner_client import (
+    HttpPlanner,
+    PlannerRequestError,
+    PlannerUnavailable,
+    parse_planner_urls,
+    rule_settings_differ,
+)
 
 
 def requests_for(worlds, body, n: int, *, run_id: str = "run-c") -> list[PlanRequest]:
@@ -226,3 +232,15 @@ def _read_response(conn: socket.socket) -> bytes:
         assert chunk, "the server closed the connection"
         rest += chunk
     return head
+
+
+@pytest.mark.parametrize("health, expected", [
+    ({"status": "ready", "rules": {"door_subgoals": "all", "approach_subgoals": True}}, None),
+    ({"status": "ready", "rules": {"door_subgoals": "goal", "approach_subgoals": True}},
+     "the service plans with LGRL_PLANNER_RULE_DOOR_SUBGOALS=goal LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true; "
+     "these subgoals need LGRL_PLANNER_RULE_DOOR_SUBGOALS=all LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true"),
+    ({"status": "ready"}, "the service does not say which rule settings it plans with; these subgoals need "
+     "LGRL_PLANNER_RULE_DOOR_SUBGOALS=all LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true"),
+])
+def test_rule_settings_differ_names_what_the_service_needs(health: dict, expected: str | None) -> None:
+    assert rule_settings_differ(health, "all", True) == expected

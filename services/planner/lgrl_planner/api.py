@@ -197,7 +197,9 @@ async def readyz(service: ServiceDep) -> JSONResponse:
     reasons = [r for r in (cache, traces) if r]
     if reasons:
         return JSONResponse({"status": "not ready", "reasons": reasons, "checks": checks}, status_code=503)
-    return JSONResponse({"status": "ready", "backend": service.settings.backend, "checks": checks})
+    rules = service.settings.rule_options()  # what a trainer's or eval's own rule settings must match
+    return JSONResponse({"status": "ready", "backend": service.settings.backend, "checks": checks,
+                         "rules": {"door_subgoals": rules.door_subgoals, "approach_subgoals": rules.approach}})
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response, responses=_ERRORS)

@@ -33,6 +33,21 @@ log = logging.getLogger(__name__)
 DEFAULT_MAX_BATCH = 1024  # lgrl_shared.schemas.BatchPlanRequest's bound
 
 
+def rule_settings_differ(health: dict[str, Any], door_subgoals: str, approach: bool) -> str | None:
+    """What a planner service's rule settings (its /readyz answer, HttpPlanner.health) lack for
+    subgoals planned with `door_subgoals` and `approach`: None when they are the same, else a
+    message that names the settings the service needs."""
+    need = f"LGRL_PLANNER_RULE_DOOR_SUBGOALS={door_subgoals} LGRL_PLANNER_RULE_APPROACH_SUBGOALS={str(approach).lower()}"
+    rules = health.get("rules")
+    if not isinstance(rules, dict):
+        return f"the service does not say which rule settings it plans with; these subgoals need {need}"
+    if (rules.get("door_subgoals"), rules.get("approach_subgoals")) == (door_subgoals, approach):
+        return None
+    has = (f"LGRL_PLANNER_RULE_DOOR_SUBGOALS={rules.get('door_subgoals')} "
+           f"LGRL_PLANNER_RULE_APPROACH_SUBGOALS={str(rules.get('approach_subgoals')).lower()}")
+    return f"the service plans with {has}; these subgoals need {need}"
+
+
 class PlannerUnavailable(RuntimeError):
     """The planner service stayed unreachable past the outage deadline."""
 
@@ -221,3 +236,16 @@ class HttpPlanner:
         if response.status_code >= 500:
             raise _Outage(f"HTTP {response.status_code}: {response.text[:200]}")
         return response
+
+
+def warn_if_service_rules_differ(url: str, door_subgoals: str, approach: bool, whose: str) -> None:
+    """Log a warning when the planner service at `url` plans with other rule settings than the
+    subgoals `whose` settings name (the service's own settings decide what it answers). Says
+    nothing when they match or when the service cannot be reached (the run reports that)."""
+    with HttpPlanner(url) as planner:
+        health = planner.health()
+    if health.get("status") == "unreachable":
+        return
+    differ = rule_settings_differ(health, door_subgoals, approach)
+    if differ:
+        log.warning("planner at %s: %s (%s)", url, differ, whose)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from lgrl_planner.backends.rule import RuleOptions
+from lgrl_trainer.planning.planner_client import warn_if_service_rules_differ
 from lgrl_trainer.rl.buffer import RolloutBuffer
 from lgrl_trainer.rl.config import TrainConfig, uses_subgoals
 from lgrl_trainer.rl.distill import StageTeachers
@@ -236,6 +237,8 @@ class Trainer:
             planner = PlannerSpec(cfg.planner_url, self.run_id, cfg.planner_deadline_s, asynchronous, rules)
             if cfg.planner_url:
                 log.info("subgoals from the planner service at %s (run_id %s)", cfg.planner_url, self.run_id)
+                warn_if_service_rules_differ(cfg.planner_url, cfg.door_subgoals, cfg.approach_subgoals,
+                                             "this run's --door-subgoals / --approach-subgoals")
             else:
                 log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, %s)", cfg.method, rules)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.

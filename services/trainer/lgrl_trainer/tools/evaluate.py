@@ -52,6 +52,7 @@ from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.async_planning import PlanPipe
 from lgrl_trainer.planning.interface import Planner
 from lgrl_trainer.planning.local_planner import run_rule_options
+from lgrl_trainer.planning.planner_client import warn_if_service_rules_differ
 from lgrl_trainer.runs.episodes import ActionRequest, Agent, EpisodeResult, episode_steps, run_episode
 from lgrl_trainer.runs.progress import ProgressBar, add_progress_argument, wanted
 from lgrl_trainer.runs.usage import UsageError, check_env_ids, check_plannable, check_run_dir
@@ -389,12 +390,9 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
     args.door_subgoals = args.door_subgoals or DEFAULT_RULES.door_subgoals
     args.approach_subgoals = bool(args.approach_subgoals)
     args.rules = RuleOptions(door_subgoals=args.door_subgoals, approach=args.approach_subgoals)
-    if args.planner_url and args.rules != DEFAULT_RULES:
-        # The service plans with its own settings; say which ones give these subgoals.
-        log.warning("the service at %s plans with its own rule settings: for these subgoals (the agent's, or "
-                    "--door-subgoals / --approach-subgoals) it must run with LGRL_PLANNER_RULE_DOOR_SUBGOALS=%s "
-                    "LGRL_PLANNER_RULE_APPROACH_SUBGOALS=%s", args.planner_url, args.rules.door_subgoals,
-                    str(args.rules.approach).lower())
+    if args.planner_url:
+        warn_if_service_rules_differ(args.planner_url, args.rules.door_subgoals, args.rules.approach,
+                                     "the agent's, or --door-subgoals / --approach-subgoals")
     return env_ids, lanes
 
 
