@@ -161,6 +161,35 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr5-fine-distill1-closed", "distillation", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--curriculum-rehearsal-closed", "distill",
        evals=CURRICULUM_5_EVALS),
+    # Every agent so far walks softly: a third of its steps towards an object it sees are off
+    # every shortest way, on the stages it trained on and off them ("Closing in on what it sees").
+    # The subgoal reward pays a walk only at its end; distance shaping pays each step of it
+    # (lgrl_trainer.grounding.shaping), on the GoToObject specialist.
+    _d("gotoobject-lgrl-film-ent0.001-shape0.01", "shaping", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--distance-shaping", "0.01",
+       evals=("GoToObject", "GoToObj")),
+    _d("gotoobject-lgrl-film-ent0.001-shape0.05", "shaping", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--distance-shaping", "0.05",
+       evals=("GoToObject", "GoToObj")),
+    # Neither coefficient sharpened the walk. The lr has stayed constant in every run so far:
+    # the same specialist with its lr annealed to 0 over the budget (CleanRL's anneal_lr).
+    _d("gotoobject-lgrl-film-ent0.001-lrlinear", "lr-schedule", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--lr-schedule", "linear", "--text-fusion", "film", "--entropy-coef", "0.001",
+       evals=("GoToObject", "GoToObj")),
+    # What a wasted step costs the return: about (1 - gamma) of it. At the paper's 0.99 a detour of a
+    # few steps is worth under 1% against the noise of the episode's outcome; at 0.95 and 0.9,
+    # five and ten times more.
+    _d("gotoobject-lgrl-film-ent0.001-gamma0.95", "gamma", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--gamma", "0.95", "--text-fusion", "film", "--entropy-coef", "0.001",
+       evals=("GoToObject", "GoToObj")),
+    _d("gotoobject-lgrl-film-ent0.001-gamma0.9", "gamma", 500_000, "--env", "GoToObject", "--method", "lgrl",
+       "--lr", "1e-3", "--gamma", "0.9", "--text-fusion", "film", "--entropy-coef", "0.001",
+       evals=("GoToObject", "GoToObj")),
+    # gamma 0.95 made the specialist's walk shorter and its learning faster: the teachers protocol
+    # with it (its subgoals, a door or an approach every few steps, bridge KeyCorridor's length).
+    _d("curr5-fine-distill1-gamma0.95", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--gamma", "0.95",
+       evals=CURRICULUM_5_EVALS),
 )
 
 
