@@ -71,6 +71,16 @@ def _d(name: str, question: str, frames: int, *args: str, evals: tuple[str, ...]
     return Diagnostic(name, question, tuple(args), frames, evals, seeds)
 
 
+# The GoToObject specialist of the entropy question (gotoobject-lgrl-film-ent0.001), the base of
+# the runs that change one thing about how it learns to walk.
+SPECIALIST_ARGS = ("--env", "GoToObject", "--method", "lgrl", "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001")
+
+
+def _specialist(suffix: str, question: str, *change: str) -> Diagnostic:
+    return _d(f"gotoobject-lgrl-film-ent0.001-{suffix}", question, 500_000, *SPECIALIST_ARGS, *change,
+              evals=("GoToObject", "GoToObj"))
+
+
 DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Learning rate: the paper's 1e-4 against rl-starter-files' 1e-3, on the first stage.
     _d("gotodoor-base-lr1e-4", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-4"),
@@ -165,26 +175,16 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # every shortest way, on the stages it trained on and off them ("Closing in on what it sees").
     # The subgoal reward pays a walk only at its end; distance shaping pays each step of it
     # (lgrl_trainer.grounding.shaping), on the GoToObject specialist.
-    _d("gotoobject-lgrl-film-ent0.001-shape0.01", "shaping", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--distance-shaping", "0.01",
-       evals=("GoToObject", "GoToObj")),
-    _d("gotoobject-lgrl-film-ent0.001-shape0.05", "shaping", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--text-fusion", "film", "--entropy-coef", "0.001", "--distance-shaping", "0.05",
-       evals=("GoToObject", "GoToObj")),
+    _specialist("shape0.01", "shaping", "--distance-shaping", "0.01"),
+    _specialist("shape0.05", "shaping", "--distance-shaping", "0.05"),
     # Neither coefficient sharpened the walk. The lr has stayed constant in every run so far:
     # the same specialist with its lr annealed to 0 over the budget (CleanRL's anneal_lr).
-    _d("gotoobject-lgrl-film-ent0.001-lrlinear", "lr-schedule", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--lr-schedule", "linear", "--text-fusion", "film", "--entropy-coef", "0.001",
-       evals=("GoToObject", "GoToObj")),
+    _specialist("lrlinear", "lr-schedule", "--lr-schedule", "linear"),
     # What a wasted step costs the return: about (1 - gamma) of it. At the paper's 0.99 a detour of a
     # few steps is worth under 1% against the noise of the episode's outcome; at 0.95 and 0.9,
     # five and ten times more.
-    _d("gotoobject-lgrl-film-ent0.001-gamma0.95", "gamma", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--gamma", "0.95", "--text-fusion", "film", "--entropy-coef", "0.001",
-       evals=("GoToObject", "GoToObj")),
-    _d("gotoobject-lgrl-film-ent0.001-gamma0.9", "gamma", 500_000, "--env", "GoToObject", "--method", "lgrl",
-       "--lr", "1e-3", "--gamma", "0.9", "--text-fusion", "film", "--entropy-coef", "0.001",
-       evals=("GoToObject", "GoToObj")),
+    _specialist("gamma0.95", "gamma", "--gamma", "0.95"),
+    _specialist("gamma0.9", "gamma", "--gamma", "0.9"),
     # gamma 0.95 made the specialist's walk shorter and its learning faster: the teachers protocol
     # with it (its subgoals, a door or an approach every few steps, bridge KeyCorridor's length).
     _d("curr5-fine-distill1-gamma0.95", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
