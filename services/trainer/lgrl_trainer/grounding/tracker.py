@@ -105,7 +105,8 @@ class SubgoalTracker:
         self.planning = planning
         self.env_id = env_id
         self._lgrl = reward_mode == "lgrl"
-        self._shaping = DistanceShaping(reward_cfg.distance_shaping, reward_cfg.gamma) if self._lgrl and reward_cfg.distance_shaping > 0 else None
+        shaped = self._lgrl and reward_cfg.distance_shaping > 0
+        self._shaping = DistanceShaping(reward_cfg.distance_shaping, reward_cfg.gamma) if shaped else None
         self._partial = observability == "partial"
         self._env = None
         self._seen = SeenMap()
