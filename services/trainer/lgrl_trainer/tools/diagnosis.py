@@ -190,6 +190,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr5-fine-distill1-gamma0.95", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
        "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--gamma", "0.95",
        evals=CURRICULUM_5_EVALS),
+    # Under 0.95 S3R3 was solved in 40-47 steps, but UnlockPickup fell from 0.41-0.45 to 0.25: the
+    # discount between the two.
+    _d("curr5-fine-distill1-gamma0.97", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
+       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--gamma", "0.97",
+       evals=CURRICULUM_5_EVALS),
 )
 
 
