@@ -450,17 +450,14 @@ def facing_costs(env, ref: ObjectRef, verb: str = "go_to") -> dict[tuple[int, in
     into a key, ball or box 3 (it has to be moved), walls and lava never. None when no object
     fits. One search backwards from the facing states answers every start at once, so a caller
     can look the agent up after each step until the grid changes."""
-    u = base_env(env)
-    w, h = u.width, u.height
-    cells = u.grid.grid
-    targets = {i for i, obj in enumerate(cells) if _fits(obj, ref, None)
-               and not (verb == "open" and obj.type == "door" and obj.is_open)
-               and not (verb == "close" and obj.type == "door" and not obj.is_open)}
+    grid = _known_grid(env, None)
+    w, h = grid.width, grid.height
+    targets = _matching_cells(grid, ref, verb)
     if not targets:
         return None
     enter = [None if obj is not None and obj.type in _NO_ENTRY
              else 1 if obj is None or obj.can_overlap() or (obj.type == "door" and obj.is_open)
-             else _ENTER_COST.get(obj.type, 3) for obj in cells]
+             else _ENTER_COST.get(obj.type, 3) for obj in grid.objs]
     cost: dict[tuple[int, int, int], int] = {}
     heap: list[tuple[int, tuple[int, int, int]]] = []
     for i in range(w * h):
