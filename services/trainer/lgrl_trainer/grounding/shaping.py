@@ -29,12 +29,6 @@ from lgrl_trainer.grounding.world import base_env
 SHAPED_VERBS = ("go_to", "pick_up", "open", "close", "put_next")
 
 
-def _grid_state(env_u) -> tuple:
-    """What changes the costs in the paper's envs: what the agent holds, and each door's state.
-    (An object put down moves only by way of the agent's hands, which this sees.)"""
-    return id(env_u.carrying), tuple((o.is_open, o.is_locked) for o in env_u.grid.grid if o is not None and o.type == "door")
-
-
 class DistanceShaping:
     """The shaping term of one env's episodes. `step` after each env step, `set_subgoal` after
     each planner answer, `reset` at each episode start."""
@@ -49,6 +43,7 @@ class DistanceShaping:
         self._subgoal: Subgoal | None = None
         self._costs: dict | None = None
         self._costs_for: tuple | None = None
+        self._doors: list = []  # the episode's doors, found once: they open and unlock, never move
         self._phi = 0.0  # Phi(s_t, g_t): the state the agent acts in, with the subgoal in force
         self._carry = 0.0  # a change of subgoal, to be paid with the next step
 
@@ -56,8 +51,10 @@ class DistanceShaping:
     def subgoal(self) -> Subgoal | None:
         return self._subgoal
 
-    def reset(self) -> None:
+    def reset(self, env) -> None:
+        """A new episode begins on `env`."""
         self._subgoal, self._costs, self._costs_for = None, None, None
+        self._doors = [o for o in base_env(env).grid.grid if o is not None and o.type == "door"]
         self._phi = self._carry = 0.0
 
     def set_subgoal(self, env, subgoal: Subgoal | None) -> None:
@@ -74,13 +71,18 @@ class DistanceShaping:
         self._phi, self._carry = after, 0.0
         return f
 
+    def _grid_state(self, env_u) -> tuple:
+        """What changes the costs in the paper's envs: what the agent holds, and each door's state.
+        (An object put down moves only by way of the agent's hands, which this sees.)"""
+        return id(env_u.carrying), tuple((d.is_open, d.is_locked) for d in self._doors)
+
     def potential(self, env) -> float:
         """Phi(s, g) for the env as it is and the subgoal in force."""
         g = self._subgoal
         if g is None or self.coef == 0 or g.verb not in SHAPED_VERBS:
             return 0.0
         u = base_env(env)
-        key = (g.verb, g.object.type, g.object.color, _grid_state(u))
+        key = (g.verb, g.object.type, g.object.color, self._grid_state(u))
         if key != self._costs_for:
             self._costs = facing_costs(u, g.object, g.verb)
             self._costs_for = key

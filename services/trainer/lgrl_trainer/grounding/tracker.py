@@ -167,7 +167,7 @@ class SubgoalTracker:
         self._start = AgentPose(pos=(int(env_u.agent_pos[0]), int(env_u.agent_pos[1])), dir=DIRECTIONS[env_u.agent_dir]) if located else None
         self.locations.reset(env_u, needed=located)
         if self._shaping is not None:
-            self._shaping.reset()
+            self._shaping.reset(env_u)
 
     # -- planner side ---------------------------------------------------------------------------
 
