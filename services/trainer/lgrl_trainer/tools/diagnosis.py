@@ -81,6 +81,16 @@ def _specialist(suffix: str, question: str, *change: str) -> Diagnostic:
               evals=("GoToObject", "GoToObj"))
 
 
+# The teachers diagnostic (curr5-fine-distill1, which became the teachers protocol), the base of
+# the curriculum runs that change one thing.
+TEACHERS_ARGS = ("--curriculum", CURRICULUM_5, "--method", "lgrl", "--curriculum-threshold", "0.95", *FINE_ARGS,
+                 "--curriculum-distill", "1.0")
+
+
+def _teachers(suffix: str, question: str, *change: str) -> Diagnostic:
+    return _d(f"curr5-fine-distill1-{suffix}", question, 4_000_000, *TEACHERS_ARGS, *change, evals=CURRICULUM_5_EVALS)
+
+
 DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Learning rate: the paper's 1e-4 against rl-starter-files' 1e-3, on the first stage.
     _d("gotodoor-base-lr1e-4", "lr", 300_000, "--env", "GoToDoor", "--method", "base", "--lr", "1e-4"),
@@ -187,14 +197,10 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _specialist("gamma0.9", "gamma", "--gamma", "0.9"),
     # gamma 0.95 made the specialist's walk shorter and its learning faster: the teachers protocol
     # with it (its subgoals, a door or an approach every few steps, bridge KeyCorridor's length).
-    _d("curr5-fine-distill1-gamma0.95", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
-       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--gamma", "0.95",
-       evals=CURRICULUM_5_EVALS),
+    _teachers("gamma0.95", "gamma", "--gamma", "0.95"),
     # Under 0.95 S3R3 was solved in 40-47 steps, but UnlockPickup fell from 0.41-0.45 to 0.25: the
     # discount between the two.
-    _d("curr5-fine-distill1-gamma0.97", "gamma", 4_000_000, "--curriculum", CURRICULUM_5, "--method", "lgrl",
-       "--curriculum-threshold", "0.95", *FINE_ARGS, "--curriculum-distill", "1.0", "--gamma", "0.97",
-       evals=CURRICULUM_5_EVALS),
+    _teachers("gamma0.97", "gamma", "--gamma", "0.97"),
 )
 
 
