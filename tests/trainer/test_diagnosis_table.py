@@ -49,3 +49,28 @@ def test_corrupt_summary_is_refused_not_overwritten(dirs: Path) -> None:
     with pytest.raises(SystemExit, match="not a diagnosis summary"):
         diagnosis.write_table([Job(Diagnostic("x", "q", (), 4096), 1)])
     assert (dirs / "results" / "diagnosis.json").read_text() == "{not json"
+
+
+def test_a_continuing_run_starts_as_a_copy_of_its_finished_source_less_its_marks(dirs: Path,
+                                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    src = Diagnostic("src", "q", ("--env", "GoToDoor"), 4096)
+    cont = Diagnostic("cont", "q", ("--curriculum-train-on",), 8192, continues="src")
+    monkeypatch.setattr(diagnosis, "DIAGNOSTICS", (src, cont))
+    job = Job(cont, 2)
+    with pytest.raises(RuntimeError, match="cont-s2 continues src-s2, which has not finished training"):
+        job.copy_source()
+    assert not job.run_dir.exists()
+
+    source = Job(src, 2).run_dir
+    source.mkdir(parents=True)
+    for name, text in {"run.json": "{}", "checkpoint.pt": "weights", "log.csv": "frames\n512\n", "done.json": "{}",
+                       "eval_GoToDoor.json": "{}"}.items():
+        (source / name).write_text(text)
+    job.copy_source()
+    assert sorted(p.name for p in job.run_dir.iterdir()) == ["checkpoint.pt", "log.csv", "run.json"]
+    assert not job.trained()
+    argv = job.train_argv()
+    assert argv[argv.index("--frames") + 1] == "8192" and argv[-2:] == ["--resume", "--curriculum-train-on"]
+    (job.run_dir / "log.csv").write_text("frames\n512\n1024\n")
+    job.copy_source()  # a rerun resumes the copy: it is not made again
+    assert (job.run_dir / "log.csv").read_text() == "frames\n512\n1024\n"

@@ -112,6 +112,22 @@ def test_curriculum_rehearsal_keeps_playing_left_stages_and_resumes(tmp_path: Pa
     assert json.loads((run_dir / "run.json").read_text())["settings"]["ppo"]["entropy_coef_env"] == {"MiniGrid-GoToDoor-5x5-v0": 0.001}
 
 
+def test_curriculum_train_on_trains_past_the_final_threshold_and_is_given_on_resume(tmp_path: Path) -> None:
+    # Empty-5x5 is solved by chance often enough that a window of 5 at 0.2 fills and passes
+    # within two updates: the run ends there, unless --curriculum-train-on, given on resume,
+    # has its last stage train on to the budget.
+    run_dir = tmp_path / "on"
+    common = ["--curriculum-window", "5", "--curriculum-threshold", "0.2", "--num-envs", "8", "--rollout-len", "64",
+              "--no-concurrent", "--run-dir", str(run_dir)]
+    out = _train(["--curriculum", "MiniGrid-Empty-5x5-v0", "--method", "base", "--frames", "4096", *common], timeout=300)
+    assert b"curriculum finished at 1024 frames\n" in out.stderr
+    assert len(_rows(run_dir)) == 2
+    out = _train(["--resume", "--frames", "3072", "--curriculum-train-on", *common], timeout=300)
+    assert b"training on to 3072 (--curriculum-train-on)" in out.stderr
+    assert [int(r["frames"]) for r in _rows(run_dir)] == [512, 1024, 1536, 2048, 2560, 3072]
+    assert json.loads((run_dir / "run.json").read_text())["settings"]["curriculum_train_on"] is False  # as it was made
+
+
 @pytest.mark.parametrize("flags,message", [
     (["--env", "GoToDoor", "--curriculum-rehearsal", "0.3"], b"--curriculum-rehearsal needs a --curriculum"),
     (["--curriculum", "GoToDoor,GoToObject", "--curriculum-rehearsal-weighting", "deficit"],

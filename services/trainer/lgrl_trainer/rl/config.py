@@ -172,6 +172,8 @@ class TrainConfig:
     """rolling success rate that promotes to the next curriculum stage."""
     curriculum_final_threshold: float | None = None
     """rolling success rate on the last stage that ends the run (None: curriculum_threshold)."""
+    curriculum_train_on: bool = False
+    """the curriculum's end does not end the run: the last stage trains on to `frames`."""
     curriculum_window: int = 200
     """episodes in the rolling success window of the curriculum and of the logged success rate."""
     curriculum_stage_frames: int = 0

@@ -131,6 +131,7 @@ class Trainer:
         self.ppo = PPO(self.model, cfg.ppo, parallel_branches=cfg.parallel_branches, distill_coef=cfg.curriculum_distill)
         self.teachers = StageTeachers(self.model) if cfg.curriculum_distill > 0 else None
         self.state = TrainState()
+        self._said_finished = False
         if resume and (self.run_dir / CHECKPOINT_NAME).exists():
             self._resume()
         else:
@@ -312,6 +313,20 @@ class Trainer:
             collector.close()
             self.runlog.close()
 
+    def _curriculum_ends_run(self) -> bool:
+        """The last stage is at its final threshold: the run ends, or with --curriculum-train-on
+        says so once and trains on (a resumed run says it again, which its log shows as a resume)."""
+        if self.curriculum is None or not self.curriculum.finished:
+            return False
+        if not self.cfg.curriculum_train_on:
+            log.info("curriculum finished at %d frames", self.state.frames)
+            return True
+        if not self._said_finished:
+            log.info("curriculum finished at %d frames; training on to %d (--curriculum-train-on)",
+                     self.state.frames, self.cfg.frames)
+            self._said_finished = True
+        return False
+
     def _loop(self, collector, stop: _StopFlag) -> int:
         cfg, state = self.cfg, self.state
         env_ids = self.slot_env_ids()
@@ -369,8 +384,7 @@ class Trainer:
             if self._target_reached():
                 log.info("rolling success %.3f >= target %.3f at %d frames", self._success(), cfg.target_success, state.frames)
                 break
-            if self.curriculum is not None and self.curriculum.finished:
-                log.info("curriculum finished at %d frames", state.frames)
+            if self._curriculum_ends_run():
                 break
             if cfg.concurrent:
                 cur = 1 - cur
@@ -468,7 +482,8 @@ def run(args: argparse.Namespace) -> int:
         given = {"frames": args.frames, "target_success": args.target_success, "planner_url": args.planner_url,
                  "concurrent": args.concurrent, "parallel_branches": args.parallel_branches,
                  "curriculum_stage_frames": args.curriculum_stage_frames,
-                 "curriculum_final_threshold": args.curriculum_final_threshold}
+                 "curriculum_final_threshold": args.curriculum_final_threshold,
+                 "curriculum_train_on": args.curriculum_train_on}
         cfg = replace(cfg, run_dir=str(run_dir), **{k: v for k, v in given.items() if v is not None}, **planner_options(args))
         run_id = info["run_id"]
     elif args.resume:

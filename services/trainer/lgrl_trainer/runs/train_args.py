@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-final-threshold", type=float, default=None, metavar="RATE",
                    help="rolling success on the last stage that ends the run (default: --curriculum-threshold; "
                         "on --resume, the run's own unless given)")
+    p.add_argument("--curriculum-train-on", action="store_true", default=None,
+                   help="reaching the final threshold does not end the run: the last stage trains on to --frames "
+                        "(may be given on --resume, to train a finished run on)")
     p.add_argument("--curriculum-window", type=int, default=d.curriculum_window, help="episodes in the rolling success window")
     p.add_argument("--curriculum-stage-frames", type=int, default=None,
                    help="promote a stage after this many frames on it even below the threshold (default 0: never; "
@@ -134,6 +137,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum=args.curriculum,
         curriculum_threshold=args.curriculum_threshold,
         curriculum_final_threshold=args.curriculum_final_threshold,
+        curriculum_train_on=bool(args.curriculum_train_on),
         curriculum_window=args.curriculum_window,
         curriculum_stage_frames=args.curriculum_stage_frames or 0,
         curriculum_rehearsal=args.curriculum_rehearsal,

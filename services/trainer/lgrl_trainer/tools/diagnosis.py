@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -64,11 +65,14 @@ class Diagnostic:
     frames: int
     evals: tuple[str, ...] = ()
     seeds: tuple[int, ...] = SEEDS
+    continues: str | None = None
+    """the diagnostic whose finished run (same seed) this one trains on from: a copy of its run
+    directory, resumed with `args` (only what a resume may change: the budget, the stop rules)."""
 
 
 def _d(name: str, question: str, frames: int, *args: str, evals: tuple[str, ...] = (),
-       seeds: tuple[int, ...] = SEEDS) -> Diagnostic:
-    return Diagnostic(name, question, tuple(args), frames, evals, seeds)
+       seeds: tuple[int, ...] = SEEDS, continues: str | None = None) -> Diagnostic:
+    return Diagnostic(name, question, tuple(args), frames, evals, seeds, continues)
 
 
 # The GoToObject specialist of the entropy question (gotoobject-lgrl-film-ent0.001), the base of
@@ -201,6 +205,10 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Under 0.95 S3R3 was solved in 40-47 steps, but UnlockPickup fell from 0.41-0.45 to 0.25: the
     # discount between the two.
     _teachers("gamma0.97", "gamma", "--gamma", "0.97"),
+    # 0.95 and 0.97 stopped at the curriculum's end (2.3-2.7M frames), 0.99 trained the whole 4M:
+    # the same 0.95 runs trained on to 4M on their last stage, to part the discount from the frames.
+    _d("curr5-fine-distill1-gamma0.95-to4m", "gamma", 4_000_000, "--curriculum-train-on", evals=CURRICULUM_5_EVALS,
+       continues="curr5-fine-distill1-gamma0.95"),
 )
 
 
@@ -227,8 +235,24 @@ class Job:
     def eval_json(self, env: str) -> Path:
         return self.run_dir / f"eval_{env}.json"
 
+    def source(self) -> Job | None:
+        """The finished run this one continues (Diagnostic.continues), if any."""
+        if self.diag.continues is None:
+            return None
+        return Job(next(d for d in DIAGNOSTICS if d.name == self.diag.continues), self.seed)
+
+    def copy_source(self) -> None:
+        """Start a continuing run as a copy of its source's run directory, less what marks the
+        source finished or evaluated (its done.json and eval JSONs), which this run writes anew."""
+        src = self.source()
+        if src is None or self.run_dir.exists():
+            return
+        if not src.trained():
+            raise RuntimeError(f"{self.key} continues {src.key}, which has not finished training; run it first")
+        shutil.copytree(src.run_dir, self.run_dir, ignore=shutil.ignore_patterns("done.json", "eval_*.json"))
+
     def train_argv(self) -> list[str]:
-        resume = ["--resume"] if (self.run_dir / "run.json").exists() else []
+        resume = ["--resume"] if (self.run_dir / "run.json").exists() or self.diag.continues else []
         return [*_trainer(), "train", "--run-dir", str(self.run_dir), "--seed", str(self.seed),
                 "--frames", str(self.diag.frames), "--no-tensorboard", *resume,
                 *(a.format(seed=self.seed) for a in self.diag.args)]
@@ -296,6 +320,10 @@ def run_job(job: Job) -> str:
     if CHILDREN.stopping.is_set():
         return f"{job.key}: not started (stopping)"
     if not job.trained():
+        try:
+            job.copy_source()
+        except RuntimeError as exc:
+            return str(exc)
         code = _run(job.train_argv(), job.log_file)
         if code != 0:
             return f"{job.key}: train exited {code}"
