@@ -44,6 +44,10 @@ CURRICULUM_2 = "GoToDoor,GoToObject"
 CURRICULUM_2_EVALS = ("GoToDoor", "GoToObject", "GoToObj")
 CURRICULUM_5 = "GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3"
 CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "UnlockPickup")
+# The paper's curriculum goes on past S3R3 to larger KeyCorridors ("-> larger"); S6R3's rooms are
+# 4x4 inside, as UnlockPickup's are (S3R3's are one cell).
+CURRICULUM_8 = f"{CURRICULUM_5},KeyCorridorS4R3,KeyCorridorS5R3,KeyCorridorS6R3"
+CURRICULUM_8_EVALS = (*CURRICULUM_5_EVALS, "KeyCorridorS6R3")
 # The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that
 # a change there does not change what a finished diagnostic run was.
 TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-rehearsal", "0.25",
@@ -87,8 +91,12 @@ def _specialist(suffix: str, question: str, *change: str) -> Diagnostic:
 
 # The teachers diagnostic (curr5-fine-distill1, which became the teachers protocol), the base of
 # the curriculum runs that change one thing.
-TEACHERS_ARGS = ("--curriculum", CURRICULUM_5, "--method", "lgrl", "--curriculum-threshold", "0.95", *FINE_ARGS,
-                 "--curriculum-distill", "1.0")
+def _teachers_args(curriculum: str) -> tuple[str, ...]:
+    return ("--curriculum", curriculum, "--method", "lgrl", "--curriculum-threshold", "0.95", *FINE_ARGS,
+            "--curriculum-distill", "1.0")
+
+
+TEACHERS_ARGS = _teachers_args(CURRICULUM_5)
 
 
 def _teachers(suffix: str, question: str, *change: str) -> Diagnostic:
@@ -209,6 +217,12 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # the same 0.95 runs trained on to 4M on their last stage, to part the discount from the frames.
     _d("curr5-fine-distill1-gamma0.95-to4m", "gamma", 4_000_000, "--curriculum-train-on", evals=CURRICULUM_5_EVALS,
        continues="curr5-fine-distill1-gamma0.95"),
+    # UnlockPickup's failures are walks into a room to an object out of view, which S3R3's
+    # one-cell rooms never ask for. The larger KeyCorridors do; under the tuned protocol S4R3
+    # learned nothing in 1M frames and its rehearsal lost S3R3. Now with door subgoals, approach
+    # subgoals and stage teachers, at gamma 0.97 (S3R3 done in about 2.5M frames, not 4M+).
+    _d("curr8-fine-distill1-gamma0.97", "larger", 6_000_000, *_teachers_args(CURRICULUM_8), "--gamma", "0.97",
+       evals=CURRICULUM_8_EVALS),
 )
 
 
