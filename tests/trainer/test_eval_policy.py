@@ -107,6 +107,8 @@ def test_eval_command_with_batch_writes_the_json(trained_run: Path, tmp_path: Pa
     rows = json.loads(out.read_text())["results"]
     assert [(r["env"], r["episodes"], r["agent"]) for r in rows] == [
         ("MiniGrid-DoorKey-5x5-v0", 3, "policy"), ("BabyAI-GoToObj-v0", 3, "policy")]
+    # Each row says which policy it evaluated, and how far it had trained.
+    assert {(r["checkpoint"], r["frames_trained"]) for r in rows} == {(str(trained_run), 512)}
 
 
 def test_door_subgoals_travel_from_the_run_to_its_evaluation(tmp_path: Path) -> None:

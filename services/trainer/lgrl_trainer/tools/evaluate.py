@@ -358,8 +358,16 @@ def format_table(summaries: list[EvalSummary]) -> str:
     return "\n".join(lines)
 
 
-def to_json(summaries: list[EvalSummary]) -> dict:
-    rows = [asdict(s) for s in summaries]
+def to_json(summaries: list[EvalSummary], checkpoint: str | None = None) -> dict:
+    """The eval JSON: one row, or {"results": rows}. With a trained policy each row also names its
+    run dir and the frames it had trained when evaluated (a mid-training checkpoint's differ from
+    the finished run's)."""
+    fields = {}
+    if checkpoint is not None:
+        from lgrl_trainer.runs.checkpoint import load_checkpoint
+
+        fields = {"checkpoint": checkpoint, "frames_trained": load_checkpoint(Path(checkpoint))["state"].frames}
+    rows = [asdict(s) | fields for s in summaries]
     return rows[0] if len(rows) == 1 else {"results": rows}
 
 
@@ -446,5 +454,5 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summaries))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(to_json(summaries), indent=2) + "\n")
+        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint), indent=2) + "\n")
     return 0
