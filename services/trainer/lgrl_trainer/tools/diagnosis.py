@@ -48,6 +48,7 @@ CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "U
 # 4x4 inside, as UnlockPickup's are (S3R3's are one cell).
 CURRICULUM_8 = f"{CURRICULUM_5},KeyCorridorS4R3,KeyCorridorS5R3,KeyCorridorS6R3"
 CURRICULUM_8_EVALS = (*CURRICULUM_5_EVALS, "KeyCorridorS6R3")
+ENTROPY_LARGER = "KeyCorridorS4R3=0.001,KeyCorridorS5R3=0.001,KeyCorridorS6R3=0.001"
 # The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that
 # a change there does not change what a finished diagnostic run was.
 TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-rehearsal", "0.25",
@@ -91,8 +92,10 @@ def _specialist(suffix: str, question: str, *change: str) -> Diagnostic:
 
 # The teachers diagnostic (curr5-fine-distill1, which became the teachers protocol), the base of
 # the curriculum runs that change one thing.
-def _teachers_args(curriculum: str) -> tuple[str, ...]:
-    return ("--curriculum", curriculum, "--method", "lgrl", "--curriculum-threshold", "0.95", *FINE_ARGS,
+def _teachers_args(curriculum: str, entropy: str = ENTROPY_GOTO) -> tuple[str, ...]:
+    fine = list(FINE_ARGS)
+    fine[fine.index("--entropy-coef-env") + 1] = entropy
+    return ("--curriculum", curriculum, "--method", "lgrl", "--curriculum-threshold", "0.95", *fine,
             "--curriculum-distill", "1.0")
 
 
@@ -223,6 +226,13 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # subgoals and stage teachers, at gamma 0.97 (S3R3 done in about 2.5M frames, not 4M+).
     _d("curr8-fine-distill1-gamma0.97", "larger", 6_000_000, *_teachers_args(CURRICULUM_8), "--gamma", "0.97",
        evals=CURRICULUM_8_EVALS),
+    # It did not learn S4R3 either: its entropy went from 0.75 to 1.45 within 200k frames and its
+    # success from 0.18 to 0.03, while S3R3, not rehearsed until S4R3 pays 0.5, fell to 0.39. The
+    # same with the GoTo stages' entropy 0.001 on the larger stages too, and rehearsal slots that
+    # carry the teachers' KL while closed (which kept the stages before: "Teachers while closed").
+    _d("curr8-fine-distill1-gamma0.97-entlarge-closed", "larger", 6_000_000,
+       *_teachers_args(CURRICULUM_8, f"{ENTROPY_GOTO},{ENTROPY_LARGER}"), "--gamma", "0.97",
+       "--curriculum-rehearsal-closed", "distill", evals=CURRICULUM_8_EVALS),
 )
 
 
