@@ -314,8 +314,8 @@ class Trainer:
             self.runlog.close()
 
     def _curriculum_ends_run(self) -> bool:
-        """The last stage is at its final threshold: the run ends, or with --curriculum-train-on
-        says so once and trains on (a resumed run says it again, which its log shows as a resume)."""
+        """The last stage is at its final threshold: the run ends, or, with --curriculum-train-on,
+        the log says so once per invocation and the run trains on."""
         if self.curriculum is None or not self.curriculum.finished:
             return False
         if not self.cfg.curriculum_train_on:

@@ -263,7 +263,10 @@ class Job:
         """The finished run this one continues (Diagnostic.continues), if any."""
         if self.diag.continues is None:
             return None
-        return Job(next(d for d in DIAGNOSTICS if d.name == self.diag.continues), self.seed)
+        by_name = {d.name: d for d in DIAGNOSTICS}
+        if self.diag.continues not in by_name:
+            raise RuntimeError(f"{self.key} continues {self.diag.continues!r}, which is no diagnostic")
+        return Job(by_name[self.diag.continues], self.seed)
 
     def copy_source(self) -> None:
         """Start a continuing run as a copy of its source's run directory, less what marks the
