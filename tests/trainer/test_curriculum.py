@@ -212,6 +212,37 @@ def test_rehearsal_opens_once_the_stage_reaches_its_rate(tmp_path) -> None:
         trainer.runlog.close()
 
 
+def test_rehearsal_opens_after_its_wait_below_the_rate(tmp_path) -> None:
+    from lgrl_trainer.runs import train
+
+    stages = ["GoToDoor", "GoToObject", "KeyCorridorS3R1"]
+    cfg = TrainConfig(curriculum=stages, curriculum_threshold=0.9, curriculum_rehearsal=0.5, curriculum_rehearsal_after=0.5,
+                      curriculum_rehearsal_after_frames=10_000, num_envs=8, rollout_len=32, run_dir=str(tmp_path / "run"))
+    (tmp_path / "run").mkdir()
+    trainer = train.Trainer(cfg, "run-test", resume=False, tensorboard=False, progress=False)
+    try:
+        cur = trainer.curriculum
+        door, obj, r1 = (resolve_env_id(s) for s in stages)
+        cur.stage, cur.stage_start_frames = 2, 40_000
+        cur.record(_eps(r1, [False] * 60))  # pays nothing
+        trainer.state.frames = 49_999  # 9,999 frames into the stage: still closed
+        closed = trainer.slot_env_ids()
+        assert Counter(closed) == {r1: 8} and trainer._reweigh(closed) is closed
+        trainer.state.frames = 50_000
+        opened = trainer._reweigh(closed)
+        assert Counter(opened) == {door: 2, obj: 2, r1: 4}
+        assert trainer._rehearsal_open_stage == 2  # and it stays open (the checkpoint keeps it)
+    finally:
+        trainer.runlog.close()
+
+
+@pytest.mark.parametrize("frames, after", [(-1, 0.5), (10_000, 0.0)])
+def test_bad_rehearsal_after_frames_is_rejected(frames: int, after: float) -> None:
+    with pytest.raises(ValueError, match="--curriculum-rehearsal-after-frames"):
+        TrainConfig(curriculum=["GoToDoor", "GoToObject"], curriculum_rehearsal=0.25, curriculum_rehearsal_after=after,
+                    curriculum_rehearsal_after_frames=frames)
+
+
 def test_too_few_episodes_keep_rehearsal_closed() -> None:
     cur = Curriculum(["GoToDoor", "GoToObject"], window=200, stage=1)
     cur.record(_eps(cur.env_id, [True] * (MIN_EPISODES_TO_WEIGH - 1)))

@@ -187,6 +187,11 @@ class TrainConfig:
     """the rolling success a stage must reach before rehearsal takes slots from it (0: at once).
     Until then every slot plays the new stage: the GoTo stages end an episode on `toggle` with
     nothing, so their rehearsal can keep `toggle` from ever being tried on S3R1, which needs it."""
+    curriculum_rehearsal_after_frames: int = 0
+    """the most frames a stage waits for curriculum_rehearsal_after: rehearsal opens after this many
+    frames on the stage even below the rate (0: it waits the whole stage). A stage that never pays
+    the rate (the larger KeyCorridors) would otherwise keep the stages left without a reward
+    signal from them for all its frames, and they slip under their teachers' KL alone."""
     curriculum_rehearsal_closed: str = "none"
     """what the rehearsal slots do on a stage before it reaches curriculum_rehearsal_after: "none"
     (there are none: every slot plays the new stage), or "distill": they play the stages left, and
@@ -272,6 +277,10 @@ class TrainConfig:
             raise ValueError(f"--curriculum-rehearsal-after must be a success rate in [0, 1] and needs a "
                              f"--curriculum-rehearsal share; got {self.curriculum_rehearsal_after:g} with share "
                              f"{self.curriculum_rehearsal:g}")
+        if self.curriculum_rehearsal_after_frames < 0 or (self.curriculum_rehearsal_after_frames and not self.curriculum_rehearsal_after):
+            raise ValueError(f"--curriculum-rehearsal-after-frames must be >= 0 and needs --curriculum-rehearsal-after RATE "
+                             f"(the rate it caps the wait for); got {self.curriculum_rehearsal_after_frames} frames with RATE "
+                             f"{self.curriculum_rehearsal_after:g}")
         if self.curriculum_rehearsal_closed not in REHEARSAL_CLOSED:
             raise ValueError(f"--curriculum-rehearsal-closed must be one of {', '.join(REHEARSAL_CLOSED)}, "
                              f"got {self.curriculum_rehearsal_closed!r}")

@@ -179,12 +179,14 @@ class Trainer:
 
     def _rehearsal_open(self) -> bool:
         """Rehearsal takes slots on this stage: at once, or (--curriculum-rehearsal-after) from the
-        update its rolling success reaches the rate; it then stays open for the stage (a resumed
-        run's too: the checkpoint keeps the stage it opened on)."""
+        update its rolling success reaches the rate, or (--curriculum-rehearsal-after-frames) it has
+        waited that many frames for it; it then stays open for the stage (a resumed run's too: the
+        checkpoint keeps the stage it opened on)."""
         after, cur = self.cfg.curriculum_rehearsal_after, self.curriculum
         if after <= 0 or cur is None or self._rehearsal_open_stage == cur.stage:
             return True
-        if cur.reached(after):
+        wait = self.cfg.curriculum_rehearsal_after_frames
+        if cur.reached(after) or (wait > 0 and self.state.frames - cur.stage_start_frames >= wait):
             self._rehearsal_open_stage = cur.stage
             return True
         return False
@@ -215,8 +217,9 @@ class Trainer:
         if stage > 0 and self.cfg.curriculum_rehearsal_after > 0 and self._rehearsal_open_stage != stage:
             if self._rehearsal_open():
                 env_ids = self.slot_env_ids()
-                log.info("rehearsal opens on stage %d at rolling success %.3f: slots %s", stage,
-                         self.curriculum.success_rate, _slot_counts(env_ids))
+                log.info("rehearsal opens on stage %d at rolling success %.3f, %d frames into it: slots %s", stage,
+                         self.curriculum.success_rate, self.state.frames - self.curriculum.stage_start_frames,
+                         _slot_counts(env_ids))
                 return env_ids
             if self.cfg.curriculum_rehearsal_closed != "distill":
                 return env_ids  # no rehearsal slots to weigh yet
@@ -265,6 +268,7 @@ class Trainer:
                          "curriculum_rehearsal": self.cfg.curriculum_rehearsal,
                          "curriculum_rehearsal_weighting": self.cfg.curriculum_rehearsal_weighting,
                          "curriculum_rehearsal_after": self.cfg.curriculum_rehearsal_after,
+                         "curriculum_rehearsal_after_frames": self.cfg.curriculum_rehearsal_after_frames,
                          "curriculum_rehearsal_closed": self.cfg.curriculum_rehearsal_closed,
                          **({"teachers": self.teachers.state_dict()} if self.teachers is not None else {})})
 

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curriculum-rehearsal-after", type=float, default=d.curriculum_rehearsal_after, metavar="RATE",
                    help="rehearsal starts on a stage once its rolling success reaches RATE (over at least %d of its "
                         "episodes); until then every slot plays it (default 0: at once)" % MIN_EPISODES_TO_WEIGH)
+    p.add_argument("--curriculum-rehearsal-after-frames", type=int, default=d.curriculum_rehearsal_after_frames, metavar="N",
+                   help="rehearsal starts on a stage after N frames on it even below --curriculum-rehearsal-after's "
+                        "RATE (default 0: it waits for the rate the whole stage)")
     p.add_argument("--curriculum-rehearsal-closed", choices=REHEARSAL_CLOSED, default=d.curriculum_rehearsal_closed,
                    help="before --curriculum-rehearsal-after is reached: no rehearsal slots (none, the default), or "
                         "rehearsal slots whose frames carry only the stage teachers' KL (distill; needs --curriculum-distill)")
@@ -143,6 +146,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         curriculum_rehearsal=args.curriculum_rehearsal,
         curriculum_rehearsal_weighting=args.curriculum_rehearsal_weighting,
         curriculum_rehearsal_after=args.curriculum_rehearsal_after,
+        curriculum_rehearsal_after_frames=args.curriculum_rehearsal_after_frames,
         curriculum_rehearsal_closed=args.curriculum_rehearsal_closed,
         curriculum_distill=args.curriculum_distill,
         method=args.method,

@@ -233,6 +233,14 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("curr8-fine-distill1-gamma0.97-entlarge-closed", "larger", 6_000_000,
        *_teachers_args(CURRICULUM_8, f"{ENTROPY_GOTO},{ENTROPY_LARGER}"), "--gamma", "0.97",
        "--curriculum-rehearsal-closed", "distill", evals=CURRICULUM_8_EVALS),
+    # S4R3 was learned (0.5-0.6), S5R3 and S6R3 little (0.2-0.3, 0.1-0.15), and S3R3 slipped to 0.8:
+    # a larger stage that never pays 0.5 keeps its rehearsal distill-only for all its frames
+    # (seed 2 from S4R3 on, seed 1 from S5R3 on), so the stages left get no reward signal. The
+    # same with rehearsal opening after at most 300k frames on a stage (S3R1 paid 0.5 by 270k).
+    _d("curr8-fine-distill1-gamma0.97-entlarge-closed-open300k", "larger", 6_000_000,
+       *_teachers_args(CURRICULUM_8, f"{ENTROPY_GOTO},{ENTROPY_LARGER}"), "--gamma", "0.97",
+       "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
+       evals=CURRICULUM_8_EVALS),
 )
 
 
