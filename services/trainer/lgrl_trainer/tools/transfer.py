@@ -85,6 +85,8 @@ class Protocol:
     label: str  # the table's protocol column
     train_args: tuple[str, ...]
     planner_env: tuple[tuple[str, str], ...] = ()  # the planner service's settings (env variables)
+    stages: tuple[str, ...] = STAGES  # the curriculum
+    frames: int | None = None  # each run's frame budget (None: the experiment's --frames)
 
 
 TUNED = Protocol("tuned", "keycorridor-tuned", "ours (tuned)", TRAIN_ARGS)
@@ -188,7 +190,7 @@ def tuned_table(eval_dir: Path, paper_rows: list[dict], protocol: Protocol = TUN
         targets.append({"env": env, "min_success": min_success, "max_avg_steps": None if math.isinf(max_steps) else max_steps,
                         "lgrl_success_mean": row and row["success_mean"], "lgrl_steps_mean": row and row["steps_mean"],
                         "met": met})
-    return {"protocol": protocol.label, "stages": list(STAGES), "train_args": list(protocol.train_args),
+    return {"protocol": protocol.label, "stages": list(protocol.stages), "train_args": list(protocol.train_args),
             "planner_env": dict(protocol.planner_env), "rows": rows, "targets": targets, "paper_protocol": paper_rows}
 
 

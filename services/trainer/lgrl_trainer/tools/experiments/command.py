@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         if args.experiment == "convergence":
             return run_convergence(s)
         if args.experiment == "transfer":
-            return run_transfer(s, args.protocol, check=args.check)
+            return run_transfer(s, args.protocol, check=args.check, frames=args.frames)
         if args.experiment == "robustness":
             return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV)
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -36,11 +37,11 @@ def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | No
     """The protocol's runs of `methods` (default: --methods)."""
     from lgrl_trainer.tools import transfer
 
-    transfer.check_zero_shot()
+    transfer.check_zero_shot(protocol.stages)
     agents_dir = s.results / "agents" / protocol.experiment
     return [
         TrainRun(f"{protocol.experiment}/{a.name}", agents_dir / a.name,
-                 ["--curriculum", ",".join(transfer.STAGES), "--curriculum-threshold", str(s.curriculum_threshold),
+                 ["--curriculum", ",".join(protocol.stages), "--curriculum-threshold", str(s.curriculum_threshold),
                   "--method", a.method, "--seed", str(a.seed), "--threads", "1", *protocol.train_args,
                   *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
         for a in transfer.agents(list(s.methods if methods is None else methods))
@@ -66,10 +67,14 @@ def transfer_evals(s: Settings, run: TrainRun, protocol: "Protocol") -> list[Eva
     return batches
 
 
-def run_transfer(s: Settings, protocol_name: str = "tuned", check: bool = False) -> int:
+def run_transfer(s: Settings, protocol_name: str = "tuned", check: bool = False, frames: int | None = None) -> int:
+    """Train, evaluate and publish a protocol's runs; `frames`: the budget the user gave (None: the
+    protocol's own where it has one, else the experiment's default in `s`)."""
     from lgrl_trainer.tools import transfer
 
     protocol = transfer.PROTOCOLS[protocol_name]
+    if frames is None and protocol.frames is not None and not s.small:
+        s = replace(s, frames=protocol.frames)
     runs = transfer_runs(s, protocol)
     results = s.results / "keycorridor" / protocol.name
     planner_data = s.runs / "transfer" / ("planner-data" if protocol is transfer.TUNED else f"planner-data-{protocol.name}")
