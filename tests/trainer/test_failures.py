@@ -20,8 +20,8 @@ from lgrl_trainer.grounding.executor import ScriptedExecutor, shortest_first_act
 from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.episodes import run_episode
-from lgrl_trainer.tools.failures import (_AgainstScripted, _ClosingIn, _Watched, ending, parse_replace, reworded,
-                                         subgoal_object_state)
+from lgrl_trainer.tools.failures import (_AgainstScripted, _ClosingIn, _Watched, ending, first_box_toggle, parse_replace,
+                                         reworded, subgoal_object_state)
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -40,6 +40,14 @@ LEFT, RIGHT, FORWARD, TOGGLE, DONE = 0, 1, 2, 5, 6
 ])
 def test_each_ending_has_its_category(success: bool, steps: int, last: tuple, expected: str) -> None:
     assert ending(MISSION, success, steps, 180, last) == expected
+
+
+def test_the_first_box_toggled_open_is_named_by_its_subgoal() -> None:
+    steps = [(FORWARD, (1, 1), "red box", "drop the blue key"), (TOGGLE, (1, 1), "blue door", "open the blue door"),
+             (TOGGLE, (2, 1), "red box", "drop the blue key"), (TOGGLE, (2, 1), "red box", "pick up the red box")]
+    assert first_box_toggle(steps) == "'drop the ... key'"
+    assert first_box_toggle(steps[:2]) is None
+    assert first_box_toggle([(TOGGLE, (1, 1), "red box", None)]) == "no subgoal"
 
 
 @pytest.mark.parametrize("agent_at,key_at,expected", [
@@ -143,6 +151,8 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     assert report["success_rate"] == report["endings"].get("success", 0) / 6
     assert sum(int(v.split("/")[1]) for v in report["success_by_start_distance"].values()) == 6
     assert json.loads(done.stdout) == report
+    boxes = report["boxes_toggled_open"]
+    assert boxes["failures"] == sum(boxes["failures_by_subgoal"].values()) <= 6 - report["endings"].get("success", 0)
     against = report["successes_against_scripted"]
     assert (against is None) == (report["endings"].get("success", 0) == 0)
     closing = report["closing_in_on_a_visible_object"]

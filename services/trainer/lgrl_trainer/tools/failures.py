@@ -17,6 +17,10 @@ from the agent to the nearest object at the start, so that success can be read a
 A timeout on a subgoal that names an object in the grid (`go to the box`) also says where that
 object was when time ran out: its Manhattan distance from the agent and whether it was in view,
 which tells an agent that stops short of a visible object from one that never finds it.
+`boxes_toggled_open` counts the episodes in which the agent toggled a box it faced, by the
+subgoal it was on: Minigrid replaces a toggled box with its contents, so an UnlockPickup episode
+whose box is toggled can no longer be won (it times out "without a subgoal": the planner finds
+no box to plan for).
 
 Whether the agent closes in on what it can see (`closing_in_on_a_visible_object`): at every
 step where the current subgoal names an object (go to, pick up, open, close) that is in view,
@@ -207,10 +211,7 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
         return "success"
     action, _, faced, subgoal = last
     if steps >= max_steps:
-        if not subgoal:
-            return "timeout without a subgoal"
-        verb, _, what = subgoal.partition(" the ")  # "pick up the red key" -> "pick up", "red key"
-        return f"timeout on '{verb} the ... {what.split()[-1]}'" if what else f"timeout on '{subgoal}'"
+        return f"timeout on {_pattern(subgoal)}" if subgoal else "timeout without a subgoal"
     name = Actions(action).name
     if name in ("done", "toggle"):
         if faced is None:
@@ -218,6 +219,22 @@ def ending(mission: str, success: bool, steps: int, max_steps: int, last: tuple)
         what = "the mission's object" if faced in mission else "an object not the mission's" if faced.split()[1] in OBJECTS else faced.split()[1]
         return f"{name} facing {what}"
     return f"other ({name})"
+
+
+def _pattern(subgoal: str) -> str:
+    """A subgoal's text with its colour left out, quoted: "pick up the red key" -> "'pick up the ... key'"."""
+    verb, _, what = subgoal.partition(" the ")
+    return f"'{verb} the ... {what.split()[-1]}'" if what else f"'{subgoal}'"
+
+
+def first_box_toggle(steps: list[tuple]) -> str | None:
+    """The subgoal (its pattern; "no subgoal" without one) the agent was on when it first toggled a
+    box it faced, or None if it never did. Toggling a box replaces it with its contents (Minigrid's
+    Box.toggle), so a box the mission asks for is gone, and the episode with it."""
+    for action, _, faced, subgoal in steps:
+        if action == Actions.toggle and faced is not None and faced.endswith(" box"):
+            return _pattern(subgoal) if subgoal else "no subgoal"
+    return None
 
 
 def _quartiles(values: list[int]) -> list[int]:
@@ -292,6 +309,8 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
     by_distance: dict[int, list[int]] = defaultdict(lambda: [0, 0])
     at_timeout: dict[str, dict[str, Counter[str]]] = defaultdict(lambda: {"in_view": Counter(), "distance": Counter()})
     against = _AgainstScripted(planner, agent.inner.cfg.subgoals)
+    toggled: Counter[str] = Counter()  # the subgoal at the first box toggled open, failed episodes
+    toggled_in_successes = 0
     for s in range(seed, seed + episodes):
         env.reset(seed=s)
         distance = nearest_object_distance(env)
@@ -306,6 +325,11 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
         if distance is not None:
             by_distance[distance][0] += int(result.success)
             by_distance[distance][1] += 1
+        if (box := first_box_toggle(agent.steps)) is not None:
+            if result.success:
+                toggled_in_successes += 1
+            else:
+                toggled[box] += 1
         if not result.success:
             cells.append(len({cell for _, cell, _, _ in agent.steps}))
             actions.update(Actions(a).name for a, *_ in agent.steps)
@@ -324,6 +348,8 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
             how: {"in_view": dict(v["in_view"]), "distance": dict(sorted(v["distance"].items(), key=lambda kv: int(kv[0])))}
             for how, v in sorted(at_timeout.items())
         },
+        "boxes_toggled_open": {"failures": sum(toggled.values()), "successes": toggled_in_successes,
+                               "failures_by_subgoal": dict(toggled.most_common())},
         "successes_against_scripted": against.report(),
         "closing_in_on_a_visible_object": agent.closing_in.report(),
     }
