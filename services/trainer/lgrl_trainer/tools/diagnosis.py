@@ -220,6 +220,12 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # the same 0.95 runs trained on to 4M on their last stage, to part the discount from the frames.
     _d("curr5-fine-distill1-gamma0.95-to4m", "gamma", 4_000_000, "--curriculum-train-on", evals=CURRICULUM_5_EVALS,
        continues="curr5-fine-distill1-gamma0.95"),
+    # A fifth to a quarter of UnlockPickup's episodes are lost to a toggled box (Minigrid removes
+    # it): on KeyCorridor a toggle in front of a key or ball costs a step and nothing more, and the
+    # entropy bonus of 0.01 there keeps such toggles in the policy. The same at gamma 0.97 with
+    # 0.001 on every stage: door subgoals now pay for the first toggle of S3R1's doors, which
+    # 0.001 everywhere once kept from being tried.
+    _teachers("gamma0.97-ent0.001", "entropy", "--gamma", "0.97", "--entropy-coef", "0.001"),
     # UnlockPickup's failures are walks into a room to an object out of view, which S3R3's
     # one-cell rooms never ask for. The larger KeyCorridors do; under the tuned protocol S4R3
     # learned nothing in 1M frames and its rehearsal lost S3R3. Now with door subgoals, approach
