@@ -126,7 +126,8 @@ EXP := $(BIN)/python -m lgrl_trainer.experiments
 exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 and retention)
 	$(EXP) keycorridor
 # Our protocols (lgrl_trainer.tools.transfer): PROTOCOL=tuned trains into results/agents/keycorridor-tuned/,
-# PROTOCOL=fine into results/agents/keycorridor-fine/, PROTOCOL=teachers into results/agents/keycorridor-teachers/ (resumable).
+# PROTOCOL=fine into results/agents/keycorridor-fine/, PROTOCOL=teachers into results/agents/keycorridor-teachers/,
+# PROTOCOL=larger (eight stages, 6M frames per run) into results/agents/keycorridor-larger/ (resumable).
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)

@@ -290,6 +290,21 @@ def test_transfer_plans_the_tuned_protocol_into_the_published_agents(capsys: pyt
     assert len(evals) == 6 * 3 and all(c.endswith("--batch 32") for c in evals)
 
 
+@pytest.mark.parametrize("frames, expected", [(None, "6000000"), ("400000", "400000")])
+def test_transfer_larger_protocol_plans_the_whole_curriculum_on_its_own_budget(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path, frames: str | None, expected: str) -> None:
+    args = ["transfer", "--protocol", "larger", "--methods", "lgrl", "--dry-run", "--runs-dir", str(tmp_path),
+            "--results-dir", str(tmp_path / "r"), *(["--frames", frames] if frames else [])]
+    assert command.main(args) == 0
+    trains = [c for c in capsys.readouterr().out.splitlines() if " train " in c]
+    assert len(trains) == 3
+    for c in trains:
+        assert ("--curriculum GoToDoor,GoToObject,KeyCorridorS3R1,KeyCorridorS3R2,KeyCorridorS3R3,KeyCorridorS4R3,"
+                "KeyCorridorS5R3,KeyCorridorS6R3 ") in c
+        assert f"--frames {expected} " in c and "--curriculum-rehearsal-after-frames 300000" in c
+        assert str(tmp_path / "r" / "agents" / "keycorridor-larger") in c and "UnlockPickup" not in c
+
+
 def test_transfer_fine_protocol_plans_its_own_agents_and_tables(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     args = ["transfer", "--protocol", "fine", "--methods", "lgrl", "--dry-run", "--runs-dir", str(tmp_path),
             "--results-dir", str(tmp_path / "r")]

@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -39,6 +39,16 @@ stage's policy, frozen when the stage is left, pulls the policy back towards its
 stage's rehearsal frames. A stage lost meanwhile came back under it, where further PPO training
 on all stages did not bring it back (diagnosis.md, "Consolidation" and "Stage teachers"). Agents
 under `results/agents/keycorridor-teachers/`, tables under `results/keycorridor/teachers/`.
+
+The `larger` protocol is the teachers one on the paper's curriculum to its end ("S3R3 ->
+larger": S4R3, S5R3 and S6R3 after S3R3), whose rooms grow to UnlockPickup's size. It trains
+for 6M frames at gamma 0.97, with the GoTo stages' entropy bonus of 0.001 on the larger stages
+too (with 0.01 the policy came apart on S4R3, which pays little). Its rehearsal slots carry the
+teachers' KL while rehearsal is closed (`--curriculum-rehearsal-closed distill`), and rehearsal
+opens after at most 300k frames on a stage (`--curriculum-rehearsal-after-frames 300000`): the
+larger stages never pay the 0.5 that opens it otherwise. Each of these came out of a diagnostic
+run (diagnosis.md, "The larger KeyCorridors again" and "Rehearsal that opens on the larger
+stages").
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -96,7 +106,22 @@ FINE = Protocol("fine", "keycorridor-fine", "ours (tuned, finer subgoals)",
                 (("LGRL_PLANNER_RULE_DOOR_SUBGOALS", "all"), ("LGRL_PLANNER_RULE_APPROACH_SUBGOALS", "true")))
 TEACHERS = Protocol("teachers", "keycorridor-teachers", "ours (finer subgoals, stage teachers)",
                     (*FINE.train_args, "--curriculum-distill", "1.0"), FINE.planner_env)
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS)}
+LARGER_STAGES = ("KeyCorridorS4R3", "KeyCorridorS5R3", "KeyCorridorS6R3")
+
+
+def _with_value(args: tuple[str, ...], flag: str, value: str) -> tuple[str, ...]:
+    """`args` with `flag`'s value replaced."""
+    out = list(args)
+    out[out.index(flag) + 1] = value
+    return tuple(out)
+
+
+LARGER = Protocol(
+    "larger", "keycorridor-larger", "ours (stage teachers, S4R3-S6R3 after S3R3)",
+    (*_with_value(TEACHERS.train_args, "--entropy-coef-env", ",".join(f"{e}=0.001" for e in ("GoToDoor", "GoToObject", *LARGER_STAGES))),
+     "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000"),
+    TEACHERS.planner_env, stages=(*STAGES, *LARGER_STAGES), frames=6_000_000)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

@@ -97,8 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub.choices["transfer"].add_argument("--check", action="store_true",
                                          help="re-evaluate the published agents and compare with the committed JSONs")
     sub.choices["transfer"].add_argument("--protocol", choices=TRANSFER_PROTOCOLS, default=TRANSFER_PROTOCOLS[0],
-                                         help="tuned (default), or fine: tuned with finer rule plans (doors and approaches "
-                                              "as subgoals) and rehearsal that waits (lgrl_trainer.tools.transfer)")
+                                         help="tuned (default); fine: tuned with finer rule plans (doors and approaches as "
+                                              "subgoals) and rehearsal that waits; teachers: fine with stage teachers; larger: "
+                                              "teachers on the whole curriculum to S6R3, 6M frames (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:
