@@ -220,7 +220,7 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # the same 0.95 runs trained on to 4M on their last stage, to part the discount from the frames.
     _d("curr5-fine-distill1-gamma0.95-to4m", "gamma", 4_000_000, "--curriculum-train-on", evals=CURRICULUM_5_EVALS,
        continues="curr5-fine-distill1-gamma0.95"),
-    # A fifth to a quarter of UnlockPickup's episodes are lost to a toggled box (Minigrid removes
+    # Up to a quarter of UnlockPickup's episodes are lost to a toggled box (Minigrid removes
     # it): on KeyCorridor a toggle in front of a key or ball costs a step and nothing more, and the
     # entropy bonus of 0.01 there keeps such toggles in the policy. The same at gamma 0.97 with
     # 0.001 on every stage: door subgoals now pay for the first toggle of S3R1's doors, which
