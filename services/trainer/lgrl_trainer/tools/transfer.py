@@ -42,13 +42,15 @@ under `results/agents/keycorridor-teachers/`, tables under `results/keycorridor/
 
 The `larger` protocol is the teachers one on the paper's curriculum to its end ("S3R3 ->
 larger": S4R3, S5R3 and S6R3 after S3R3), whose rooms grow to UnlockPickup's size. It trains
-for 6M frames at gamma 0.97, with the GoTo stages' entropy bonus of 0.001 on the larger stages
-too (with 0.01 the policy came apart on S4R3, which pays little). Its rehearsal slots carry the
+for 6M frames at gamma 0.97, with the GoTo stages' entropy bonus of 0.001 on every stage (with
+0.01 the policy came apart on S4R3, which pays little, and on the KeyCorridor stages it kept the
+toggles that remove UnlockPickup's box; door subgoals now pay S3R1's first toggles, which 0.001
+once kept from being tried). Its rehearsal slots carry the
 teachers' KL while rehearsal is closed (`--curriculum-rehearsal-closed distill`), and rehearsal
 opens after at most 300k frames on a stage (`--curriculum-rehearsal-after-frames 300000`): the
 larger stages never pay the 0.5 that opens it otherwise. Each of these came out of a diagnostic
-run (diagnosis.md, "The larger KeyCorridors again" and "Rehearsal that opens on the larger
-stages").
+run (diagnosis.md, "The larger KeyCorridors again", "Rehearsal that opens on the larger
+stages" and "Entropy 0.001 on every stage").
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -109,17 +111,10 @@ TEACHERS = Protocol("teachers", "keycorridor-teachers", "ours (finer subgoals, s
 LARGER_STAGES = ("KeyCorridorS4R3", "KeyCorridorS5R3", "KeyCorridorS6R3")
 
 
-def _with_value(args: tuple[str, ...], flag: str, value: str) -> tuple[str, ...]:
-    """`args` with `flag`'s value replaced."""
-    out = list(args)
-    out[out.index(flag) + 1] = value
-    return tuple(out)
-
-
 LARGER = Protocol(
     "larger", "keycorridor-larger", "ours (stage teachers, S4R3-S6R3 after S3R3)",
-    (*_with_value(TEACHERS.train_args, "--entropy-coef-env", ",".join(f"{e}=0.001" for e in ("GoToDoor", "GoToObject", *LARGER_STAGES))),
-     "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000"),
+    (*TEACHERS.train_args, "--entropy-coef", "0.001", "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill",
+     "--curriculum-rehearsal-after-frames", "300000"),
     TEACHERS.planner_env, stages=(*STAGES, *LARGER_STAGES), frames=6_000_000)
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
