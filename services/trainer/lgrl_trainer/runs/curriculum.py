@@ -103,8 +103,12 @@ class Curriculum:
     def _promotable(self, threshold: float) -> bool:
         return len(self._results) == self.window and self.success_rate >= threshold
 
+    def frames_on_stage(self, frames: int) -> int:
+        """Frames played on the current stage when the run stands at `frames`."""
+        return frames - self.stage_start_frames
+
     def _out_of_frames(self, frames: int) -> bool:
-        return self.stage_frames > 0 and frames - self.stage_start_frames >= self.stage_frames
+        return self.stage_frames > 0 and self.frames_on_stage(frames) >= self.stage_frames
 
     def record(self, episodes: Iterable[Episode], frames: int = 0) -> bool:
         """Count finished episodes of the current stage's env; True when this promoted a stage.

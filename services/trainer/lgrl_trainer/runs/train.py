@@ -186,7 +186,7 @@ class Trainer:
         if after <= 0 or cur is None or self._rehearsal_open_stage == cur.stage:
             return True
         wait = self.cfg.curriculum_rehearsal_after_frames
-        if cur.reached(after) or (wait > 0 and self.state.frames - cur.stage_start_frames >= wait):
+        if cur.reached(after) or (wait > 0 and cur.frames_on_stage(self.state.frames) >= wait):
             self._rehearsal_open_stage = cur.stage
             return True
         return False
@@ -218,7 +218,7 @@ class Trainer:
             if self._rehearsal_open():
                 env_ids = self.slot_env_ids()
                 log.info("rehearsal opens on stage %d at rolling success %.3f, %d frames into it: slots %s", stage,
-                         self.curriculum.success_rate, self.state.frames - self.curriculum.stage_start_frames,
+                         self.curriculum.success_rate, self.curriculum.frames_on_stage(self.state.frames),
                          _slot_counts(env_ids))
                 return env_ids
             if self.cfg.curriculum_rehearsal_closed != "distill":

@@ -109,8 +109,6 @@ FINE = Protocol("fine", "keycorridor-fine", "ours (tuned, finer subgoals)",
 TEACHERS = Protocol("teachers", "keycorridor-teachers", "ours (finer subgoals, stage teachers)",
                     (*FINE.train_args, "--curriculum-distill", "1.0"), FINE.planner_env)
 LARGER_STAGES = ("KeyCorridorS4R3", "KeyCorridorS5R3", "KeyCorridorS6R3")
-
-
 LARGER = Protocol(
     "larger", "keycorridor-larger", "ours (stage teachers, S4R3-S6R3 after S3R3)",
     (*TEACHERS.train_args, "--entropy-coef", "0.001", "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill",
