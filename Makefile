@@ -136,6 +136,7 @@ table: install
 	$(EXP) transfer --protocol tuned --check
 	$(EXP) transfer --protocol fine --check
 	$(EXP) transfer --protocol teachers --check
+	$(EXP) transfer --protocol larger --check
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
