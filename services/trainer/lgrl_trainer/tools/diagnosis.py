@@ -247,6 +247,12 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
        *_teachers_args(CURRICULUM_8, f"{ENTROPY_GOTO},{ENTROPY_LARGER}"), "--gamma", "0.97",
        "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
        evals=CURRICULUM_8_EVALS),
+    # That run with 0.001 on every stage became the larger protocol: UnlockPickup 0.79 (mean of 3),
+    # but S3R3 0.89 in 100 steps and GoToObj in 12, where the five stages at gamma 0.95 took S3R3
+    # in 34-40 steps. The larger protocol at gamma 0.95: a wasted step costs 5% of the return.
+    _d("larger-gamma0.95", "larger", 6_000_000, *_teachers_args(CURRICULUM_8), "--entropy-coef", "0.001",
+       "--gamma", "0.95", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
+       evals=CURRICULUM_8_EVALS),
 )
 
 
