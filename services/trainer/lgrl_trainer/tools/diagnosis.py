@@ -102,6 +102,13 @@ def _teachers_args(curriculum: str, entropy: str = ENTROPY_GOTO) -> tuple[str, .
 TEACHERS_ARGS = _teachers_args(CURRICULUM_5)
 
 
+def _no_guidance(args: tuple[str, ...]) -> tuple[str, ...]:
+    """`args` with `--method no-guidance` for lgrl (subgoals planned and paid, not shown)."""
+    out = list(args)
+    out[out.index("--method") + 1] = "no-guidance"
+    return tuple(out)
+
+
 def _teachers(suffix: str, question: str, *change: str) -> Diagnostic:
     return _d(f"curr5-fine-distill1-{suffix}", question, 4_000_000, *TEACHERS_ARGS, *change, evals=CURRICULUM_5_EVALS)
 
@@ -253,6 +260,12 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("larger-gamma0.95", "larger", 6_000_000, *_teachers_args(CURRICULUM_8), "--entropy-coef", "0.001",
        "--gamma", "0.95", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
        evals=CURRICULUM_8_EVALS),
+    # Under the larger protocol no-guidance never solved an S3R1 episode in 1M frames, where under
+    # the teachers protocol (entropy 0.01 on the KeyCorridor stages) it learned all five stages.
+    # The larger protocol's flags with that 0.01 back: does it learn S3R1 again? Seed 1, to S3R3.
+    _d("larger-no-guidance-ent0.01", "entropy", 2_500_000, *_no_guidance(_teachers_args(CURRICULUM_8)),
+       "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
+       evals=CURRICULUM_5_EVALS, seeds=(1,)),
 )
 
 
