@@ -135,3 +135,49 @@ def test_door_subgoals_travel_from_the_run_to_its_evaluation(tmp_path: Path) -> 
     doors, approach = resolved("--checkpoint", str(run_dir))
     planner = evaluate.make_planner(None, RuleOptions(door_subgoals=doors, approach=approach))
     assert isinstance(planner, LocalPlanner) and planner.options == RuleOptions(door_subgoals="all", approach=True)
+
+
+def test_a_low_temperature_samples_the_most_likely_action(trained_run: Path) -> None:
+    """softmax(logits / T): at T=1 the draws spread like the policy's own probabilities; as T falls
+    they gather on its most likely action, which a tiny T picks every time (greedy's limit)."""
+    import gymnasium as gym
+
+    env = gym.make("MiniGrid-DoorKey-5x5-v0")
+    obs, _ = env.reset(seed=0)
+
+    def actions(**kw) -> list[int]:
+        agent = PolicyAgent(trained_run, seed=7, **kw)
+        out = []
+        for _ in range(200):
+            agent.reset(env, obs)
+            out.append(agent.act(env, obs, None, []))
+        return out
+
+    greedy = actions(greedy=True)[0]
+    cold = actions(greedy=False, temperature=1e-4)
+    assert cold == [greedy] * 200
+    warm = actions(greedy=False, temperature=1.0)
+    cool = actions(greedy=False, temperature=0.3)
+    assert warm.count(greedy) < cool.count(greedy)
+    assert len(set(warm)) > 1  # a barely trained policy spreads its draws at T=1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--temperature", "0"], "--temperature must be a positive number"),
+    (["--temperature", "nan"], "--temperature must be a positive number"),
+    (["--temperature", "0.5", "--greedy"], "applies to a sampled policy only"),
+])  # fmt: skip
+def test_eval_refuses_a_temperature_it_cannot_use(trained_run: Path, argv: list[str], message: str,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["eval", "--checkpoint", str(trained_run), "--env", "MiniGrid-DoorKey-5x5-v0", "--episodes", "1", *argv])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_eval_records_a_temperature_other_than_one(trained_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "t.json"
+    assert main(["eval", "--checkpoint", str(trained_run), "--env", "MiniGrid-DoorKey-5x5-v0", "--episodes", "2",
+                 "--batch", "2", "--temperature", "0.5", "--json", str(out)]) == 0  # fmt: skip
+    import json
+
+    assert json.loads(out.read_text())["temperature"] == 0.5

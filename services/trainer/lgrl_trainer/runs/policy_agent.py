@@ -8,6 +8,7 @@ LSTM memory across the episode.
 from __future__ import annotations
 
 import logging
+import math
 
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,9 +32,10 @@ log = logging.getLogger(__name__)
 
 
 class PolicyAgent:
-    """The checkpointed policy of a run directory; `greedy` picks the most likely action."""
+    """The checkpointed policy of a run directory; `greedy` picks the most likely action, else an
+    action is sampled from softmax(logits / temperature) (1.0: as in training)."""
 
-    def __init__(self, run_dir: str | Path, greedy: bool = True, seed: int = 0) -> None:
+    def __init__(self, run_dir: str | Path, greedy: bool = True, seed: int = 0, temperature: float = 1.0) -> None:
         from lgrl_trainer.runs.train import build_model
 
         # Batch-1 steps: extra threads only add synchronisation (36 ms vs 0.3 ms per LSTM step
@@ -47,6 +49,7 @@ class PolicyAgent:
         self.model.load_state_dict(ckpt["model"])
         self.model.eval()
         self.greedy = greedy
+        self.temperature = check_temperature(temperature)
         self.method = self.cfg.method
         self.needs_planner = policy_sees_subgoal(self.method)
         self._show_subgoal = policy_sees_subgoal(self.method)
@@ -93,7 +96,15 @@ class PolicyAgent:
         self.last_probs = probs[0]
         if self.greedy:
             return int(logits.argmax(1))
-        return int(torch.multinomial(probs, 1, generator=self._gen))
+        sampled = probs if self.temperature == 1.0 else torch.softmax(logits / self.temperature, dim=1)
+        return int(torch.multinomial(sampled, 1, generator=self._gen))
+
+
+def check_temperature(temperature: float) -> float:
+    """A sampling temperature, which must be positive (use greedy for the limit at 0)."""
+    if not (temperature > 0.0 and math.isfinite(temperature)):
+        raise ValueError(f"a sampling temperature must be a positive number, not {temperature!r} (greedy is its limit at 0)")
+    return float(temperature)
 
 
 def episode_generator(seed: int, episode_seed: int) -> torch.Generator:
@@ -115,9 +126,11 @@ class BatchedPolicy:
     of FORWARD_ROWS slots with a slot that needs an action, each slot with its own memory, text
     and generator."""
 
-    def __init__(self, run_dir: str | Path, slots: int, greedy: bool = False, seed: int = 0) -> None:
-        self._one = PolicyAgent(run_dir, greedy=greedy, seed=seed)  # loads and checks the run
+    def __init__(self, run_dir: str | Path, slots: int, greedy: bool = False, seed: int = 0,
+                 temperature: float = 1.0) -> None:
+        self._one = PolicyAgent(run_dir, greedy=greedy, seed=seed, temperature=temperature)  # loads and checks the run
         self.model, self.greedy, self.seed = self._one.model, greedy, seed
+        self.temperature = self._one.temperature
         self.needs_planner, self.method = self._one.needs_planner, self._one.method
         rows = -(-slots // FORWARD_ROWS) * FORWARD_ROWS
         self._memory = torch.zeros(rows, self.model.memory_size)
@@ -147,7 +160,7 @@ class BatchedPolicy:
         for start in sorted({s - s % FORWARD_ROWS for s in slots}):
             block = slice(start, start + FORWARD_ROWS)
             logits, _, memory = self.model(Obs(self._image[block], self._tokens[block]), self._memory[block], self._feat[block])
-            p = logits if self.greedy else torch.softmax(logits, dim=1)
+            p = logits if self.greedy else torch.softmax(logits / self.temperature, dim=1)
             for s in slots:
                 if start <= s < start + FORWARD_ROWS:
                     self._memory[s] = memory[s - start]

@@ -109,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--greedy", dest="greedy", action="store_true", default=False, help="policy: most likely action")
     mode.add_argument("--sample", dest="greedy", action="store_false", help="policy: sample actions as in training (default)")
+    parser.add_argument("--temperature", type=float, default=1.0, metavar="T",
+                        help="policy, sampled: draw from softmax(logits / T); below 1 sharpens the policy towards its "
+                             "most likely action (default 1.0, as in training and in every committed evaluation)")
     add_progress_argument(parser)
 
 
@@ -128,7 +131,8 @@ def make_agent(args: argparse.Namespace, observability: str) -> Agent:
     if getattr(args, "checkpoint", None):
         from lgrl_trainer.runs.policy_agent import PolicyAgent
 
-        return PolicyAgent(args.checkpoint, greedy=args.greedy, seed=args.seed)
+        return PolicyAgent(args.checkpoint, greedy=args.greedy, seed=args.seed,
+                           temperature=getattr(args, "temperature", 1.0))
     if args.agent == "scripted":
         return ScriptedExecutor(observability=observability)
     raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
@@ -358,15 +362,17 @@ def format_table(summaries: list[EvalSummary]) -> str:
     return "\n".join(lines)
 
 
-def to_json(summaries: list[EvalSummary], checkpoint: str | None = None) -> dict:
+def to_json(summaries: list[EvalSummary], checkpoint: str | None = None, temperature: float = 1.0) -> dict:
     """The eval JSON: one row, or {"results": rows}. With a trained policy each row also names its
     run dir and the frames it had trained when evaluated (a mid-training checkpoint's differ from
-    the finished run's)."""
-    fields = {}
+    the finished run's), and a sampling temperature other than 1."""
+    fields: dict = {}
     if checkpoint is not None:
         from lgrl_trainer.runs.checkpoint import load_checkpoint
 
         fields = {"checkpoint": checkpoint, "frames_trained": load_checkpoint(Path(checkpoint))["state"].frames}
+        if temperature != 1.0:
+            fields["temperature"] = temperature
     rows = [asdict(s) | fields for s in summaries]
     return rows[0] if len(rows) == 1 else {"results": rows}
 
@@ -383,6 +389,11 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
     if lanes < 1 or (lanes > 1 and args.checkpoint):
         raise UsageError("--lanes must be at least 1, and above 1 only with --agent scripted (a policy one episode at a "
                          "time draws from one generator; use --batch N for a policy)")
+    temperature = getattr(args, "temperature", 1.0)
+    if not (temperature > 0.0 and math.isfinite(temperature)):
+        raise UsageError(f"--temperature must be a positive number, not {temperature} (--greedy is its limit at 0)")
+    if temperature != 1.0 and (not args.checkpoint or getattr(args, "greedy", False)):
+        raise UsageError("--temperature applies to a sampled policy only: give it with --checkpoint, without --greedy")
     if args.checkpoint:
         from lgrl_trainer.rl.config import uses_subgoals
         from lgrl_trainer.runs.checkpoint import read_run_file
@@ -434,7 +445,8 @@ def run(args: argparse.Namespace) -> int:
             if args.batch > 1:
                 from lgrl_trainer.runs.policy_agent import BatchedPolicy
 
-                policy = BatchedPolicy(args.checkpoint, min(args.batch, args.episodes), greedy=args.greedy, seed=args.seed)
+                policy = BatchedPolicy(args.checkpoint, min(args.batch, args.episodes), greedy=args.greedy, seed=args.seed,
+                                       temperature=args.temperature)
                 summary = evaluate_env_batched(env_id, args.episodes, args.seed, args.observability, policy, pipe,
                                                backend=args.backend, slots=args.batch, on_episode=on_episode)
             else:
@@ -454,5 +466,5 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summaries))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint), indent=2) + "\n")
+        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint, getattr(args, "temperature", 1.0)), indent=2) + "\n")
     return 0
