@@ -24,7 +24,9 @@ NUM_ENVS, ROLLOUT_LEN, BATCH = 4, 16, 64
 FRAMES_PER_UPDATE = NUM_ENVS * ROLLOUT_LEN
 SAVE_EVERY = 2
 INTERVAL_FRAMES = SAVE_EVERY * FRAMES_PER_UPDATE
-BUDGET = 200 * FRAMES_PER_UPDATE  # more than ten short lives can train, so every kill lands mid-run
+# Far more than ten short lives can train, however fast the machine (200 updates were once trained
+# within ten lives on an idle 2-core box), so every kill lands mid-run; the last life sets its own budget.
+BUDGET = 5000 * FRAMES_PER_UPDATE
 TRAIN = [sys.executable, "-m", "lgrl_trainer.cli", "--log-level", "WARNING", "train", "--env", "DoorKey5x5",
          "--method", "base", "--num-envs", str(NUM_ENVS), "--rollout-len", str(ROLLOUT_LEN), "--batch-size", str(BATCH),
          "--save-every", str(SAVE_EVERY), "--no-tensorboard", "--seed", "5"]  # fmt: skip

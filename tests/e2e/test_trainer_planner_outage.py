@@ -29,7 +29,7 @@ import pytest
 from planner_server import console_script, free_port, wait_ready  # tests/e2e helper
 
 ENV_ID = "MiniGrid-UnlockPickup-v0"
-FRAMES = 40_000  # 16 envs x 32 steps = 512 frames per update: 79 updates, about 45 s on 2 busy cores
+FRAMES = 40_000  # 16 envs x 32 steps = 512 frames per update: 79 updates, 7-45 s on 2 idle to busy cores
 NUM_ENVS, ROLLOUT_LEN = 16, 32
 SEED = 3
 UPDATES_BEFORE_OUTAGE = 3
@@ -161,6 +161,10 @@ def test_training_rides_out_a_planner_restart(tmp_path: Path, spawned: list[subp
         console_script("lgrl-trainer"), "train", "--no-tensorboard", "--env", ENV_ID, "--method", "lgrl",
         "--planner-url", planner.url, "--frames", str(FRAMES), "--num-envs", str(NUM_ENVS),
         "--rollout-len", str(ROLLOUT_LEN), "--planner-deadline", "60", "--seed", str(SEED), "--run-dir", str(run_dir),
+        # Each step waits for its answers, so the outage holds the run where it is: by default the
+        # envs go on with provisional subgoals, and on an idle machine the whole budget can then be
+        # trained inside the outage, leaving no update after the restart to check.
+        "--planner-sync",
     ], log_path)  # fmt: skip
 
     wait_until(f"{UPDATES_BEFORE_OUTAGE} updates in log.csv", lambda: len(csv_rows(run_dir)) >= UPDATES_BEFORE_OUTAGE,
