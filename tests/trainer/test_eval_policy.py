@@ -163,8 +163,8 @@ def test_a_low_temperature_samples_the_most_likely_action(trained_run: Path) -> 
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--temperature", "0"], "--temperature must be a positive number"),
-    (["--temperature", "nan"], "--temperature must be a positive number"),
+    (["--temperature", "0"], "--temperature: a sampling temperature must be a positive number"),
+    (["--temperature", "nan"], "--temperature: a sampling temperature must be a positive number"),
     (["--temperature", "0.5", "--greedy"], "applies to a sampled policy only"),
 ])  # fmt: skip
 def test_eval_refuses_a_temperature_it_cannot_use(trained_run: Path, argv: list[str], message: str,

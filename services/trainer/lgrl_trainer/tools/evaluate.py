@@ -131,8 +131,7 @@ def make_agent(args: argparse.Namespace, observability: str) -> Agent:
     if getattr(args, "checkpoint", None):
         from lgrl_trainer.runs.policy_agent import PolicyAgent
 
-        return PolicyAgent(args.checkpoint, greedy=args.greedy, seed=args.seed,
-                           temperature=getattr(args, "temperature", 1.0))
+        return PolicyAgent(args.checkpoint, greedy=args.greedy, seed=args.seed, temperature=args.temperature)
     if args.agent == "scripted":
         return ScriptedExecutor(observability=observability)
     raise ValueError(f"unknown agent {args.agent!r}; choose one of {', '.join(AGENTS)}")
@@ -389,11 +388,15 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], int]:
     if lanes < 1 or (lanes > 1 and args.checkpoint):
         raise UsageError("--lanes must be at least 1, and above 1 only with --agent scripted (a policy one episode at a "
                          "time draws from one generator; use --batch N for a policy)")
-    temperature = getattr(args, "temperature", 1.0)
-    if not (temperature > 0.0 and math.isfinite(temperature)):
-        raise UsageError(f"--temperature must be a positive number, not {temperature} (--greedy is its limit at 0)")
-    if temperature != 1.0 and (not args.checkpoint or getattr(args, "greedy", False)):
-        raise UsageError("--temperature applies to a sampled policy only: give it with --checkpoint, without --greedy")
+    if args.temperature != 1.0:  # every invalid value differs from 1.0
+        from lgrl_trainer.runs.policy_agent import check_temperature
+
+        try:
+            check_temperature(args.temperature)
+        except ValueError as exc:
+            raise UsageError(f"--temperature: {exc}") from None
+        if not args.checkpoint or args.greedy:
+            raise UsageError("--temperature applies to a sampled policy only: give it with --checkpoint, without --greedy")
     if args.checkpoint:
         from lgrl_trainer.rl.config import uses_subgoals
         from lgrl_trainer.runs.checkpoint import read_run_file
@@ -466,5 +469,5 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summaries))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint, getattr(args, "temperature", 1.0)), indent=2) + "\n")
+        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint, args.temperature), indent=2) + "\n")
     return 0
