@@ -3,11 +3,12 @@ summary) and its command line; the real server runs in tests/e2e/test_llm_local.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, main, percentile, prompt_summary
+from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, embed_tables, main, percentile, prompt_summary
 
 
 def _trace(i: int, *, cached: bool = False, valid: bool = True, backend: str = "local", first_bad: bool = False,
@@ -132,3 +133,33 @@ def test_chunk_episodes_reaches_every_unit_and_a_bad_one_is_refused(tmp_path: Pa
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(["agents", "--checkpoint", str(tmp_path), "--chunk-episodes", "0"])
     assert exc.value.code == 2 and "--chunk-episodes: must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_embed_tables_replaces_the_marked_copies_only(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "t.md").write_text("| a | b |\n|---|---|\n| 1 | 2 |\n")
+    readme = tmp_path / "README.md"
+    readme.write_text("# R\n\n<!-- table: sub/t.md -->\n| a | b |\n|---|---|\n| 0 | 0 |\n\nprose\n\n| x |\n|---|\n")
+    embed_tables(readme)
+    assert readme.read_text() == "# R\n\n<!-- table: sub/t.md -->\n| a | b |\n|---|---|\n| 1 | 2 |\n\nprose\n\n| x |\n|---|\n"
+    embed_tables(readme)  # idempotent
+    assert readme.read_text().count("| 1 | 2 |") == 1
+
+
+def test_embed_tables_names_a_missing_table(tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- table: gone.md -->\n| a |\n")
+    with pytest.raises(FileNotFoundError, match="gone.md"):
+        embed_tables(readme)
+    assert readme.read_text() == "<!-- table: gone.md -->\n| a |\n"  # left as it was
+
+
+RESULTS = Path(__file__).resolve().parents[2] / "results"
+
+
+@pytest.mark.parametrize("readme", sorted(RESULTS.glob("**/README.md")), ids=lambda p: str(p.relative_to(RESULTS)))
+def test_committed_readmes_carry_their_tables_as_made(readme: Path) -> None:
+    """A results README's marked tables are the files' own (`llm_eval tables` copies them)."""
+    text = readme.read_text()
+    for mark in re.finditer(r"^<!-- table: (\S+) -->\n((?:\|.*\n)*)", text, re.M):
+        assert mark[2] == (readme.parent / mark[1]).read_text(), f"{readme}: the copy of {mark[1]} is stale"

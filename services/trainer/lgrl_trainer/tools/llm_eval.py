@@ -33,6 +33,7 @@ import argparse
 import contextlib
 import json
 import logging
+import re
 import statistics
 import sys
 import time
@@ -419,6 +420,32 @@ def run_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+TABLE_MARK = re.compile(r"^<!-- table: (?P<file>[\w./-]+) -->$")
+
+
+def embed_tables(readme: Path) -> None:
+    """Copy each table file into `readme` below the `<!-- table: FILE -->` lines that name it
+    (FILE relative to the readme's folder), in place of the table there, so that the prose's
+    copy is always the one the JSONs make."""
+    if not readme.exists():
+        return
+    out: list[str] = []
+    lines = iter(readme.read_text().splitlines())
+    for line in lines:
+        out.append(line)
+        mark = TABLE_MARK.match(line)
+        if mark is None:
+            continue
+        table = readme.parent / mark["file"]
+        if not table.exists():
+            raise FileNotFoundError(f"{readme}: '{line}' names {table}, which does not exist")
+        out.extend(table.read_text().splitlines())
+        rest = next((x for x in lines if not x.startswith("|")), None)  # the old table's rows go
+        if rest is not None:
+            out.append(rest)
+    readme.write_text("\n".join(out) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -429,7 +456,9 @@ def main(argv: list[str] | None = None) -> int:
     # the `with` blocks then stop the llama.cpp server (in a session of its own, which no signal to
     # this process reaches), the planner and the evaluation in flight; a chunk cut off runs again
     unwind_on_sigterm("stopping the servers and the evaluation this run started; rerun the same command to go on")
-    return int(args._run(args) or 0)
+    rc = int(args._run(args) or 0)
+    embed_tables(args.out / "README.md")
+    return rc
 
 
 if __name__ == "__main__":
