@@ -106,3 +106,28 @@ def test_a_later_protocols_table_shows_the_earlier_rows_beside_its_own(tmp_path:
     assert "| lgrl | ours (tuned, finer subgoals) | 0.990 / 60.00 |" in md
     assert md.index("ours (tuned) | 0.900") < md.index("finer subgoals) | 0.990")
     assert "planner `LGRL_PLANNER_RULE_DOOR_SUBGOALS=all LGRL_PLANNER_RULE_APPROACH_SUBGOALS=true`" in md
+
+
+def test_the_mixed_protocol_trains_each_larger_agent_on_with_every_stage_at_once(tmp_path: Path) -> None:
+    import argparse
+
+    from lgrl_trainer.tools.experiments.command import add_arguments
+    from lgrl_trainer.tools.experiments.settings import settings_from_args
+    from lgrl_trainer.tools.experiments.transfer import transfer_runs
+
+    mixed = transfer.MIXED
+    assert mixed.init_from == transfer.LARGER.experiment and mixed.stages == transfer.LARGER.stages
+    assert mixed.planner_env == transfer.LARGER.planner_env
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["transfer", "--protocol", "mixed", "--results-dir", str(tmp_path), "--methods", "lgrl,base"])
+    runs = transfer_runs(settings_from_args(args, 0), mixed)
+    assert [r.run_dir for r in runs] == [tmp_path / "agents" / "keycorridor-mixed" / n for n in ("lgrl-s1", "lgrl-s2", "lgrl-s3", "base-s1")]
+    argv = runs[3].args
+    assert argv[argv.index("--init-from") + 1] == str(tmp_path / "agents" / "keycorridor-larger" / "base-s1")
+    assert argv[argv.index("--env") + 1] == ",".join(transfer.LARGER.stages) and "--curriculum" not in argv
+    # the larger agents' architecture (train --init-from refuses another)
+    for flag, value in (("--text-fusion", "film"), ("--text-layout", "split")):
+        assert argv[argv.index(flag) + 1] == value
+    md = transfer.tuned_markdown(transfer.tuned_table(tmp_path, paper_rows=[], protocol=mixed), PAPER_TABLE2)
+    assert "the `keycorridor-larger` agents trained on with GoToDoor, GoToObject," in md

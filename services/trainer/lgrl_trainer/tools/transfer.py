@@ -99,6 +99,15 @@ class Protocol:
     planner_env: tuple[tuple[str, str], ...] = ()  # the planner service's settings (env variables)
     stages: tuple[str, ...] = STAGES  # the curriculum
     frames: int | None = None  # each run's frame budget (None: the experiment's --frames)
+    init_from: str | None = None
+    """an experiment whose published agent of the same method and seed each run starts from, with
+    every stage played at once (even slots, `train --env`) instead of one after another"""
+
+    def stage_args(self, agents_root: Path, agent: Agent, threshold: float) -> list[str]:
+        """The trainer flags that say what a run of `agent` plays (and starts from)."""
+        if self.init_from is None:
+            return ["--curriculum", ",".join(self.stages), "--curriculum-threshold", str(threshold)]
+        return ["--env", ",".join(self.stages), "--init-from", str(agents_root / self.init_from / agent.name)]
 
 
 TUNED = Protocol("tuned", "keycorridor-tuned", "ours (tuned)", TRAIN_ARGS)
@@ -114,7 +123,15 @@ LARGER = Protocol(
     (*TEACHERS.train_args, "--entropy-coef", "0.001", "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill",
      "--curriculum-rehearsal-after-frames", "300000"),
     TEACHERS.planner_env, stages=(*STAGES, *LARGER_STAGES), frames=6_000_000)
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER)}
+# The larger protocol's agents, trained on for 1M frames with all eight stages at once (the paper's
+# mixed-task training) at a lower lr: a fresh optimizer, no curriculum, no teachers. The model and
+# planner flags are the larger protocol's; so are its entropy and discount.
+MIXED = Protocol(
+    "mixed", "keycorridor-mixed", "ours (larger, then mixed-task)",
+    ("--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all", "--approach-subgoals", "--lr", "3e-4",
+     "--entropy-coef", "0.001", "--gamma", "0.97", "--no-tensorboard"),
+    LARGER.planner_env, stages=LARGER.stages, frames=1_000_000, init_from=LARGER.experiment)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
@@ -208,7 +225,8 @@ def tuned_table(eval_dir: Path, paper_rows: list[dict], protocol: Protocol = TUN
         targets.append({"env": env, "min_success": min_success, "max_avg_steps": None if math.isinf(max_steps) else max_steps,
                         "lgrl_success_mean": row and row["success_mean"], "lgrl_steps_mean": row and row["steps_mean"],
                         "met": met})
-    return {"protocol": protocol.label, "stages": list(protocol.stages), "train_args": list(protocol.train_args),
+    return {"protocol": protocol.label, "stages": list(protocol.stages), "init_from": protocol.init_from,
+            "train_args": list(protocol.train_args),
             "planner_env": dict(protocol.planner_env), "rows": rows, "targets": targets, "paper_protocol": paper_rows}
 
 
@@ -225,6 +243,12 @@ def _single(row: dict | None) -> str:
     return "-" if row is None else f"{row['success_rate']:.3f} / {row['avg_steps']:.2f}"
 
 
+def _what_it_plays(table: dict) -> str:
+    if table.get("init_from"):
+        return f"the `{table['init_from']}` agents trained on with {', '.join(table['stages'])} played at once (even slots)"
+    return f"curriculum {' -> '.join(table['stages'])}"
+
+
 def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]], others: Sequence[dict] = ()) -> str:
     """table.md: `table`'s protocol against the paper, the paper's protocol and the `others`
     protocols' tables (their rows beside this one's)."""
@@ -236,7 +260,7 @@ def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]]
     planner = " ".join(f"{k}={v}" for k, v in table.get("planner_env", {}).items())
     lines = [f"# KeyCorridor, {label} against the paper and the paper's protocol", "",
              "Success rate / average steps over 1000 episodes (seeds 0-999), rule subgoals unless said. "
-             f"{label}: curriculum {' -> '.join(table['stages'])}, `{' '.join(table['train_args'])}`"
+             f"{label}: {_what_it_plays(table)}, `{' '.join(table['train_args'])}`"
              + (f", planner `{planner}`" if planner else "") + "; lgrl is the mean over its seeds (min-max over seeds, "
              "Wilson 95% interval of the pooled episodes).", "",
              "| method | protocol | " + " | ".join(envs) + " | S3R3 noisy-rule 0.2 |", "|---|---|" + "---|" * (len(envs) + 1)]

@@ -99,7 +99,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub.choices["transfer"].add_argument("--protocol", choices=TRANSFER_PROTOCOLS, default=TRANSFER_PROTOCOLS[0],
                                          help="tuned (default); fine: tuned with finer rule plans (doors and approaches as "
                                               "subgoals) and rehearsal that waits; teachers: fine with stage teachers; larger: "
-                                              "teachers on the whole curriculum to S6R3, 6M frames (lgrl_trainer.tools.transfer)")
+                                              "teachers on the whole curriculum to S6R3, 6M frames; mixed: the larger agents trained "
+                                              "on for 1M frames with every stage at once (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""`experiments transfer`: the keycorridor experiment under one of our protocols (tuned, fine),
+"""`experiments transfer`: the keycorridor experiment under one of our protocols (tuned, fine, ...),
 whose settings and tables live in lgrl_trainer.tools.transfer; this module drives its runs and
 evaluations."""
 
@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a pr
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_NAMES = ("tuned", "fine", "teachers", "larger")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
+PROTOCOL_NAMES = ("tuned", "fine", "teachers", "larger", "mixed")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
 def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | None = None) -> list[TrainRun]:
@@ -41,7 +41,7 @@ def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | No
     agents_dir = s.results / "agents" / protocol.experiment
     return [
         TrainRun(f"{protocol.experiment}/{a.name}", agents_dir / a.name,
-                 ["--curriculum", ",".join(protocol.stages), "--curriculum-threshold", str(s.curriculum_threshold),
+                 [*protocol.stage_args(s.results / "agents", a, s.curriculum_threshold),
                   "--method", a.method, "--seed", str(a.seed), "--threads", "1", *protocol.train_args,
                   *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
         for a in transfer.agents(list(s.methods if methods is None else methods))
