@@ -54,6 +54,7 @@ ENTROPY_LARGER = "KeyCorridorS4R3=0.001,KeyCorridorS5R3=0.001,KeyCorridorS6R3=0.
 TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENTROPY_GOTO, "--curriculum-rehearsal", "0.25",
               "--text-layout", "split", "--curriculum-stage-frames", "1000000")
 FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
+LARGER_AGENT = "results/agents/keycorridor-larger/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
                     "--approach-subgoals")
 # The fine protocol's settings (lgrl_trainer.tools.transfer.FINE), written out for the same reason.
@@ -266,6 +267,13 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("larger-no-guidance-ent0.01", "entropy", 2_500_000, *_no_guidance(_teachers_args(CURRICULUM_8)),
        "--gamma", "0.97", "--curriculum-rehearsal-closed", "distill", "--curriculum-rehearsal-after-frames", "300000",
        evals=CURRICULUM_5_EVALS, seeds=(1,)),
+    # The larger protocol's agents walk S3R3 in 100 steps where the five stages at gamma 0.95 took
+    # 34-40, and GoToObj in 12: a last phase on all eight stages at once (even slots, no
+    # curriculum), from the published agents, at gamma 0.95 (a wasted step costs 5% of the
+    # return) against the protocol's own 0.97 (the same extra frames, the discount unchanged).
+    *(_d(f"polish8-gamma{g}", "polish", 1_000_000, "--init-from", LARGER_AGENT, "--env", CURRICULUM_8,
+         *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001", "--gamma", g, evals=CURRICULUM_8_EVALS)
+      for g in ("0.95", "0.97")),
 )
 
 
