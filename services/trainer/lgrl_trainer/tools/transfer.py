@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -51,6 +51,11 @@ opens after at most 300k frames on a stage (`--curriculum-rehearsal-after-frames
 larger stages never pay the 0.5 that opens it otherwise. Each of these came out of a diagnostic
 run (diagnosis.md, "The larger KeyCorridors again", "Rehearsal that opens on the larger
 stages" and "Entropy 0.001 on every stage").
+
+The `mixed` protocol starts each run from the published `larger` agent of its method and seed
+and trains it 1M frames more with all eight stages at once (the paper's mixed-task training; even
+slots, a fresh optimizer at lr 3e-4, no curriculum, rehearsal or teachers). Every successful
+episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with every stage at once").
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
