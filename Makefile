@@ -128,7 +128,8 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 # Our protocols (lgrl_trainer.tools.transfer): PROTOCOL=tuned trains into results/agents/keycorridor-tuned/,
 # PROTOCOL=fine into results/agents/keycorridor-fine/, PROTOCOL=teachers into results/agents/keycorridor-teachers/,
 # PROTOCOL=larger (eight stages, 6M frames per run) into results/agents/keycorridor-larger/, PROTOCOL=mixed
-# (the larger agents, 1M frames more with all eight stages at once) into results/agents/keycorridor-mixed/ (resumable).
+# (the larger agents, 1M frames more with all eight stages at once) into results/agents/keycorridor-mixed/, PROTOCOL=mixed-3m
+# (the same for 3M frames) into results/agents/keycorridor-mixed-3m/ (resumable).
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)
@@ -139,6 +140,7 @@ table: install
 	$(EXP) transfer --protocol teachers --check
 	$(EXP) transfer --protocol larger --check
 	$(EXP) transfer --protocol mixed --check
+	$(EXP) transfer --protocol mixed-3m --check
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3

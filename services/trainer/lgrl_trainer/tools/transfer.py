@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -56,6 +56,7 @@ The `mixed` protocol starts each run from the published `larger` agent of its me
 and trains it 1M frames more with all eight stages at once (the paper's mixed-task training; even
 slots, a fresh optimizer at lr 3e-4, no curriculum, rehearsal or teachers). Every successful
 episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with every stage at once").
+`mixed-3m` is the same phase for 3M frames (agents under `results/agents/keycorridor-mixed-3m/`).
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -136,7 +137,10 @@ MIXED = Protocol(
     ("--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all", "--approach-subgoals", "--lr", "3e-4",
      "--entropy-coef", "0.001", "--gamma", "0.97", "--no-tensorboard"),
     LARGER.planner_env, stages=LARGER.stages, frames=1_000_000, init_from=LARGER.experiment)
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED)}
+# The same phase for 3M frames: in the diagnosis runs S3R3 and UnlockPickup were still gaining at 1M.
+MIXED_3M = Protocol("mixed-3m", "keycorridor-mixed-3m", "ours (larger, then 3M frames mixed-task)", MIXED.train_args,
+                    MIXED.planner_env, stages=MIXED.stages, frames=3_000_000, init_from=MIXED.init_from)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
