@@ -274,6 +274,9 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     *(_d(f"polish8-gamma{g}", "polish", 1_000_000, "--init-from", LARGER_AGENT, "--env", CURRICULUM_8,
          *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001", "--gamma", g, evals=CURRICULUM_8_EVALS)
       for g in ("0.95", "0.97")),
+    # Every success got shorter in that 1M frames: the 0.97 runs trained on to 3M, to see whether
+    # the phase's gains were still growing when it stopped.
+    _d("polish8-gamma0.97-to3m", "polish", 3_000_000, evals=CURRICULUM_8_EVALS, continues="polish8-gamma0.97"),
 )
 
 
