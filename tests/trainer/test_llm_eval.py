@@ -3,12 +3,20 @@ summary) and its command line; the real server runs in tests/e2e/test_llm_local.
 
 from __future__ import annotations
 
-import re
+import itertools
 from pathlib import Path
 
 import pytest
 
-from lgrl_trainer.tools.llm_eval import build_parser, decision_stats, embed_tables, main, percentile, prompt_summary
+from lgrl_trainer.tools.llm_eval import (
+    TABLE_MARK,
+    build_parser,
+    decision_stats,
+    embed_tables,
+    main,
+    percentile,
+    prompt_summary,
+)
 
 
 def _trace(i: int, *, cached: bool = False, valid: bool = True, backend: str = "local", first_bad: bool = False,
@@ -144,6 +152,10 @@ def test_embed_tables_replaces_the_marked_copies_only(tmp_path: Path) -> None:
     assert readme.read_text() == "# R\n\n<!-- table: sub/t.md -->\n| a | b |\n|---|---|\n| 1 | 2 |\n\nprose\n\n| x |\n|---|\n"
     embed_tables(readme)  # idempotent
     assert readme.read_text().count("| 1 | 2 |") == 1
+    # a mark right after another copy's rows is found too
+    readme.write_text("<!-- table: sub/t.md -->\n| old |\n<!-- table: sub/t.md -->\n| old |\n")
+    embed_tables(readme)
+    assert readme.read_text() == ("<!-- table: sub/t.md -->\n| a | b |\n|---|---|\n| 1 | 2 |\n" * 2)
 
 
 def test_embed_tables_names_a_missing_table(tmp_path: Path) -> None:
@@ -160,6 +172,9 @@ RESULTS = Path(__file__).resolve().parents[2] / "results"
 @pytest.mark.parametrize("readme", sorted(RESULTS.glob("**/README.md")), ids=lambda p: str(p.relative_to(RESULTS)))
 def test_committed_readmes_carry_their_tables_as_made(readme: Path) -> None:
     """A results README's marked tables are the files' own (`llm_eval tables` copies them)."""
-    text = readme.read_text()
-    for mark in re.finditer(r"^<!-- table: (\S+) -->\n((?:\|.*\n)*)", text, re.M):
-        assert mark[2] == (readme.parent / mark[1]).read_text(), f"{readme}: the copy of {mark[1]} is stale"
+    lines = readme.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if (mark := TABLE_MARK.match(line)) is None:
+            continue
+        copy = list(itertools.takewhile(lambda x: x.startswith("|"), lines[i + 1:]))
+        assert copy == (readme.parent / mark["file"]).read_text().splitlines(), f"{readme}: the copy of {mark['file']} is stale"

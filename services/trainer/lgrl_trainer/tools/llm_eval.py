@@ -429,10 +429,13 @@ def embed_tables(readme: Path) -> None:
     copy is always the one the JSONs make."""
     if not readme.exists():
         return
+    lines = readme.read_text().splitlines()
     out: list[str] = []
-    lines = iter(readme.read_text().splitlines())
-    for line in lines:
+    i = 0
+    while i < len(lines):
+        line = lines[i]
         out.append(line)
+        i += 1
         mark = TABLE_MARK.match(line)
         if mark is None:
             continue
@@ -440,9 +443,8 @@ def embed_tables(readme: Path) -> None:
         if not table.exists():
             raise FileNotFoundError(f"{readme}: '{line}' names {table}, which does not exist")
         out.extend(table.read_text().splitlines())
-        rest = next((x for x in lines if not x.startswith("|")), None)  # the old table's rows go
-        if rest is not None:
-            out.append(rest)
+        while i < len(lines) and lines[i].startswith("|"):  # the old copy's rows
+            i += 1
     readme.write_text("\n".join(out) + "\n")
 
 
