@@ -32,12 +32,20 @@ def alive(pid: int) -> bool:
     return got is not None and got[0] != "Z"
 
 
-def left_running(pids: set[int], grace_s: float = 30.0) -> list[int]:
-    """Those of `pids` still alive once `grace_s` has passed (or sooner, once none is)."""
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return "?"
+
+
+def left_running(pids: set[int], grace_s: float = 30.0) -> dict[int, str]:
+    """Those of `pids` still alive once `grace_s` has passed (or sooner, once none is), each with
+    its command line, which says which child a failure is about."""
     deadline = time.monotonic() + grace_s
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
-    return sorted(p for p in pids if alive(p))
+    return {p: cmdline(p) for p in sorted(pids) if alive(p)}
 
 
 def reap(proc: subprocess.Popen, pids: set[int]) -> None:

@@ -21,7 +21,6 @@ import argparse
 import importlib.util
 import logging
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -29,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+
+from lgrl_shared.processes import spawn, stop_process
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +174,7 @@ class LocalLLMServer:
         cmd = self.command()
         self.work_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as out:
-            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=server_env())
+            self.proc = spawn(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=server_env())
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -192,13 +193,8 @@ class LocalLLMServer:
             self.proc.wait(timeout=10)
 
     def stop(self, grace_s: float = 10.0) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            self.kill()
+        if self.proc is not None:
+            stop_process(self.proc, grace_s)
 
     def __enter__(self) -> LocalLLMServer:
         return self.start()

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -17,6 +16,8 @@ import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
+
+from lgrl_shared.processes import spawn, stop_process
 
 
 class PlannerStartError(RuntimeError):
@@ -46,18 +47,6 @@ def _ready(url: str, path: str = "/readyz") -> bool:
             return resp.status == 200
     except OSError:
         return False
-
-
-def stop_process(proc: subprocess.Popen, grace_s: float) -> None:
-    """SIGTERM, then SIGKILL if it is still running after grace_s; nothing if it has exited."""
-    if proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=10)
 
 
 class PlannerProcess:
@@ -100,9 +89,8 @@ class PlannerProcess:
         cmd = [console_script("lgrl-planner"), "serve", "--host", "127.0.0.1", "--port", str(self.port),
                "--backend", self.backend, "--data-dir", str(self.data_dir), "--log-level", self.log_level]
         with open(self.log_path, "ab") as out:
-            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                         env={**os.environ, **self.env}, start_new_session=True,
-                                         preexec_fn=self.preexec_fn)
+            self.proc = spawn(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, **self.env},
+                              start_new_session=True, preexec_fn=self.preexec_fn)
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -25,7 +25,8 @@ from types import TracebackType
 
 import httpx
 
-from lgrl_trainer.planning.planner_process import free_port, stop_process
+from lgrl_shared.processes import stop_process
+from lgrl_trainer.planning.planner_process import free_port
 
 log = logging.getLogger(__name__)
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import httpx
 
+from lgrl_shared.processes import run_child
 from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
 from lgrl_trainer.tools.evaluate import wilson_interval
 from lgrl_trainer.tools.json_files import write_json
@@ -168,7 +169,7 @@ def _eval(url: str, env_id: str, episodes: int, seed: int, out: Path, backend: s
     cmd += ["--checkpoint", checkpoint] if checkpoint else ["--agent", "scripted", "--lanes", str(SCRIPTED_LANES)]
     cmd += ["--backend", backend] if backend else []
     log.info("$ %s", " ".join(cmd))
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    run_child(cmd, stdout=subprocess.DEVNULL)
     return json.loads(out.read_text())
 
 
