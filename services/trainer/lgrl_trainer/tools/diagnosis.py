@@ -48,6 +48,8 @@ CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "U
 # 4x4 inside, as UnlockPickup's are (S3R3's are one cell).
 CURRICULUM_8 = f"{CURRICULUM_5},KeyCorridorS4R3,KeyCorridorS5R3,KeyCorridorS6R3"
 CURRICULUM_8_EVALS = (*CURRICULUM_5_EVALS, "KeyCorridorS6R3")
+GOTO_OBJECT_8X8 = "MiniGrid-GoToObject-8x8-N2-v0"
+CURRICULUM_8_GOTO8X8 = CURRICULUM_8.replace("GoToObject", GOTO_OBJECT_8X8)
 ENTROPY_LARGER = "KeyCorridorS4R3=0.001,KeyCorridorS5R3=0.001,KeyCorridorS6R3=0.001"
 # The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that
 # a change there does not change what a finished diagnostic run was.
@@ -277,6 +279,13 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Every success got shorter in that 1M frames: the 0.97 runs trained on to 3M, to see whether
     # the phase's gains were still growing when it stopped.
     _d("polish8-gamma0.97-to3m", "polish", 3_000_000, evals=CURRICULUM_8_EVALS, continues="polish8-gamma0.97"),
+    # The mixed agents fail on walks of several cells to an object not close by (GoToObj's far
+    # starts, UnlockPickup's box across the second room), which the 6x6 GoToObject room never
+    # asks for. The same phase with Minigrid's other registered GoToObject room, 8x8 with two
+    # objects, in its slots (same env, larger room; not a zero-shot family).
+    _d("polish8-goto8x8", "polish", 1_000_000, "--init-from", LARGER_AGENT, "--env", CURRICULUM_8_GOTO8X8,
+       *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001", "--gamma", "0.97",
+       evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
 )
 
 
