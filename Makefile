@@ -129,7 +129,8 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 # PROTOCOL=fine into results/agents/keycorridor-fine/, PROTOCOL=teachers into results/agents/keycorridor-teachers/,
 # PROTOCOL=larger (eight stages, 6M frames per run) into results/agents/keycorridor-larger/, PROTOCOL=mixed
 # (the larger agents, 1M frames more with all eight stages at once) into results/agents/keycorridor-mixed/, PROTOCOL=mixed-3m
-# (the same for 3M frames) into results/agents/keycorridor-mixed-3m/ (resumable).
+# (the same for 3M frames) into results/agents/keycorridor-mixed-3m/, PROTOCOL=mixed-goto8x8 (mixed with GoToObject's
+# 8x8 room) into results/agents/keycorridor-mixed-goto8x8/ (resumable).
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)
@@ -141,6 +142,7 @@ table: install
 	$(EXP) transfer --protocol larger --check
 	$(EXP) transfer --protocol mixed --check
 	$(EXP) transfer --protocol mixed-3m --check
+	$(EXP) transfer --protocol mixed-goto8x8 --check
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3

@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -57,6 +57,8 @@ and trains it 1M frames more with all eight stages at once (the paper's mixed-ta
 slots, a fresh optimizer at lr 3e-4, no curriculum, rehearsal or teachers). Every successful
 episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with every stage at once").
 `mixed-3m` is the same phase for 3M frames (agents under `results/agents/keycorridor-mixed-3m/`).
+`mixed-goto8x8` is the 1M-frame phase with GoToObject's 8x8 room in place of the 6x6 one
+(agents under `results/agents/keycorridor-mixed-goto8x8/`).
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -140,7 +142,16 @@ MIXED = Protocol(
 # The same phase for 3M frames: in the diagnosis runs S3R3 and UnlockPickup were still gaining at 1M.
 MIXED_3M = Protocol("mixed-3m", "keycorridor-mixed-3m", "ours (larger, then 3M frames mixed-task)", MIXED.train_args,
                     MIXED.planner_env, stages=MIXED.stages, frames=3_000_000, init_from=MIXED.init_from)
-PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M)}
+# The mixed phase with GoToObject's other registered room, 8x8 with two objects, where the
+# curriculum played 6x6: the mixed agents fail on walks of several cells to an object not close by,
+# which a 6x6 room never asks for (diagnosis.md, "Where the mixed agents still fail"). The same
+# Minigrid env; no zero-shot family. The retention rows stay on the curriculum's 6x6 room.
+GOTO_OBJECT_8X8 = "MiniGrid-GoToObject-8x8-N2-v0"
+MIXED_GOTO8X8 = Protocol("mixed-goto8x8", "keycorridor-mixed-goto8x8", "ours (larger, then mixed-task, GoToObject 8x8)",
+                         MIXED.train_args, MIXED.planner_env,
+                         stages=tuple(GOTO_OBJECT_8X8 if s == "GoToObject" else s for s in MIXED.stages),
+                         frames=MIXED.frames, init_from=MIXED.init_from)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

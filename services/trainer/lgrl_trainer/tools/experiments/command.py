@@ -100,8 +100,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                          help="tuned (default); fine: tuned with finer rule plans (doors and approaches as "
                                               "subgoals) and rehearsal that waits; teachers: fine with stage teachers; larger: "
                                               "teachers on the whole curriculum to S6R3, 6M frames; mixed: the larger agents trained "
-                                              "on for 1M frames with every stage at once; mixed-3m: the same for 3M frames "
-                                              "(lgrl_trainer.tools.transfer)")
+                                              "on for 1M frames with every stage at once; mixed-3m: the same for 3M frames; "
+                                              "mixed-goto8x8: mixed with GoToObject's 8x8 room (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:
