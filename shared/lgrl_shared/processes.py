@@ -23,9 +23,9 @@ def stop_process(proc: subprocess.Popen, grace_s: float) -> None:
 
 def spawn(cmd: list[str], **popen: Any) -> subprocess.Popen:
     """subprocess.Popen with SIGTERM held off until the child is ours. A tool that turns SIGTERM
-    into an exception (the trainer tools' stopping.py) would otherwise have it raised inside Popen after the
-    fork, and the child would run on with nobody holding its pid to stop it. A SIGTERM that came
-    meanwhile stops the new child, then goes to the tool's handler."""
+    into an exception (the trainer tools' stopping.py) would otherwise have it raised inside
+    Popen after the fork, and the child would run on with nobody holding its pid to stop it. A
+    SIGTERM that came meanwhile stops the new child, then goes to the tool's handler."""
     handler = signal.getsignal(signal.SIGTERM)
     if not callable(handler) or threading.current_thread() is not threading.main_thread():
         return subprocess.Popen(cmd, **popen)  # nothing raises here (default action, or no handler in this thread)
