@@ -28,6 +28,9 @@ ENV_ALIASES: dict[str, str] = {
     "DoorKey5x5": "MiniGrid-DoorKey-5x5-v0",
     "GoToObj": "BabyAI-GoToObj-v0",
 }
+# GoToObject's other registered room (8x8, two objects), which the mixed-goto8x8 protocol and its
+# diagnosis runs play in place of the curriculum's 6x6 one.
+GOTO_OBJECT_8X8 = "MiniGrid-GoToObject-8x8-N2-v0"
 
 
 # The envs of the grounding issue's scripted check (`make scripted-eval`, tests/trainer/test_scripted_eval.py).

@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from lgrl_trainer.rl.config import ENV_ALIASES
+from lgrl_trainer.rl.config import ENV_ALIASES, GOTO_OBJECT_8X8
 from lgrl_trainer.runs.run_log import read_rows
 from lgrl_trainer.tools.experiments.convergence import frames_to_success
 from lgrl_trainer.tools.stopping import unwind_on_sigterm
@@ -48,7 +48,6 @@ CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "U
 # 4x4 inside, as UnlockPickup's are (S3R3's are one cell).
 CURRICULUM_8 = f"{CURRICULUM_5},KeyCorridorS4R3,KeyCorridorS5R3,KeyCorridorS6R3"
 CURRICULUM_8_EVALS = (*CURRICULUM_5_EVALS, "KeyCorridorS6R3")
-GOTO_OBJECT_8X8 = "MiniGrid-GoToObject-8x8-N2-v0"
 CURRICULUM_8_GOTO8X8 = CURRICULUM_8.replace("GoToObject", GOTO_OBJECT_8X8)
 ENTROPY_LARGER = "KeyCorridorS4R3=0.001,KeyCorridorS5R3=0.001,KeyCorridorS6R3=0.001"
 # The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that

@@ -84,7 +84,7 @@ from pathlib import Path
 
 import torch
 
-from lgrl_trainer.rl.config import METHODS, resolve_env_id
+from lgrl_trainer.rl.config import GOTO_OBJECT_8X8, METHODS, resolve_env_id
 from lgrl_trainer.tools.evaluate import wilson_interval
 
 log = logging.getLogger(__name__)
@@ -146,7 +146,6 @@ MIXED_3M = Protocol("mixed-3m", "keycorridor-mixed-3m", "ours (larger, then 3M f
 # curriculum played 6x6: the mixed agents fail on walks of several cells to an object not close by,
 # which a 6x6 room never asks for (diagnosis.md, "Where the mixed agents still fail"). The same
 # Minigrid env; no zero-shot family. The retention rows stay on the curriculum's 6x6 room.
-GOTO_OBJECT_8X8 = "MiniGrid-GoToObject-8x8-N2-v0"
 MIXED_GOTO8X8 = Protocol("mixed-goto8x8", "keycorridor-mixed-goto8x8", "ours (larger, then mixed-task, GoToObject 8x8)",
                          MIXED.train_args, MIXED.planner_env,
                          stages=tuple(GOTO_OBJECT_8X8 if s == "GoToObject" else s for s in MIXED.stages),
