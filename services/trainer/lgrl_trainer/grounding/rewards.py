@@ -48,12 +48,15 @@ class RewardConfig:
     (lgrl_trainer.grounding.shaping); 0, the paper's reward, leaves it out."""
     gamma: float = 0.99
     """the discount the shaping term is built for: the PPO gamma of the run."""
+    noop_penalty: float = 0.0
+    """cost of an action that changes nothing (lgrl_trainer.grounding.noop); 0, the paper's
+    reward, leaves it out."""
 
     def __post_init__(self) -> None:
-        if self.mission_weight < 0 or self.subgoal_weight < 0 or self.distance_shaping < 0:
+        if min(self.mission_weight, self.subgoal_weight, self.distance_shaping, self.noop_penalty) < 0:
             raise ValueError(
                 f"reward weights must be >= 0, got R_m={self.mission_weight}, R_t={self.subgoal_weight}, "
-                f"distance shaping {self.distance_shaping}"
+                f"distance shaping {self.distance_shaping}, no-op penalty {self.noop_penalty}"
             )
 
 

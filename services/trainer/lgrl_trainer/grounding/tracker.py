@@ -48,6 +48,7 @@ from lgrl_trainer.grounding.completion import CompletionCheck
 from lgrl_trainer.grounding.locations import StartLocations, mentions_location
 from lgrl_trainer.grounding.missions import mission_supported
 from lgrl_trainer.grounding.rewards import REWARD_MODES, RewardConfig, RewardMode, mission_reward, subgoal_reward
+from lgrl_trainer.grounding.noop import NoopPenalty
 from lgrl_trainer.grounding.shaping import DistanceShaping
 from lgrl_trainer.grounding.world import Observability, SeenMap, base_env, world_state
 
@@ -107,6 +108,7 @@ class SubgoalTracker:
         self._lgrl = reward_mode == "lgrl"
         shaped = self._lgrl and reward_cfg.distance_shaping > 0
         self._shaping = DistanceShaping(reward_cfg.distance_shaping, reward_cfg.gamma) if shaped else None
+        self._noop = NoopPenalty(reward_cfg.noop_penalty) if self._lgrl and reward_cfg.noop_penalty > 0 else None
         self._partial = observability == "partial"
         self._env = None
         self._seen = SeenMap()
@@ -168,6 +170,8 @@ class SubgoalTracker:
         self.locations.reset(env_u, needed=located)
         if self._shaping is not None:
             self._shaping.reset(env_u)
+        if self._noop is not None:
+            self._noop.reset(env_u)
 
     # -- planner side ---------------------------------------------------------------------------
 
@@ -319,6 +323,8 @@ class SubgoalTracker:
         if self._shaping is not None:
             reward += self._shaping.step(env_u, bool(terminated))
             self._sync_shaping()
+        if self._noop is not None:
+            reward += self._noop.step(env_u, bool(terminated))
         if self._retry_at is not None and t_used >= self._retry_at and completed is None:
             self._retry_at = None
             self.needs_plan = self.planning

@@ -223,6 +223,9 @@ class TrainConfig:
     """coef of the LGRL reward's potential-based term for each action's progress towards the
     subgoal's object, gamma * Phi(s') - Phi(s) with Phi = -coef * (actions left to face it);
     0 (the paper's reward) leaves it out. lgrl_trainer.grounding.shaping."""
+    noop_penalty: float = 0.0
+    """cost added to the LGRL reward for each action that changes nothing (a step into a wall,
+    a toggle facing a ball); 0 (the paper's reward) leaves it out. lgrl_trainer.grounding.noop."""
     frames: int = 300_000
     num_envs: int = 64
     """envs stepped in one flat loop; 64 amortises each batched inference over many env steps."""
@@ -299,6 +302,9 @@ class TrainConfig:
         if self.distance_shaping < 0 or (self.distance_shaping and not uses_lgrl_reward(self.method)):
             raise ValueError(f"--distance-shaping must be >= 0, and it shapes the LGRL reward: methods lgrl and "
                              f"no-guidance only; got {self.distance_shaping:g} with method {self.method}")
+        if self.noop_penalty < 0 or (self.noop_penalty and not uses_lgrl_reward(self.method)):
+            raise ValueError(f"--noop-penalty must be >= 0, and it is a term of the LGRL reward: methods lgrl and "
+                             f"no-guidance only; got {self.noop_penalty:g} with method {self.method}")
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

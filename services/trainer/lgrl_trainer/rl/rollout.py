@@ -75,6 +75,8 @@ class CollectorSpec:
     planner: PlannerSpec | None
     distance_shaping: float = 0.0
     """TrainConfig.distance_shaping: the LGRL reward's shaping coefficient (0: the paper's reward)."""
+    noop_penalty: float = 0.0
+    """TrainConfig.noop_penalty: the LGRL reward's cost of an action that changes nothing (0: none)."""
 
 
 @dataclass
@@ -137,7 +139,8 @@ class Collector:
         self.slots = EnvSlots(
             list(env_ids), self.spec.method, self.spec.observability, self._seed, self.spec.text_layout, self.planner, run_id,
             async_planning=asynchronous, planner_factory=planner.build if asynchronous else None,
-            reward_cfg=RewardConfig(distance_shaping=self.spec.distance_shaping, gamma=self.spec.gamma),
+            reward_cfg=RewardConfig(distance_shaping=self.spec.distance_shaping, gamma=self.spec.gamma,
+                                    noop_penalty=self.spec.noop_penalty),
         )
         self._seed += 1
         self._epoch += 1

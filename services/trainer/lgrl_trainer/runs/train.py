@@ -247,7 +247,7 @@ class Trainer:
                 log.info("no --planner-url: method %s uses the in-process LocalPlanner (rule backend, %s)", cfg.method, rules)
         # A different env seed stream per resume, so a resumed run does not replay its episodes.
         spec = CollectorSpec(cfg.method, cfg.subgoals, cfg.seed * 100_003 + self.state.update, self.model.layout, cfg.ppo.gamma, planner,
-                             cfg.distance_shaping)
+                             cfg.distance_shaping, cfg.noop_penalty)
         shape = (cfg.rollout_len, cfg.num_envs, cfg.model.max_text_tokens, self.model.memory_size)
         if cfg.concurrent:
             self.buffers = [RolloutBuffer(*shape, shared=True) for _ in range(2)]

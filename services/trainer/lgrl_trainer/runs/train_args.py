@@ -81,6 +81,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a potential-based term to the LGRL reward that pays each action's progress towards "
                         "the subgoal's object, COEF per action saved (default 0: the paper's reward; lgrl and "
                         "no-guidance only)")
+    p.add_argument("--noop-penalty", type=float, default=d.noop_penalty, metavar="COST",
+                   help="subtract COST from the LGRL reward for each action that changes nothing: a step into a "
+                        "wall, a toggle or pick-up that does nothing (default 0: the paper's reward; lgrl and "
+                        "no-guidance only)")
     p.add_argument("--frames", type=int, default=None, help=f"frame budget (default {d.frames}; on --resume, the run's own)")
     p.add_argument("--num-envs", "--procs", dest="num_envs", type=int, default=d.num_envs, help="envs stepped in parallel")
     p.add_argument("--rollout-len", type=int, default=d.rollout_len, help="steps per env per update")
@@ -154,6 +158,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         door_subgoals=args.door_subgoals,
         approach_subgoals=args.approach_subgoals,
         distance_shaping=args.distance_shaping,
+        noop_penalty=args.noop_penalty,
         frames=args.frames if args.frames is not None else TrainConfig.frames,
         num_envs=args.num_envs,
         rollout_len=args.rollout_len,

@@ -58,6 +58,9 @@ FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
 LARGER_AGENT = "results/agents/keycorridor-larger/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
                     "--approach-subgoals")
+# The mixed phase with GoToObject's 8x8 room (polish8-goto8x8, the protocol mixed-goto8x8).
+POLISH_GOTO8X8_ARGS = ("--init-from", LARGER_AGENT, "--env", CURRICULUM_8_GOTO8X8, *CONSOLIDATE_ARGS, "--lr", "3e-4",
+                       "--entropy-coef", "0.001", "--gamma", "0.97")
 # The fine protocol's settings (lgrl_trainer.tools.transfer.FINE), written out for the same reason.
 FINE_ARGS = (*TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
              "--door-subgoals", "all", "--approach-subgoals", "--curriculum-final-threshold", "0.99")
@@ -282,8 +285,12 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # starts, UnlockPickup's box across the second room), which the 6x6 GoToObject room never
     # asks for. The same phase with Minigrid's other registered GoToObject room, 8x8 with two
     # objects, in its slots (same env, larger room; not a zero-shot family).
-    _d("polish8-goto8x8", "polish", 1_000_000, "--init-from", LARGER_AGENT, "--env", CURRICULUM_8_GOTO8X8,
-       *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001", "--gamma", "0.97",
+    _d("polish8-goto8x8", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
+    # Their failed episodes, step by step: `forward` into a wall for the rest of the episode,
+    # `toggle` at a box (which Minigrid then takes away), `toggle` at a locked door without its
+    # key. Each action changes nothing there, and costs only its step. The same phase with a cost
+    # for each such action.
+    _d("polish8-goto8x8-noop0.01", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--noop-penalty", "0.01",
        evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
 )
 
@@ -518,10 +525,14 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--json", default=None, help="write the report to this file too")
     f.add_argument("--mission-replace", metavar="OLD=NEW", default=None,
                    help="reword the mission the policy reads (not the planner's), e.g. box=ball")
+    f.add_argument("--show", type=int, default=0, metavar="N",
+                   help="add the first N failed episodes step by step to the report (default 0)")
     args = p.parse_args(argv)
     if args.command == "failures":
         if not args.checkpoint or not args.env:
             p.error("failures needs --checkpoint RUN_DIR and --env ENV")
+        if args.show < 0:
+            p.error(f"--show must be >= 0, got {args.show}")
         if not Path(args.checkpoint, "run.json").exists():
             p.error(f"--checkpoint {args.checkpoint}: not a run directory (no run.json)")
         from lgrl_trainer.tools import failures
@@ -530,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
             replace = failures.parse_replace(args.mission_replace)
         except ValueError as e:
             p.error(str(e))
-        return failures.run(args.checkpoint, args.env, args.episodes, args.seed, args.json, replace)
+        return failures.run(args.checkpoint, args.env, args.episodes, args.seed, args.json, replace, args.show)
     only = {n for n in args.only.split(",") if n} or None
     unknown = (only or set()) - {d.name for d in DIAGNOSTICS}
     if unknown:
