@@ -21,7 +21,7 @@ from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.episodes import run_episode
 from lgrl_trainer.tools.failures import (_AgainstScripted, _ClosingIn, _Watched, ending, first_box_toggle, parse_replace,
-                                         reworded, subgoal_object_state)
+                                         reworded, steps_by_subgoal, subgoal_object_state)
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -48,6 +48,17 @@ def test_the_first_box_toggled_open_is_named_by_its_subgoal() -> None:
     assert first_box_toggle(steps) == "'drop the ... key'"
     assert first_box_toggle(steps[:2]) is None
     assert first_box_toggle([(TOGGLE, (1, 1), "red box", None)]) == "no subgoal"
+
+
+def test_steps_by_subgoal_runs_repeats_together_and_names_objects_only() -> None:
+    steps = [(FORWARD, (4, 3), "grey wall", "go to the red box")] * 3 + [
+        (RIGHT, (4, 3), None, "go to the red box"), (TOGGLE, (6, 1), "grey box", "pick up the grey box"),
+        (TOGGLE, (6, 1), "grey box", "pick up the grey box"), (FORWARD, (6, 1), None, None)]
+    assert steps_by_subgoal(steps) == [
+        {"subgoal": "go to the red box", "actions": ["forward at (4, 3) x3", "right at (4, 3)"]},
+        {"subgoal": "pick up the grey box", "actions": ["toggle at (6, 1) facing grey box x2"]},
+        {"subgoal": None, "actions": ["forward at (6, 1)"]},
+    ]
 
 
 @pytest.mark.parametrize("agent_at,key_at,expected", [
@@ -143,7 +154,8 @@ def test_the_scripted_executor_closes_in_on_what_it_sees_by_shortest_paths(env_i
 def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     out = tmp_path / "report.json"
     done = subprocess.run([sys.executable, "-m", "lgrl_trainer.diagnosis", "failures", "--checkpoint", str(RUN),
-                           "--env", "GoToObject", "--episodes", "6", "--json", str(out)], capture_output=True, text=True, timeout=300)
+                           "--env", "GoToObject", "--episodes", "6", "--json", str(out), "--show", "2"],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads(out.read_text())
     assert report["env"] == "MiniGrid-GoToObject-6x6-N2-v0" and report["episodes"] == 6
@@ -158,6 +170,10 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     closing = report["closing_in_on_a_visible_object"]
     assert closing is not None and closing["steps"] > 0  # GoToObject's objects are in view from the start
     assert all(0.0 <= closing[k] <= 1.0 for k in ("p_shortest_path_mean", "taken_on_a_shortest_path", "most_likely_on_a_shortest_path"))
+    failed = 6 - report["endings"].get("success", 0)
+    assert len(report["failed_episodes"]) == min(2, failed)
+    for episode in report["failed_episodes"]:
+        assert episode["ending"] != "success" and episode["subgoals"] and all(e["actions"] for e in episode["subgoals"])
     for how, where in report["timeouts_object_at_the_end"].items():
         assert how.startswith("timeout on") and sum(where["in_view"].values()) == sum(where["distance"].values()) <= report["endings"][how]
 

@@ -35,6 +35,10 @@ open or close) and how often it was taken.
 theirs): `box=ball` asks whether an agent that never saw "box" in a KeyCorridor mission is
 thrown by the word, as opposed to by the layout.
 
+`--show N` adds the first N failed episodes step by step (`failed_episodes`): for each subgoal
+in turn, the actions taken under it with the agent's cell, repeats run together ("forward at
+(4, 3) x70": pressing into a wall), and what it faced when that was an object.
+
 A success can still be slow. Each successful seed is also played by the scripted executor
 (`lgrl_trainer.grounding.executor`, shortest paths over what it has seen, the same planner and
 view): `successes_against_scripted` gives both mean step counts over those seeds, the quartiles
@@ -292,8 +296,27 @@ def reworded(policy: Any, old: str, new: str) -> Any:
     return policy
 
 
+def steps_by_subgoal(steps: list[tuple]) -> list[dict[str, Any]]:
+    """An episode's (action, cell, faced, subgoal) steps as one entry per subgoal in turn, its
+    actions run-length encoded: "forward at (4, 3) x70", "toggle at (6, 1) facing grey box"."""
+    out: list[dict[str, Any]] = []
+    for action, cell, faced, subgoal in steps:
+        if not out or out[-1]["subgoal"] != subgoal:
+            out.append({"subgoal": subgoal, "actions": []})
+        faced_object = faced is not None and faced.split()[-1] not in ("wall", "door", "goal", "lava")
+        text = f"{Actions(action).name} at ({cell[0]}, {cell[1]})" + (f" facing {faced}" if faced_object else "")
+        runs = out[-1]["actions"]
+        if runs and runs[-1][0] == text:
+            runs[-1][1] += 1
+        else:
+            runs.append([text, 1])
+    for entry in out:
+        entry["actions"] = [t if n == 1 else f"{t} x{n}" for t, n in entry["actions"]]
+    return out
+
+
 def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
-                     mission_replace: tuple[str, str] | None = None) -> dict[str, Any]:
+                     mission_replace: tuple[str, str] | None = None, show: int = 0) -> dict[str, Any]:
     from lgrl_trainer.runs.checkpoint import read_run_file
     from lgrl_trainer.runs.policy_agent import PolicyAgent
 
@@ -311,6 +334,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
     against = _AgainstScripted(planner, agent.inner.cfg.subgoals)
     toggled: Counter[str] = Counter()  # the subgoal at the first box toggled open, failed episodes
     toggled_in_successes = 0
+    shown: list[dict[str, Any]] = []
     for s in range(seed, seed + episodes):
         env.reset(seed=s)
         distance = nearest_object_distance(env)
@@ -331,6 +355,8 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
             else:
                 toggled[box] += 1
         if not result.success:
+            if len(shown) < show:
+                shown.append({"seed": s, "ending": how, "subgoals": steps_by_subgoal(agent.steps)})
             cells.append(len({cell for _, cell, _, _ in agent.steps}))
             actions.update(Actions(a).name for a, *_ in agent.steps)
         else:
@@ -352,6 +378,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
                                "failures_by_subgoal": dict(toggled.most_common())},
         "successes_against_scripted": against.report(),
         "closing_in_on_a_visible_object": agent.closing_in.report(),
+        **({"failed_episodes": shown} if show else {}),
     }
 
 
@@ -366,10 +393,10 @@ def parse_replace(text: str | None) -> tuple[str, str] | None:
 
 
 def run(checkpoint: str, env: str, episodes: int, seed: int, json_out: str | None,
-        mission_replace: tuple[str, str] | None = None) -> int:
+        mission_replace: tuple[str, str] | None = None, show: int = 0) -> int:
     from lgrl_trainer.rl.config import resolve_env_id
 
-    report = episode_failures(Path(checkpoint), resolve_env_id(env), episodes, seed, mission_replace)
+    report = episode_failures(Path(checkpoint), resolve_env_id(env), episodes, seed, mission_replace, show)
     text = json.dumps(report, indent=2)
     print(text)
     if json_out:
