@@ -21,7 +21,7 @@ from lgrl_trainer.grounding.tracker import SubgoalTracker
 from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.runs.episodes import run_episode
 from lgrl_trainer.tools.failures import (_AgainstScripted, _ClosingIn, _Watched, ending, first_box_toggle, parse_replace,
-                                         reworded, steps_by_subgoal, subgoal_object_state)
+                                         reworded, steps_by_subgoal, stuck_action, subgoal_object_state)
 
 RUN = Path(__file__).parent / "data" / "flat-layout-run"  # an lgrl agent trained on GoToObject
 MISSION = "go to the red ball"
@@ -59,6 +59,15 @@ def test_steps_by_subgoal_runs_repeats_together_and_names_objects_only() -> None
         {"subgoal": "pick up the grey box", "actions": ["toggle at (6, 1) facing grey box x2"]},
         {"subgoal": None, "actions": ["forward at (6, 1)"]},
     ]
+
+
+def test_an_episode_is_stuck_on_an_action_taken_ten_times_in_a_row_on_one_cell() -> None:
+    pressing = [(RIGHT, (4, 3), None, None)] + [(FORWARD, (4, 3), None, None)] * 10
+    assert stuck_action(pressing) == "forward"
+    assert stuck_action(pressing[:-1]) is None  # nine in a row
+    walking = [(FORWARD, (x, 3), None, None) for x in range(1, 20)]  # one action, a new cell each time
+    assert stuck_action(walking) is None
+    assert stuck_action([(TOGGLE, (2, 2), "red box", None)] * 12 + pressing) == "toggle"
 
 
 @pytest.mark.parametrize("agent_at,key_at,expected", [
@@ -171,6 +180,7 @@ def test_failures_of_a_checkpoint_add_up(tmp_path: Path) -> None:
     assert closing is not None and closing["steps"] > 0  # GoToObject's objects are in view from the start
     assert all(0.0 <= closing[k] <= 1.0 for k in ("p_shortest_path_mean", "taken_on_a_shortest_path", "most_likely_on_a_shortest_path"))
     failed = 6 - report["endings"].get("success", 0)
+    assert sum(report["failures_stuck_on_one_action"].values()) <= failed
     assert len(report["failed_episodes"]) == min(2, failed)
     for episode in report["failed_episodes"]:
         assert episode["ending"] != "success" and episode["subgoals"] and all(e["actions"] for e in episode["subgoals"])

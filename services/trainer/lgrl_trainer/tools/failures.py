@@ -35,6 +35,10 @@ open or close) and how often it was taken.
 theirs): `box=ball` asks whether an agent that never saw "box" in a KeyCorridor mission is
 thrown by the word, as opposed to by the layout.
 
+`failures_stuck_on_one_action` counts the failed episodes in which the agent took one action
+STUCK_RUN times or more in a row on one cell (`forward` into a wall, `pickup` with full hands), by
+that action: the loops an action that changes nothing keeps going.
+
 `--show N` adds the first N failed episodes step by step (`failed_episodes`): for each subgoal
 in turn, the actions taken under it with the agent's cell, repeats run together ("forward at
 (4, 3) x70": pressing into a wall), and what it faced when that was an object.
@@ -296,6 +300,19 @@ def reworded(policy: Any, old: str, new: str) -> Any:
     return policy
 
 
+STUCK_RUN = 10
+
+
+def stuck_action(steps: list[tuple]) -> str | None:
+    """The action of the episode's longest run of one action on one cell, if it is STUCK_RUN long."""
+    best, run, name = 0, 0, None
+    for i, (action, cell, _, _) in enumerate(steps):
+        run = run + 1 if i and steps[i - 1][:2] == (action, cell) else 1
+        if run > best:
+            best, name = run, Actions(action).name
+    return name if best >= STUCK_RUN else None
+
+
 def steps_by_subgoal(steps: list[tuple]) -> list[dict[str, Any]]:
     """An episode's (action, cell, faced, subgoal) steps as one entry per subgoal in turn, its
     actions run-length encoded: "forward at (4, 3) x70", "toggle at (6, 1) facing grey box"."""
@@ -335,6 +352,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
     toggled: Counter[str] = Counter()  # the subgoal at the first box toggled open, failed episodes
     toggled_in_successes = 0
     shown: list[dict[str, Any]] = []
+    stuck: Counter[str] = Counter()
     for s in range(seed, seed + episodes):
         env.reset(seed=s)
         distance = nearest_object_distance(env)
@@ -358,6 +376,8 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
             if len(shown) < show:
                 shown.append({"seed": s, "ending": how, "subgoals": steps_by_subgoal(agent.steps)})
             cells.append(len({cell for _, cell, _, _ in agent.steps}))
+            if (name := stuck_action(agent.steps)) is not None:
+                stuck[name] += 1
             actions.update(Actions(a).name for a, *_ in agent.steps)
         else:
             against.add(env, s, result.steps, [a for a, *_ in agent.steps])  # replays the seed: last
@@ -369,6 +389,7 @@ def episode_failures(run_dir: Path, env_id: str, episodes: int, seed: int = 0,
         "endings": dict(endings.most_common()),
         "failures_distinct_cells_mean": sum(cells) / len(cells) if cells else None,
         "failures_actions": dict(actions.most_common()),
+        "failures_stuck_on_one_action": dict(stuck.most_common()),
         "success_by_start_distance": {str(d): f"{w}/{n}" for d, (w, n) in sorted(by_distance.items())},
         "timeouts_object_at_the_end": {
             how: {"in_view": dict(v["in_view"]), "distance": dict(sorted(v["distance"].items(), key=lambda kv: int(kv[0])))}
