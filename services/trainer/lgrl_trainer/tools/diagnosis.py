@@ -292,6 +292,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # for each such action.
     _d("polish8-goto8x8-noop0.01", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--noop-penalty", "0.01",
        evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
+    # It cost UnlockPickup 0.08-0.23 and the larger KeyCorridors most of what they had. The 6x6
+    # phase's gains went on growing to 3M frames on S3R3 (polish8-gamma0.97-to3m) but GoToObj lost
+    # them; does the 8x8 room keep GoToObj while S3R3 grows?
+    _d("polish8-goto8x8-to3m", "polish", 3_000_000, evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8),
+       continues="polish8-goto8x8"),
 )
 
 
