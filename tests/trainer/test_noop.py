@@ -12,10 +12,9 @@ from minigrid.core.world_object import Ball, Box, Key
 
 from lgrl_trainer.grounding.noop import NoopPenalty
 from lgrl_trainer.grounding.rewards import RewardConfig
-from lgrl_trainer.grounding.tracker import SubgoalTracker
-from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.rl.config import TrainConfig
-from lgrl_trainer.runs.episodes import run_episode
+
+from episode_rewards import lgrl_episode_rewards  # tests/trainer helper
 
 COST = 0.01
 
@@ -97,19 +96,8 @@ class _RandomRecording:
 
 
 def _episode_rewards(env_id: str, seed: int, cost: float) -> tuple[list[float], list[tuple[int, bool]]]:
-    tracker = SubgoalTracker(reward_mode="lgrl", observability="full", env_id=env_id,
-                             reward_cfg=RewardConfig(noop_penalty=cost))
-    rewards: list[float] = []
-    step = tracker.step
-
-    def recording(*args):
-        st = step(*args)
-        rewards.append(st.reward)
-        return st
-
-    tracker.step = recording
     agent = _RandomRecording(seed)
-    run_episode(gym.make(env_id), seed, agent, tracker, LocalPlanner())
+    rewards, *_ = lgrl_episode_rewards(env_id, seed, agent, RewardConfig(noop_penalty=cost))
     return rewards, agent.taken
 
 

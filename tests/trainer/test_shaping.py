@@ -13,9 +13,9 @@ from lgrl_shared.grammar import make_subgoal
 from lgrl_trainer.grounding.executor import FORWARD, LEFT, RIGHT, ScriptedExecutor, facing_costs, shortest_first_actions
 from lgrl_trainer.grounding.rewards import RewardConfig
 from lgrl_trainer.grounding.tracker import SubgoalTracker
-from lgrl_trainer.planning.local_planner import LocalPlanner
 from lgrl_trainer.rl.config import TrainConfig
-from lgrl_trainer.runs.episodes import run_episode
+
+from episode_rewards import lgrl_episode_rewards  # tests/trainer helper
 
 EXACT = {"abs": 1e-12}
 GAMMA = 0.99
@@ -80,19 +80,8 @@ class _Random:
 
 
 def _rewards(env_id: str, seed: int, agent_factory, shaping: float) -> tuple[list[float], SubgoalTracker, object]:
-    env = gym.make(env_id)
-    tracker = SubgoalTracker(reward_mode="lgrl", observability="full", env_id=env_id,
-                             reward_cfg=RewardConfig(distance_shaping=shaping, gamma=GAMMA))
-    rewards: list[float] = []
-    step = tracker.step
-
-    def recording(*args):
-        st = step(*args)
-        rewards.append(st.reward)
-        return st
-
-    tracker.step = recording
-    result = run_episode(env, seed, agent_factory(), tracker, LocalPlanner())
+    rewards, tracker, env, result = lgrl_episode_rewards(env_id, seed, agent_factory(),
+                                                         RewardConfig(distance_shaping=shaping, gamma=GAMMA))
     return rewards, tracker, (env, result)
 
 
