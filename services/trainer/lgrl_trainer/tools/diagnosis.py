@@ -297,6 +297,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # them; does the 8x8 room keep GoToObj while S3R3 grows?
     _d("polish8-goto8x8-to3m", "polish", 3_000_000, evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8),
        continues="polish8-goto8x8"),
+    # The loops of one action hold for hundreds of steps: the LSTM is trained through 4 steps of
+    # memory (--recurrence 4), too few to learn that 10 steps into a wall changed nothing. The
+    # phase with gradients through 16.
+    _d("polish8-goto8x8-rec16", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--recurrence", "16",
+       evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8), seeds=(1, 2, 3)),
 )
 
 
