@@ -1,12 +1,10 @@
 """The no-op penalty: a small cost for an action that changes nothing in the world.
 
-The agents' failures in the zero-shot envs are loops an action that does nothing keeps going
-(results/keycorridor/diagnosis.md, "The failed episodes, step by step"): `forward` into a wall
-for 70 steps, `toggle` or `pickup` facing a ball or key. In the training envs such an action
-costs only the step it wastes, which the LGRL reward's time terms price at a fraction of a
-percent; and `toggle` facing a ball or a key, harmless there, opens a box elsewhere, and
-Minigrid then takes the box out of the world. A fixed cost per no-op prices the waste where it
-happens.
+Most failed zero-shot episodes are loops of one such action (results/keycorridor/diagnosis.md,
+"The failed episodes, step by step"): `forward` into a wall for the rest of the episode, `pickup`
+facing the floor. In the training envs such an action costs only the step it wastes, which the
+LGRL reward's time terms price at a fraction of a percent. A fixed cost per no-op prices the
+waste where it happens (`train --noop-penalty`; in the diagnosis it did not help, see there).
 
 An action changes nothing when the agent's cell, its direction, what it carries and the cell
 in front of it (its object's type, colour and state) are all as they were: Minigrid's actions act
