@@ -144,6 +144,7 @@ table: install
 	$(EXP) transfer --protocol mixed --check
 	$(EXP) transfer --protocol mixed-3m --check
 	$(EXP) transfer --protocol mixed-goto8x8 --check
+	$(EXP) transfer --protocol mixed-goto8x8-rec16 --check
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3
