@@ -299,12 +299,10 @@ class TrainConfig:
                              f"act on rehearsal episodes); got {self.curriculum_distill:g} with share {self.curriculum_rehearsal:g}")
         if self.ppo.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.ppo.lr_schedule!r}")
-        if self.distance_shaping < 0 or (self.distance_shaping and not uses_lgrl_reward(self.method)):
-            raise ValueError(f"--distance-shaping must be >= 0, and it shapes the LGRL reward: methods lgrl and "
-                             f"no-guidance only; got {self.distance_shaping:g} with method {self.method}")
-        if self.noop_penalty < 0 or (self.noop_penalty and not uses_lgrl_reward(self.method)):
-            raise ValueError(f"--noop-penalty must be >= 0, and it is a term of the LGRL reward: methods lgrl and "
-                             f"no-guidance only; got {self.noop_penalty:g} with method {self.method}")
+        for flag, value in (("--distance-shaping", self.distance_shaping), ("--noop-penalty", self.noop_penalty)):
+            if value < 0 or (value and not uses_lgrl_reward(self.method)):
+                raise ValueError(f"{flag} must be >= 0, and it is a term of the LGRL reward: methods lgrl and "
+                                 f"no-guidance only; got {value:g} with method {self.method}")
         self.ppo.entropy_coef_env = check_entropy_by_env(self.ppo.entropy_coef_env, [*self.envs, *self.curriculum])
         if self.planner_wait_ms < 0 or self.planner_max_in_flight < 1 or self.planner_max_lag_s <= 0:
             raise ValueError(f"--planner-wait-ms must be >= 0, --planner-max-in-flight >= 1 and --planner-max-lag > 0; got "

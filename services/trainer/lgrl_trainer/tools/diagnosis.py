@@ -49,6 +49,7 @@ CURRICULUM_5_EVALS = ("GoToDoor", "GoToObject", "KeyCorridorS3R3", "GoToObj", "U
 CURRICULUM_8 = f"{CURRICULUM_5},KeyCorridorS4R3,KeyCorridorS5R3,KeyCorridorS6R3"
 CURRICULUM_8_EVALS = (*CURRICULUM_5_EVALS, "KeyCorridorS6R3")
 CURRICULUM_8_GOTO8X8 = CURRICULUM_8.replace("GoToObject", GOTO_OBJECT_8X8)
+CURRICULUM_8_GOTO8X8_EVALS = (*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)
 ENTROPY_LARGER = "KeyCorridorS4R3=0.001,KeyCorridorS5R3=0.001,KeyCorridorS6R3=0.001"
 # The tuned protocol's settings (lgrl_trainer.tools.transfer.TRAIN_ARGS), written out here so that
 # a change there does not change what a finished diagnostic run was.
@@ -285,23 +286,23 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # starts, UnlockPickup's box across the second room), which the 6x6 GoToObject room never
     # asks for. The same phase with Minigrid's other registered GoToObject room, 8x8 with two
     # objects, in its slots (same env, larger room; not a zero-shot family).
-    _d("polish8-goto8x8", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
+    _d("polish8-goto8x8", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, evals=CURRICULUM_8_GOTO8X8_EVALS),
     # Their failed episodes, step by step: `forward` into a wall for the rest of the episode,
     # `toggle` at a box (which Minigrid then takes away), `toggle` at a locked door without its
     # key. Each action changes nothing there, and costs only its step. The same phase with a cost
     # for each such action.
     _d("polish8-goto8x8-noop0.01", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--noop-penalty", "0.01",
-       evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8)),
+       evals=CURRICULUM_8_GOTO8X8_EVALS),
     # It cost UnlockPickup 0.08-0.23 and the larger KeyCorridors most of what they had. The 6x6
     # phase's gains went on growing to 3M frames on S3R3 (polish8-gamma0.97-to3m) but GoToObj lost
     # them; does the 8x8 room keep GoToObj while S3R3 grows?
-    _d("polish8-goto8x8-to3m", "polish", 3_000_000, evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8),
+    _d("polish8-goto8x8-to3m", "polish", 3_000_000, evals=CURRICULUM_8_GOTO8X8_EVALS,
        continues="polish8-goto8x8"),
     # The loops of one action hold for hundreds of steps: the LSTM is trained through 4 steps of
     # memory (--recurrence 4), too few to learn that 10 steps into a wall changed nothing. The
     # phase with gradients through 16.
     _d("polish8-goto8x8-rec16", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--recurrence", "16",
-       evals=(*CURRICULUM_8_EVALS, GOTO_OBJECT_8X8), seeds=(1, 2, 3)),
+       evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 2, 3)),
 )
 
 
