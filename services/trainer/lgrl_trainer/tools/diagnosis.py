@@ -303,6 +303,11 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # phase with gradients through 16.
     _d("polish8-goto8x8-rec16", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--recurrence", "16",
        evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 2, 3)),
+    # At recurrence 4 the phase's gains on S3R3 and UnlockPickup went on growing to 3M frames while
+    # GoToObj fell on one seed (polish8-goto8x8-to3m); recurrence 16 held GoToObj on the seed that
+    # had lost it. Does it hold GoToObj through 3M frames while S3R3 and UnlockPickup grow?
+    _d("polish8-goto8x8-rec16-to3m", "polish", 3_000_000, evals=CURRICULUM_8_GOTO8X8_EVALS,
+       continues="polish8-goto8x8-rec16", seeds=(1, 2, 3)),
 )
 
 
