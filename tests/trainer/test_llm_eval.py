@@ -143,6 +143,15 @@ def test_chunk_episodes_reaches_every_unit_and_a_bad_one_is_refused(tmp_path: Pa
     assert exc.value.code == 2 and "--chunk-episodes: must be >= 1, got 0" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", [["measure"], ["prompts"], ["agents", "--checkpoint", "."]])
+def test_threads_of_our_server_are_a_positive_count(command: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert build_parser().parse_args(command).threads is None
+    assert build_parser().parse_args([*command, "--threads", "1"]).threads == 1
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args([*command, "--threads", "0"])
+    assert exc.value.code == 2 and "--threads: must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_embed_tables_replaces_the_marked_copies_only(tmp_path: Path) -> None:
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "t.md").write_text("| a | b |\n|---|---|\n| 1 | 2 |\n")

@@ -87,14 +87,14 @@ class Cell:
 
 
 @contextlib.contextmanager
-def llm_endpoint(llm_url: str | None, work: Path, model: str) -> Iterator[str]:
-    """`llm_url` as it is, or a llama.cpp server of ours for the duration."""
+def llm_endpoint(llm_url: str | None, work: Path, model: str, threads: int | None = None) -> Iterator[str]:
+    """`llm_url` as it is, or a llama.cpp server of ours (`threads` CPU threads) for the duration."""
     if llm_url:
         yield llm_url
         return
     from lgrl_planner.llm_server import LocalLLMServer
 
-    with LocalLLMServer(work / "llm", model=model) as server:
+    with LocalLLMServer(work / "llm", model=model, threads=threads) as server:
         yield server.base_url
 
 
@@ -121,7 +121,7 @@ def measure_units(args: argparse.Namespace, llm_url: str) -> list[Unit]:
 
 def run_measure(args: argparse.Namespace) -> int:
     work = args.work
-    with llm_endpoint(args.llm_url, work, args.model) as url:
+    with llm_endpoint(args.llm_url, work, args.model, args.threads) as url:
         for unit in measure_units(args, url):
             unit.run(work / "measure")
     write_measure_table(args.out)
@@ -248,7 +248,7 @@ def run_prompts(args: argparse.Namespace) -> int:
         decisions_path.parent.mkdir(parents=True, exist_ok=True)
         decisions_path.write_text(json.dumps({"episodes": args.episodes, "envs": args.envs, "decisions": decisions}) + "\n")
     log.info("%d distinct decisions", len(decisions))
-    with llm_endpoint(args.llm_url, args.work, args.model) as url:
+    with llm_endpoint(args.llm_url, args.work, args.model, args.threads) as url:
         for mode in args.modes:
             for prompt in args.prompts:
                 cell = Cell(mode, prompt)
@@ -320,7 +320,7 @@ def agent_units(args: argparse.Namespace, llm_url: str | None) -> list[Unit]:
 
 def run_agents(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
-        url = stack.enter_context(llm_endpoint(args.llm_url, args.work, args.model)) if args.llm_backend == "local" else None
+        url = stack.enter_context(llm_endpoint(args.llm_url, args.work, args.model, args.threads)) if args.llm_backend == "local" else None
         for unit in agent_units(args, url):
             unit.run(args.work / "agents")
     write_agents_table(args.out)
@@ -374,6 +374,8 @@ def _common(p: argparse.ArgumentParser, envs: Sequence[str], episodes: int) -> N
     p.add_argument("--work", type=Path, default=Path("runs/llm"), help="planner data dirs, the server's log")
     p.add_argument("--llm-url", default=None, help="an OpenAI-compatible server already running (default: start ours)")
     p.add_argument("--model", default="smollm2-135m-instruct", help="the local server's model")
+    p.add_argument("--threads", type=_positive, default=None,
+                   help="CPU threads of the server started here (default min(2, cores)); ignored with --llm-url")
 
 
 def build_parser() -> argparse.ArgumentParser:
