@@ -131,7 +131,8 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 # (the larger agents, 1M frames more with all eight stages at once) into results/agents/keycorridor-mixed/, PROTOCOL=mixed-3m
 # (the same for 3M frames) into results/agents/keycorridor-mixed-3m/, PROTOCOL=mixed-goto8x8 (mixed with GoToObject's
 # 8x8 room) into results/agents/keycorridor-mixed-goto8x8/, PROTOCOL=mixed-goto8x8-rec16 (that with --recurrence 16)
-# into results/agents/keycorridor-mixed-goto8x8-rec16/ (resumable).
+# into results/agents/keycorridor-mixed-goto8x8-rec16/, PROTOCOL=mixed-goto8x8-rec16-3m (the same for 3M frames) into
+# results/agents/keycorridor-mixed-goto8x8-rec16-3m/ (resumable).
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)

@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -59,7 +59,8 @@ episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with ever
 `mixed-3m` is the same phase for 3M frames (agents under `results/agents/keycorridor-mixed-3m/`).
 `mixed-goto8x8` is the 1M-frame phase with GoToObject's 8x8 room in place of the 6x6 one
 (agents under `results/agents/keycorridor-mixed-goto8x8/`); `mixed-goto8x8-rec16` is that phase
-with the LSTM trained through 16 steps (`--recurrence 16`).
+with the LSTM trained through 16 steps (`--recurrence 16`), and `mixed-goto8x8-rec16-3m` the same
+for 3M frames.
 
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
@@ -157,8 +158,14 @@ MIXED_GOTO8X8_REC16 = Protocol("mixed-goto8x8-rec16", "keycorridor-mixed-goto8x8
                                "ours (larger, then mixed-task, GoToObject 8x8, recurrence 16)",
                                (*MIXED.train_args, "--recurrence", "16"), MIXED.planner_env,
                                stages=MIXED_GOTO8X8.stages, frames=MIXED.frames, init_from=MIXED.init_from)
+# The same phase for 3M frames: at recurrence 16 the longer phase kept GoToObj, which recurrence 4
+# had lost on one seed, and won S3R3 and GoToObject (6x6) (diagnosis.md, "Memory through 16 steps").
+MIXED_GOTO8X8_REC16_3M = Protocol("mixed-goto8x8-rec16-3m", "keycorridor-mixed-goto8x8-rec16-3m",
+                                  "ours (larger, then 3M frames mixed-task, GoToObject 8x8, recurrence 16)",
+                                  MIXED_GOTO8X8_REC16.train_args, MIXED.planner_env, stages=MIXED_GOTO8X8.stages,
+                                  frames=MIXED_3M.frames, init_from=MIXED.init_from)
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8,
-                                                      MIXED_GOTO8X8_REC16)}
+                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
