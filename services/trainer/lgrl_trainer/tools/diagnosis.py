@@ -308,6 +308,10 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # had lost it. Does it hold GoToObj through 3M frames while S3R3 and UnlockPickup grow?
     _d("polish8-goto8x8-rec16-to3m", "polish", 3_000_000, evals=CURRICULUM_8_GOTO8X8_EVALS,
        continues="polish8-goto8x8-rec16", seeds=(1, 2, 3)),
+    # It kept GoToObj, and won S3R3 (+0.03) and GoToObject 6x6 (past 0.95); UnlockPickup level.
+    # Is 16 steps of memory enough? Gradients through the whole 32-step rollout (its longest).
+    _d("polish8-goto8x8-rec32", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--recurrence", "32",
+       evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 2, 3)),
 )
 
 
