@@ -29,7 +29,7 @@ train() {  # method run-dir
   published "$dir" && return 0
   [ -f "$dir/run.json" ] && resume=(--resume)
   $BIN/lgrl-trainer --log-level WARNING train --env MiniGrid-UnlockPickup-v0 --method "$1" \
-    --frames "$FRAMES" --seed "$SEED" --planner-url "http://127.0.0.1:$PORT" --run-dir "$dir" "${resume[@]}"
+    --frames "$FRAMES" --seed "$SEED" --planner-url "http://127.0.0.1:$PORT" --run-dir "$dir" --no-tensorboard "${resume[@]}"
 }
 train base "$RUNS/base" & B=$!
 train lgrl "$AGENT" & L=$!

@@ -307,3 +307,27 @@ def test_link_resolves(link: Link) -> None:
     assert target.exists(), f"{link}: no {target.relative_to(ROOT) if target.is_relative_to(ROOT) else target}"
     if anchor and target.suffix == ".md":
         assert anchor in anchors_of(target), f"{link}: {target.name} has no heading #{anchor}"
+
+
+# --- published agents ---------------------------------------------------------------------------
+
+AGENT_PATH = re.compile(r"results/agents/[\w.-]+/[a-z-]+-s\d+\b")
+AGENT_SOURCES = [*DOCS, ROOT / "Makefile", *sorted((ROOT / "results").rglob("README.md"))]
+MAX_AGENT_BYTES = 5 * 2**20  # the transfer issue's bound on a published checkpoint
+
+
+def named_agents() -> list[str]:
+    return sorted({m.group(0) for src in AGENT_SOURCES for m in AGENT_PATH.finditer(src.read_text())})
+
+
+def test_the_docs_name_published_agents() -> None:
+    assert "results/agents/keycorridor-tuned/lgrl-s1" in named_agents()
+
+
+@pytest.mark.parametrize("agent", named_agents())
+def test_a_named_agent_is_a_published_run_directory(agent: str) -> None:
+    """Every agent a command or a README names is committed as `eval --checkpoint` reads it."""
+    run = ROOT / agent
+    assert (run / "run.json").is_file() and (run / "checkpoint.pt").is_file(), f"{agent}: no run.json / checkpoint.pt"
+    size = (run / "checkpoint.pt").stat().st_size
+    assert size <= MAX_AGENT_BYTES, f"{agent}: checkpoint.pt is {size / 2**20:.1f} MiB (at most 5)"
