@@ -136,7 +136,8 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 PROTOCOL ?= tuned
 exp-transfer: install   # 6 runs of <= 10M frames + their Table 2, noisy-rule and retention evaluations
 	$(EXP) transfer --protocol $(PROTOCOL)
-# Re-make each protocol's Table 2 rows from the published agents (eval --batch) and check the committed JSONs.
+# Re-make each protocol's Table 2 rows from the published agents (eval --batch) and check the committed JSONs; the
+# same for the UnlockPickup agent of unlockpickup-frames (its noisy-rule rows, results/robustness/).
 table: install
 	$(EXP) transfer --protocol tuned --check
 	$(EXP) transfer --protocol fine --check
@@ -146,6 +147,7 @@ table: install
 	$(EXP) transfer --protocol mixed-3m --check
 	$(EXP) transfer --protocol mixed-goto8x8 --check
 	$(EXP) transfer --protocol mixed-goto8x8-rec16 --check
+	$(EXP) robustness --check --checkpoint results/agents/unlockpickup/lgrl-s1 --env UnlockPickup
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
 exp-robustness: exp-keycorridor   # 4 x 1000 episodes on KeyCorridorS3R3

@@ -39,10 +39,10 @@ def test_published_evaluations_are_re_made_exactly_and_a_changed_one_is_named(tm
     with running_planner(tmp_path) as planner:
         rule = _publish(run_dir, eval_dir, planner.url, "rule")
         noisy = _publish(run_dir, eval_dir, planner.url, "noisy-rule")
-        assert transfer.check_published(eval_dir, TRAINER, planner.url, jobs=2) == []
+        assert transfer.check_published(sorted(eval_dir.glob("*.json")), TRAINER, planner.url, jobs=2) == []
         changed = json.loads(noisy.read_text())
         changed["avg_steps"] += 1.0
         noisy.write_text(json.dumps(changed))
-        problems = transfer.check_published(eval_dir, TRAINER, planner.url, jobs=2)
+        problems = transfer.check_published(sorted(eval_dir.glob("*.json")), TRAINER, planner.url, jobs=2)
     assert len(problems) == 1 and problems[0].startswith(f"{noisy.name}: avg_steps") and rule.name not in problems[0]
     assert not list(eval_dir.glob(".check-*"))  # the re-made files are cleaned up

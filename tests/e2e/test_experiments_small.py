@@ -90,6 +90,15 @@ def test_keycorridor_then_robustness_end_to_end(tmp_path: Path) -> None:
     assert (zero["success_rate"], zero["avg_steps"]) == (rule["success_rate"], rule["avg_steps"])
     assert "| 0.4 |" in (res / "robustness" / "table.md").read_text()
 
+    # make table's check: each rate re-made through its own planner; a changed figure is named.
+    assert "every figure re-made" in _drive(tmp_path, "robustness", "--check", "--error-rates", "0,0.4", "--episodes", "2").stderr
+    noisy = res / "robustness" / "eval" / "lgrl_KeyCorridorS3R3_noisy-rule-0.4.json"
+    noisy.write_text(json.dumps({**_json(noisy), "avg_steps": _json(noisy)["avg_steps"] + 1}))
+    cmd = [*DRIVER, "robustness", "--check", "--error-rates", "0,0.4", "--small", "--results-dir", str(res), "--runs-dir", str(runs)]
+    changed = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    errors = [line for line in changed.stderr.splitlines() if " ERROR " in line]
+    assert changed.returncode == 1 and len(errors) == 1 and f"{noisy.name}: avg_steps" in errors[0], changed.stderr[-2000:]
+
 
 def test_robustness_needs_the_keycorridor_agent(tmp_path: Path) -> None:
     cmd = [*DRIVER, "robustness", "--small", "--results-dir", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "x")]

@@ -181,3 +181,14 @@ def test_eval_records_a_temperature_other_than_one(trained_run: Path, tmp_path: 
     import json
 
     assert json.loads(out.read_text())["temperature"] == 0.5
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_eval_records_the_batch_that_decides_its_draws(trained_run: Path, tmp_path: Path, batch: int) -> None:
+    import json
+
+    out = tmp_path / "b.json"
+    assert main(["eval", "--checkpoint", str(trained_run), "--env", "MiniGrid-DoorKey-5x5-v0", "--episodes", "2",
+                 "--batch", str(batch), "--json", str(out)]) == 0  # fmt: skip
+    row = json.loads(out.read_text())
+    assert (row["batch"], row["checkpoint"]) == (batch, str(trained_run)) and "temperature" not in row

@@ -131,3 +131,11 @@ def test_the_mixed_protocol_trains_each_larger_agent_on_with_every_stage_at_once
         assert argv[argv.index(flag) + 1] == value
     md = transfer.tuned_markdown(transfer.tuned_table(tmp_path, paper_rows=[], protocol=mixed), PAPER_TABLE2)
     assert "the `keycorridor-larger` agents trained on with GoToDoor, GoToObject," in md
+
+
+def test_an_evaluation_that_records_no_batch_is_named_not_re_made(tmp_path: Path) -> None:
+    path = tmp_path / "agent_GoToObj_rule.json"
+    path.write_text(json.dumps({"checkpoint": "x", "env": "BabyAI-GoToObj-v0", "episodes": 5, "seed": 0,
+                                "backend": "rule", "success_rate": 1.0, "avg_steps": 6.0}))
+    problems = transfer.check_published([path], ["false"], "http://127.0.0.1:1", jobs=1)
+    assert problems == [f"{path.name}: records no batch, so it cannot be re-made"]

@@ -361,15 +361,17 @@ def format_table(summaries: list[EvalSummary]) -> str:
     return "\n".join(lines)
 
 
-def to_json(summaries: list[EvalSummary], checkpoint: str | None = None, temperature: float = 1.0) -> dict:
+def to_json(summaries: list[EvalSummary], checkpoint: str | None = None, temperature: float = 1.0, batch: int = 1) -> dict:
     """The eval JSON: one row, or {"results": rows}. With a trained policy each row also names its
-    run dir and the frames it had trained when evaluated (a mid-training checkpoint's differ from
-    the finished run's), and a sampling temperature other than 1."""
+    run dir, the frames it had trained when evaluated (a mid-training checkpoint's differ from
+    the finished run's), the --batch it ran with (which decides the draws) and a sampling
+    temperature other than 1."""
     fields: dict = {}
     if checkpoint is not None:
         from lgrl_trainer.runs.checkpoint import load_checkpoint
 
-        fields = {"checkpoint": checkpoint, "frames_trained": load_checkpoint(Path(checkpoint))["state"].frames}
+        fields = {"checkpoint": checkpoint, "frames_trained": load_checkpoint(Path(checkpoint))["state"].frames,
+                  "batch": batch}
         if temperature != 1.0:
             fields["temperature"] = temperature
     rows = [asdict(s) | fields for s in summaries]
@@ -469,5 +471,5 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(summaries))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint, args.temperature), indent=2) + "\n")
+        args.json.write_text(json.dumps(to_json(summaries, args.checkpoint, args.temperature, args.batch), indent=2) + "\n")
     return 0

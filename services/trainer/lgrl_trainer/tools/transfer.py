@@ -323,12 +323,11 @@ def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]]
 # --- re-evaluation of the published agents (make table) ----------------------------------------
 
 
-def check_published(eval_dir: Path, trainer_cmd: list[str], planner_url: str, tolerance: float = 0.0,
+def check_published(paths: list[Path], trainer_cmd: list[str], planner_url: str, tolerance: float = 0.0,
                     jobs: int | None = None) -> list[str]:
-    """Re-evaluate every committed evaluation JSON's agent with the same env, backend, seeds and
+    """Re-evaluate each committed evaluation JSON's agent with the same env, backend, seeds and
     batch, `jobs` at a time (default: one per core); the differences found (empty: every figure
-    re-made). Each line is printed as its evaluation ends, in file order."""
-    paths = sorted(eval_dir.glob("*.json"))
+    re-made). Each line is printed as its evaluation ends, in the order given."""
     with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
         results = [pool.submit(_recheck, path, trainer_cmd, planner_url, tolerance) for path in paths]
         problems = []
@@ -341,6 +340,8 @@ def check_published(eval_dir: Path, trainer_cmd: list[str], planner_url: str, to
 
 def _recheck(path: Path, trainer_cmd: list[str], planner_url: str, tolerance: float) -> tuple[str, list[str]]:
     want = json.loads(path.read_text())
+    if missing := [k for k in ("checkpoint", "env", "episodes", "seed", "backend", "batch") if k not in want]:
+        return f"{path.name}: not checkable", [f"{path.name}: records no {', '.join(missing)}, so it cannot be re-made"]
     out = path.with_name(f".check-{path.name}")
     argv = [*trainer_cmd, "eval", "--checkpoint", want["checkpoint"], "--env", want["env"], "--episodes",
             str(want["episodes"]), "--seed", str(want["seed"]), "--planner-url", planner_url,

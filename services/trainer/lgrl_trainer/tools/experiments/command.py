@@ -96,6 +96,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         _common(sub.add_parser(name, help=text, description=text), frames)
     sub.choices["transfer"].add_argument("--check", action="store_true",
                                          help="re-evaluate the published agents and compare with the committed JSONs")
+    sub.choices["robustness"].add_argument("--check", action="store_true",
+                                           help="re-evaluate the agent at each error rate and compare with the committed JSONs")
     sub.choices["transfer"].add_argument("--protocol", choices=TRANSFER_PROTOCOLS, default=TRANSFER_PROTOCOLS[0],
                                          help="tuned (default); fine: tuned with finer rule plans (doors and approaches as "
                                               "subgoals) and rehearsal that waits; teachers: fine with stage teachers; larger: "
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         if args.experiment == "transfer":
             return run_transfer(s, args.protocol, check=args.check, frames=args.frames)
         if args.experiment == "robustness":
-            return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV)
+            return run_robustness(s, checkpoint=args.checkpoint, env=args.env or ROBUSTNESS_ENV, check=args.check)
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)
         print((s.results / "keycorridor" / "table.md").read_text())
         return 0

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from lgrl_trainer.rl.config import resolve_env_id
 from lgrl_trainer.tools.experiments.settings import DONE_FILE, TABLE2_ENVS, ExperimentError, Settings
-from lgrl_trainer.tools.experiments.tasks import EvalBatch, _read_json, planner_for
+from lgrl_trainer.tools.experiments.tasks import EvalBatch, _read_json, _trainer_cmd, planner_for
 from lgrl_trainer.tools.json_files import write_json
 
 log = logging.getLogger(__name__)
@@ -17,9 +17,11 @@ log = logging.getLogger(__name__)
 ROBUSTNESS_ENV = "KeyCorridorS3R3"
 
 
-def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = None, env: str = ROBUSTNESS_ENV) -> int:
+def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = None, env: str = ROBUSTNESS_ENV,
+                   check: bool = False) -> int:
     """The agent of `checkpoint` (default: the keycorridor run of `method`) on `env` (a short
-    name of TABLE2_ENVS or any alias), subgoals from noisy-rule at each error rate."""
+    name of TABLE2_ENVS or any alias), subgoals from noisy-rule at each error rate; with `check`,
+    each rate's committed evaluation re-made and compared instead (make table)."""
     if checkpoint is None:
         checkpoint = s.runs / "keycorridor" / method
         if not (checkpoint / DONE_FILE).exists() and not s.dry_run:
@@ -29,6 +31,8 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
         raise ExperimentError(f"--checkpoint {checkpoint} holds no checkpoint.pt")
     env_id = TABLE2_ENVS.get(env) or resolve_env_id(env)
     results = s.results / "robustness"
+    if check:
+        return _check_robustness(s, [results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json" for rate in s.error_rates])
     failed: list[str] = []
     for rate in s.error_rates:
         out = results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
@@ -45,6 +49,23 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
         return 0
     write_robustness_table(results, method, s.error_rates, env)
     return 1 if failed else 0
+
+
+def _check_robustness(s: Settings, paths: list[Path]) -> int:
+    """Re-make each rate's committed evaluation through a planner at that rate, as it was made."""
+    from lgrl_trainer.tools.transfer import check_published
+
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise ExperimentError(f"nothing to check: no {', '.join(missing)}")
+    problems: list[str] = []
+    for rate, path in zip(s.error_rates, paths):
+        with planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate) as url:
+            problems += check_published([path], _trainer_cmd(), url)
+    for p in problems:
+        log.error("%s", p)
+    log.info("re-evaluated %d error rates: %s", len(paths), "every figure re-made" if not problems else f"{len(problems)} differences")
+    return 1 if problems else 0
 
 
 def write_robustness_table(results: Path, method: str, rates: list[float], env: str = ROBUSTNESS_ENV) -> dict:

@@ -82,7 +82,7 @@ def run_transfer(s: Settings, protocol_name: str = "tuned", check: bool = False,
     planner_env = dict(protocol.planner_env)
     if check:
         with planner_for(s, planner_data, s.noisy_error_rate, env=planner_env) as url:
-            problems = transfer.check_published(results / "eval", _trainer_cmd(), url)
+            problems = transfer.check_published(sorted((results / "eval").glob("*.json")), _trainer_cmd(), url)
         for p in problems:
             log.error("%s", p)
         log.info("re-evaluated the published agents: %s", "every figure re-made" if not problems else f"{len(problems)} differences")
