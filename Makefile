@@ -72,7 +72,7 @@ demo: install
 # 12 minutes instead of 18. PYTEST_WORKERS=0 runs it in one process.
 PYTEST_WORKERS ?= 2
 test: install browser stores llm
-	$(BIN)/pytest -q tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile)
+	$(BIN)/pytest -q --durations=15 tests $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile)
 
 bench: bench-planner bench-trainer
 
