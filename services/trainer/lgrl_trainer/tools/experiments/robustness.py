@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 from lgrl_trainer.rl.config import resolve_env_id
@@ -32,18 +33,17 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
     env_id = TABLE2_ENVS.get(env) or resolve_env_id(env)
     results = s.results / "robustness"
     if check:
-        return _check_robustness(s, [results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json" for rate in s.error_rates])
+        return _check_robustness(s, results, method, env)
     failed: list[str] = []
     for rate in s.error_rates:
-        out = results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
+        out = eval_json(results, method, env, rate)
         batch = EvalBatch(f"robustness/{env}/{rate:g}", checkpoint, {str(out): env_id}, "noisy-rule", s.episodes,
                           {"method": method, "experiment": "robustness", "noisy_error_rate": rate,
                            "checkpoint_dir": str(checkpoint)}, batch=s.eval_batch or 1)
         if batch.done:
             log.info("%s: done, skipped", batch.label)
             continue
-        # The error rate is a planner setting: one planner per rate (answers are cached per rate).
-        with planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate) as url:
+        with rate_planner(s, rate) as url:
             failed += s.tasks_runner(jobs=1).run([batch], url)
     if s.dry_run:
         return 0
@@ -51,27 +51,38 @@ def run_robustness(s: Settings, method: str = "lgrl", checkpoint: Path | None = 
     return 1 if failed else 0
 
 
-def _check_robustness(s: Settings, paths: list[Path]) -> int:
+def rate_planner(s: Settings, rate: float) -> AbstractContextManager[str]:
+    """The error rate is a planner setting: one planner per rate (answers are cached per rate)."""
+    return planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate)
+
+
+def eval_json(results: Path, method: str, env: str, rate: float) -> Path:
+    """Where the evaluation of `method`'s agent on `env` at error rate `rate` lives."""
+    return results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json"
+
+
+def _check_robustness(s: Settings, results: Path, method: str, env: str) -> int:
     """Re-make each rate's committed evaluation through a planner at that rate, as it was made."""
     from lgrl_trainer.tools.transfer import check_published
 
-    missing = [str(p) for p in paths if not p.exists()]
-    if missing:
+    paths = {rate: eval_json(results, method, env, rate) for rate in s.error_rates}
+    if missing := [str(p) for p in paths.values() if not p.exists()]:
         raise ExperimentError(f"nothing to check: no {', '.join(missing)}")
     problems: list[str] = []
-    for rate, path in zip(s.error_rates, paths):
-        with planner_for(s, s.runs / "robustness" / f"planner-{rate:g}", rate) as url:
+    for rate, path in paths.items():
+        with rate_planner(s, rate) as url:
             problems += check_published([path], _trainer_cmd(), url)
     for p in problems:
         log.error("%s", p)
-    log.info("re-evaluated %d error rates: %s", len(paths), "every figure re-made" if not problems else f"{len(problems)} differences")
+    log.info("re-evaluated %d error rates: %s", len(paths),
+             "every figure re-made" if not problems else f"{len(problems)} differences")
     return 1 if problems else 0
 
 
 def write_robustness_table(results: Path, method: str, rates: list[float], env: str = ROBUSTNESS_ENV) -> dict:
     rows = []
     for rate in rates:
-        data = _read_json(results / "eval" / f"{method}_{env}_noisy-rule-{rate:g}.json")
+        data = _read_json(eval_json(results, method, env, rate))
         if data is not None:
             rows.append({"error_rate": rate, "success_rate": data["success_rate"], "avg_steps": data["avg_steps"],
                          "ci95": data.get("ci95"), "episodes": data["episodes"], "frames_trained": data.get("frames_trained")})

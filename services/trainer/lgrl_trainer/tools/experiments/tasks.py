@@ -202,6 +202,7 @@ class EvalBatch:
         by_env = {r["env"]: r for r in data.get("results", [data])}
         trained = _read_json(self.checkpoint / DONE_FILE) or {}
         for out, env in self.pending.items():
-            write_json(Path(out), {**by_env[env], **self.extra, "batch": self.batch, "checkpoint": str(self.checkpoint),
+            # The row records its --batch itself (lgrl_trainer.tools.evaluate.to_json).
+            write_json(Path(out), {**by_env[env], **self.extra, "checkpoint": str(self.checkpoint),
                                    "frames_trained": trained.get("frames_trained")})
         self._tmp.unlink()
