@@ -147,6 +147,7 @@ table: install
 	$(EXP) transfer --protocol mixed-3m --check
 	$(EXP) transfer --protocol mixed-goto8x8 --check
 	$(EXP) transfer --protocol mixed-goto8x8-rec16 --check
+	$(EXP) transfer --protocol mixed-goto8x8-rec16-3m --check
 	$(EXP) robustness --check --checkpoint results/agents/unlockpickup/lgrl-s1 --env UnlockPickup
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes
 	$(EXP) convergence
