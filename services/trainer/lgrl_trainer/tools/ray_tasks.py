@@ -38,6 +38,34 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 120.0  # what a trainer gets to write its checkpoint after SIGTERM
 CANCEL_REPEAT_S = 5.0  # how often the driver repeats its cancel to a task that still runs
 LOCAL_OBJECT_STORE_BYTES = 80 * 1024 * 1024  # tasks pass a few numbers: Ray's minimum is plenty
+# Ray gives a local raylet a fixed 30 s to register with its GCS. On a loaded host (a driver under
+# `nice` beside busy cores) that can be missed once; a second try usually comes up.
+LOCAL_START_TRIES = 3
+RAY_START_TIMEOUT = "timed out during startup"  # in the bare Exception ray.init raises then
+
+
+class RayStartError(RuntimeError):
+    """A local Ray instance that did not come up in LOCAL_START_TRIES tries."""
+
+
+def _init_local(ray: Any, cpus: float) -> None:
+    """ray.init of a local instance, tried again when its raylet misses Ray's startup window."""
+    for attempt in range(1, LOCAL_START_TRIES + 1):
+        try:
+            # A free port for the dashboard's head process, which runs even without a dashboard:
+            # its fixed default would make two sweeps on one host collide.
+            ray.init(address="local", num_cpus=cpus, include_dashboard=False, dashboard_port=free_port(),
+                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, log_to_driver=False, configure_logging=False)
+            return
+        except Exception as exc:  # Ray raises a bare Exception for this one
+            if RAY_START_TIMEOUT not in str(exc):
+                raise
+            ray.shutdown()
+            log.warning("the local Ray instance did not start (try %d of %d): %s", attempt, LOCAL_START_TRIES, exc)
+    raise RayStartError(
+        f"the local Ray instance did not start in {LOCAL_START_TRIES} tries (Ray waits 30 s for its raylet "
+        "each time): the host is too busy for Ray's own processes. A driver started under `nice` passes its "
+        "priority on to them; start the driver at normal priority and renice its trainings instead")
 
 
 class Task(Protocol):
@@ -172,10 +200,7 @@ class RayTasks:
             # the host's network address.
             cpus = (self.jobs or 2) * self.task_cpus
             log.info("local Ray instance with %g CPUs", cpus)
-            # A free port for the dashboard's head process, which runs even without a dashboard:
-            # its fixed default would make two sweeps on one host collide.
-            ray.init(address="local", num_cpus=cpus, include_dashboard=False, dashboard_port=free_port(),
-                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, log_to_driver=False, configure_logging=False)
+            _init_local(ray, cpus)
         return ray
 
     def run(self, tasks: Sequence[Task], planner_url: str) -> list[str]:

@@ -27,6 +27,7 @@ from lgrl_trainer.tools.experiments.settings import (
 )
 from lgrl_trainer.tools.experiments.transfer import PROTOCOL_NAMES as TRANSFER_PROTOCOLS
 from lgrl_trainer.tools.experiments.transfer import run_transfer
+from lgrl_trainer.tools.ray_tasks import RayStartError
 
 
 def _ints(value: str) -> list[int]:
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         write_keycorridor_table(s.results / "keycorridor", s.noisy_error_rate)
         print((s.results / "keycorridor" / "table.md").read_text())
         return 0
-    except ExperimentError as exc:
+    except (ExperimentError, RayStartError) as exc:
         print(f"experiments {args.experiment}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
