@@ -38,8 +38,9 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 120.0  # what a trainer gets to write its checkpoint after SIGTERM
 CANCEL_REPEAT_S = 5.0  # how often the driver repeats its cancel to a task that still runs
 LOCAL_OBJECT_STORE_BYTES = 80 * 1024 * 1024  # tasks pass a few numbers: Ray's minimum is plenty
-# Ray gives a local raylet a fixed 30 s to register with its GCS. On a loaded host (a driver under
-# `nice` beside busy cores) that can be missed once; a second try usually comes up.
+# Ray gives a local raylet a fixed time to register with its GCS (ray._private.node). On a loaded
+# host (a driver under `nice` beside busy cores) that can be missed; a later try may come up.
+RAY_RAYLET_WAIT_S = 30
 LOCAL_START_TRIES = 3
 RAY_START_TIMEOUT = "timed out during startup"  # in the bare Exception ray.init raises then
 
@@ -63,8 +64,8 @@ def _init_local(ray: Any, cpus: float) -> None:
             ray.shutdown()
             log.warning("the local Ray instance did not start (try %d of %d): %s", attempt, LOCAL_START_TRIES, exc)
     raise RayStartError(
-        f"the local Ray instance did not start in {LOCAL_START_TRIES} tries (Ray waits 30 s for its raylet "
-        "each time): the host is too busy for Ray's own processes. A driver started under `nice` passes its "
+        f"the local Ray instance did not start in {LOCAL_START_TRIES} tries (Ray waits {RAY_RAYLET_WAIT_S} s for its "
+        "raylet each time): the host is too busy for Ray's own processes. A driver started under `nice` passes its "
         "priority on to them; start the driver at normal priority and renice its trainings instead")
 
 
