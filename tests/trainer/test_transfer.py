@@ -32,6 +32,30 @@ def test_lgrl_seeds_train_first() -> None:
         transfer.agents(["lgrll"])
 
 
+def test_the_paper_protocol_trains_one_seed_per_method_with_the_papers_settings(tmp_path: Path) -> None:
+    import argparse
+
+    from lgrl_trainer.tools.experiments.command import add_arguments
+    from lgrl_trainer.tools.experiments.settings import KEYCORRIDOR_STAGE_FRAMES, settings_from_args
+    from lgrl_trainer.tools.experiments.transfer import transfer_runs
+
+    paper = transfer.PAPER
+    assert [a.name for a in transfer.agents(["base", "lgrl"], paper)] == ["lgrl-s1", "base-s1"]
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["transfer", "--protocol", "paper", "--results-dir", str(tmp_path), "--methods", "lgrl"])
+    (run,) = transfer_runs(settings_from_args(args, 0), paper)
+    assert run.run_dir == tmp_path / "agents" / "keycorridor-paper" / "lgrl-s1"
+    argv = run.args
+    # `experiments keycorridor`'s run: its stages, stage budget and text layout, the trainer's
+    # defaults for the rest (no lr, fusion, entropy or rehearsal flag)
+    assert argv[argv.index("--curriculum") + 1] == ",".join(transfer.STAGES)
+    assert argv[argv.index("--curriculum-stage-frames") + 1] == str(KEYCORRIDOR_STAGE_FRAMES)
+    assert argv[argv.index("--text-layout") + 1] == "joint"
+    assert not {"--lr", "--text-fusion", "--entropy-coef-env", "--curriculum-rehearsal"} & set(argv)
+    assert paper.frames == 10_000_000 and paper.planner_env == ()
+
+
 def test_seed_summary_is_exact() -> None:
     cells = [{"seed": 1, "success_rate": 0.9, "avg_steps": 70.0, "episodes": 1000},
              {"seed": 2, "success_rate": 1.0, "avg_steps": 60.0, "episodes": 1000}]

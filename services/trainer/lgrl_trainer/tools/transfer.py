@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m|paper] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -62,6 +62,11 @@ episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with ever
 with the LSTM trained through 16 steps (`--recurrence 16`), and `mixed-goto8x8-rec16-3m` the same
 for 3M frames.
 
+The `paper` protocol is not ours: it is `experiments keycorridor`'s training (the paper's
+hyperparameters) run again under this driver so that its agents are published beside the others,
+under `results/agents/keycorridor-paper/`. The committed paper-protocol rows stay as they are;
+its rows are a second run of the same protocol, one seed per method.
+
 Zero-shot stays zero-shot: no BabyAI-GoToObj or UnlockPickup env is in the curriculum or its
 rehearsal. Each run's directory is its published agent, `results/agents/keycorridor-tuned/
 <method>-s<seed>/` (run.json, checkpoint.pt, log.csv): while a run trains, its checkpoint holds
@@ -112,6 +117,7 @@ class Protocol:
     init_from: str | None = None
     """an experiment whose published agent of the same method and seed each run starts from, with
     every stage played at once (even slots, `train --env`) instead of one after another"""
+    seeds: tuple[tuple[str, tuple[int, ...]], ...] = ()  # per method, where not SEEDS'
 
     def stage_args(self, agents_root: Path, agent: Agent, threshold: float) -> list[str]:
         """The trainer flags that say what a run of `agent` plays (and starts from)."""
@@ -164,8 +170,15 @@ MIXED_GOTO8X8_REC16_3M = Protocol("mixed-goto8x8-rec16-3m", "keycorridor-mixed-g
                                   "ours (larger, then 3M frames mixed-task, GoToObject 8x8, recurrence 16)",
                                   MIXED_GOTO8X8_REC16.train_args, MIXED.planner_env, stages=MIXED_GOTO8X8.stages,
                                   frames=MIXED_3M.frames, init_from=MIXED.init_from)
+# The paper's hyperparameters (`experiments keycorridor`: the trainer's defaults, the joint text
+# layout, 2M frames per stage, no rehearsal, 10M frames) trained again so that its agents are
+# published: the committed paper-protocol rows' weights were never kept. One seed per method, as
+# those rows have.
+PAPER = Protocol("paper", "keycorridor-paper", "ours (paper's hyperparameters, published agents)",
+                 ("--text-layout", "joint", "--curriculum-stage-frames", "2000000", "--no-tensorboard"),
+                 frames=10_000_000, seeds=(("lgrl", (1,)),))
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8,
-                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M)}
+                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, PAPER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32
@@ -195,12 +208,14 @@ class Agent:
         return f"{self.method}-s{self.seed}"
 
 
-def agents(methods: list[str]) -> list[Agent]:
-    """lgrl's seeds first, then one seed of each other method (the order runs are trained in)."""
+def agents(methods: list[str], protocol: Protocol = TUNED) -> list[Agent]:
+    """lgrl's seeds first, then one seed of each other method (the order runs are trained in);
+    `protocol`'s seeds where it names its own."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
-    return [Agent(m, s) for m in sorted(methods, key=lambda m: m != "lgrl") for s in SEEDS[m]]
+    seeds = SEEDS | dict(protocol.seeds)
+    return [Agent(m, s) for m in sorted(methods, key=lambda m: m != "lgrl") for s in seeds[m]]
 
 
 def slim_checkpoint(run_dir: Path) -> bool:

@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a pr
 log = logging.getLogger(__name__)
 
 PROTOCOL_NAMES = ("tuned", "fine", "teachers", "larger", "mixed", "mixed-3m", "mixed-goto8x8", "mixed-goto8x8-rec16",
-                  "mixed-goto8x8-rec16-3m")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
+                  "mixed-goto8x8-rec16-3m", "paper")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
 def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | None = None) -> list[TrainRun]:
@@ -45,7 +45,7 @@ def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | No
                  [*protocol.stage_args(s.results / "agents", a, s.curriculum_threshold),
                   "--method", a.method, "--seed", str(a.seed), "--threads", "1", *protocol.train_args,
                   *(SMALL_TRAIN_ARGS if s.small else [])], s.frames)
-        for a in transfer.agents(list(s.methods if methods is None else methods))
+        for a in transfer.agents(list(s.methods if methods is None else methods), protocol)
     ]
 
 
