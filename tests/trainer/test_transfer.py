@@ -54,6 +54,13 @@ def test_the_paper_protocol_trains_one_seed_per_method_with_the_papers_settings(
     assert argv[argv.index("--text-layout") + 1] == "joint"
     assert not {"--lr", "--text-fusion", "--entropy-coef-env", "--curriculum-rehearsal"} & set(argv)
     assert paper.frames == 10_000_000 and paper.planner_env == ()
+    # its rows come first in a table beside ours, after the committed paper-protocol row
+    (tmp_path / "paper").mkdir(), (tmp_path / "tuned").mkdir()
+    _eval_json(tmp_path / "paper" / "lgrl-s1_GoToObj_rule.json", 0.7, 30.0)
+    _eval_json(tmp_path / "tuned" / "lgrl-s1_GoToObj_rule.json", 0.9, 9.0)
+    md = transfer.tuned_markdown(transfer.tuned_table(tmp_path / "paper", paper_rows=[], protocol=paper), PAPER_TABLE2,
+                                 [transfer.tuned_table(tmp_path / "tuned", paper_rows=[])])
+    assert md.index("| lgrl | ours (paper's hyperparameters) |") < md.index("published agents) | - | 0.700") < md.index("| lgrl | ours (tuned) |")
 
 
 def test_seed_summary_is_exact() -> None:

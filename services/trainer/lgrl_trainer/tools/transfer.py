@@ -301,7 +301,8 @@ def _what_it_plays(table: dict) -> str:
 def tuned_markdown(table: dict, paper: dict[str, dict[str, tuple[float, float]]], others: Sequence[dict] = ()) -> str:
     """table.md: `table`'s protocol against the paper, the paper's protocol and the `others`
     protocols' tables (their rows beside this one's)."""
-    protocols = [*others, table]
+    # The paper protocol's published agents sit next to its committed rows, before our protocols.
+    protocols = sorted([*others, table], key=lambda t: t["protocol"] != PAPER.label)
     by = [(t["protocol"], {(r["method"], r["env"], r["backend"]): r for r in t["rows"]}) for t in protocols]
     old = {(r["method"], r["env"], r["backend"]): r for r in table["paper_protocol"]}
     envs = ("KeyCorridorS3R3", "GoToObj", "UnlockPickup")
