@@ -57,6 +57,7 @@ TUNED_ARGS = ("--lr", "1e-3", "--text-fusion", "film", "--entropy-coef-env", ENT
               "--text-layout", "split", "--curriculum-stage-frames", "1000000")
 FINE_AGENT = "results/agents/keycorridor-fine/lgrl-s{seed}"
 LARGER_AGENT = "results/agents/keycorridor-larger/lgrl-s{seed}"
+REC16_3M_AGENT = "results/agents/keycorridor-mixed-goto8x8-rec16-3m/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
                     "--approach-subgoals")
 # The mixed phase with GoToObject's 8x8 room (polish8-goto8x8, the protocol mixed-goto8x8).
@@ -312,6 +313,14 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # Is 16 steps of memory enough? Gradients through the whole 32-step rollout (its longest).
     _d("polish8-goto8x8-rec32", "polish", 1_000_000, *POLISH_GOTO8X8_ARGS, "--recurrence", "32",
        evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 2, 3)),
+    # The published mixed-goto8x8-rec16-3m agents lose UnlockPickup walking to the box through the
+    # door once the key is down, and putting the key down in the doorway. S6R3 asks for the same in
+    # rooms of UnlockPickup's size, and the seed that solves most of it (s2, 0.3) solves most
+    # UnlockPickup. 1M frames more on the eight stages with a third of the slots on S6R3 and a
+    # sixth on S5R3 (even slots gave UnlockPickup level from 1M to 3M frames).
+    _d("rec16-3m-large-weighted", "polish", 1_000_000, "--init-from", REC16_3M_AGENT,
+       *POLISH_GOTO8X8_ARGS[2:], "--recurrence", "16", "--env-weights", "1,1,1,1,1,1,2,4",
+       evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 3)),
 )
 
 
