@@ -36,7 +36,7 @@ def test_the_paper_protocol_trains_one_seed_per_method_with_the_papers_settings(
     import argparse
 
     from lgrl_trainer.tools.experiments.command import add_arguments
-    from lgrl_trainer.tools.experiments.settings import KEYCORRIDOR_STAGE_FRAMES, settings_from_args
+    from lgrl_trainer.tools.experiments.settings import KEYCORRIDOR_CURRICULUM, KEYCORRIDOR_STAGE_FRAMES, settings_from_args
     from lgrl_trainer.tools.experiments.transfer import transfer_runs
 
     paper = transfer.PAPER
@@ -49,7 +49,7 @@ def test_the_paper_protocol_trains_one_seed_per_method_with_the_papers_settings(
     argv = run.args
     # `experiments keycorridor`'s run: its stages, stage budget and text layout, the trainer's
     # defaults for the rest (no lr, fusion, entropy or rehearsal flag)
-    assert argv[argv.index("--curriculum") + 1] == ",".join(transfer.STAGES)
+    assert argv[argv.index("--curriculum") + 1] == ",".join(KEYCORRIDOR_CURRICULUM)
     assert argv[argv.index("--curriculum-stage-frames") + 1] == str(KEYCORRIDOR_STAGE_FRAMES)
     assert argv[argv.index("--text-layout") + 1] == "joint"
     assert not {"--lr", "--text-fusion", "--entropy-coef-env", "--curriculum-rehearsal"} & set(argv)

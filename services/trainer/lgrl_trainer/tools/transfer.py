@@ -93,6 +93,12 @@ import torch
 
 from lgrl_trainer.rl.config import GOTO_OBJECT_8X8, METHODS, resolve_env_id
 from lgrl_trainer.tools.evaluate import wilson_interval
+from lgrl_trainer.tools.experiments.settings import (
+    EXPERIMENT_TEXT_LAYOUT,
+    KEYCORRIDOR_CURRICULUM,
+    KEYCORRIDOR_FRAMES,
+    KEYCORRIDOR_STAGE_FRAMES,
+)
 
 log = logging.getLogger(__name__)
 
@@ -175,8 +181,9 @@ MIXED_GOTO8X8_REC16_3M = Protocol("mixed-goto8x8-rec16-3m", "keycorridor-mixed-g
 # published: the committed paper-protocol rows' weights were never kept. One seed per method, as
 # those rows have.
 PAPER = Protocol("paper", "keycorridor-paper", "ours (paper's hyperparameters, published agents)",
-                 ("--text-layout", "joint", "--curriculum-stage-frames", "2000000", "--no-tensorboard"),
-                 frames=10_000_000, seeds=(("lgrl", (1,)),))
+                 ("--text-layout", EXPERIMENT_TEXT_LAYOUT, "--curriculum-stage-frames", str(KEYCORRIDOR_STAGE_FRAMES),
+                  "--no-tensorboard"),
+                 stages=KEYCORRIDOR_CURRICULUM, frames=KEYCORRIDOR_FRAMES, seeds=(("lgrl", (1,)),))
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8,
                                                       MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, PAPER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
