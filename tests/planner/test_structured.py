@@ -141,6 +141,32 @@ def test_500_naming_response_format_is_a_refusal(openai_server: FakeOpenAI) -> N
     assert "out of memory" in str(err.value)
 
 
+def test_a_400_that_fails_without_response_format_too_keeps_the_field(openai_server: FakeOpenAI) -> None:
+    # llama.cpp's answer to a prompt past the model's context: a 400 that is no refusal of the field
+    too_long = "This model's maximum context length is 2048 tokens. However, you requested 2380 tokens"
+    openai_server.script(
+        http_error(400, error=too_long),
+        http_error(400, error=too_long),
+        answer('{"reasoning": "key first", "subgoal": "pick up the purple key"}'),
+    )
+    backend = _backend(openai_server, "json_schema")
+
+    async def two_decisions():
+        try:
+            with pytest.raises(Exception) as err:
+                await backend.plan(unlock_world(), [], DESCRIPTION)
+            return err.value, await backend.plan(unlock_world(), [], DESCRIPTION)
+        finally:
+            await backend.aclose()
+
+    err, second = asyncio.run(two_decisions())
+    assert "maximum context length" in str(err)
+    bodies = openai_server.bodies
+    assert "response_format" in bodies[0] and "response_format" not in bodies[1]
+    assert "response_format" in bodies[2] and backend.structured_output == "json_schema"
+    assert second.subgoal.text == "pick up the purple key" and not second.errors
+
+
 def test_other_400_still_fails(openai_server: FakeOpenAI) -> None:
     openai_server.script(http_error(400, error="bad request"), http_error(400, error="bad request"))
     backend = _backend(openai_server, "off")

@@ -197,10 +197,10 @@ class OpenAICompatBackend:
             body["response_format"] = fmt
         return body
 
-    def _drop_format(self, body: dict[str, Any], status: int, detail: str, log: CallLog) -> None:
-        """The server refused `response_format`: remember it, and say so in the trace and the log."""
+    def _remember_refusal(self, status: int, detail: str, log: CallLog) -> None:
+        """The server refused `response_format` (the request without it was answered): remember
+        it, and say so in the trace and the log."""
         self._format_rejected = detail
-        body.pop("response_format", None)
         note = (f"structured output {self.config.structured_output} refused by the server (HTTP {status}: {detail}); "
                 "asked again without response_format, which this backend no longer sends")
         log.errors.append(note)
@@ -210,6 +210,11 @@ class OpenAICompatBackend:
         loop = asyncio.get_running_loop()
         body = self._body(messages, fmt)
         attempt = 0
+        # An error answer that may be a refusal of response_format: the request is sent again
+        # without the field, and the refusal is remembered only once that one is answered. A 400
+        # for another reason (a prompt past the model's context) fails again without it, and the
+        # field stays for the next decisions.
+        suspected: tuple[int, str] | None = None
         while True:
             remaining = deadline - loop.time()
             if remaining <= 0:
@@ -226,12 +231,19 @@ class OpenAICompatBackend:
             else:
                 status = response.status_code
                 if status == 200:
+                    if suspected is not None:
+                        self._remember_refusal(*suspected, log)
                     return self._completion(response, log)
                 # The raised error appends "(HTTP status)" itself; log lines lead with it.
                 detail = self._error_text(response)
                 if "response_format" in body and refuses_format(status, detail):
-                    self._drop_format(body, status, detail, log)
+                    suspected = (status, detail)
+                    body.pop("response_format")
                     continue  # at once, and not counted as a retry: the request itself changed
+                if suspected is not None:
+                    log.errors.append(f"asked again without response_format after HTTP {suspected[0]}: {suspected[1]}; "
+                                      "that failed too, so the field was not the cause and is kept")
+                    suspected = None
                 if status not in RETRY_STATUSES:
                     raise self._fail(detail, log, status=status)
                 retry_after = parse_retry_after(response.headers.get("retry-after"))
