@@ -243,6 +243,7 @@ class OpenAICompatBackend:
                 if suspected is not None:
                     log.errors.append(f"asked again without response_format after HTTP {suspected[0]}: {suspected[1]}; "
                                       "that failed too, so the field was not the cause and is kept")
+                    body["response_format"] = fmt  # for this decision's retries too
                     suspected = None
                 if status not in RETRY_STATUSES:
                     raise self._fail(detail, log, status=status)
