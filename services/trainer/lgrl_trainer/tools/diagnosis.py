@@ -60,9 +60,11 @@ LARGER_AGENT = "results/agents/keycorridor-larger/lgrl-s{seed}"
 REC16_3M_AGENT = "results/agents/keycorridor-mixed-goto8x8-rec16-3m/lgrl-s{seed}"
 CONSOLIDATE_ARGS = ("--method", "lgrl", "--text-fusion", "film", "--text-layout", "split", "--door-subgoals", "all",
                     "--approach-subgoals")
-# The mixed phase with GoToObject's 8x8 room (polish8-goto8x8, the protocol mixed-goto8x8).
-POLISH_GOTO8X8_ARGS = ("--init-from", LARGER_AGENT, "--env", CURRICULUM_8_GOTO8X8, *CONSOLIDATE_ARGS, "--lr", "3e-4",
-                       "--entropy-coef", "0.001", "--gamma", "0.97")
+# The mixed phase with GoToObject's 8x8 room (polish8-goto8x8, the protocol mixed-goto8x8), from
+# the larger agents; GOTO8X8_PHASE_ARGS is the phase from any agent.
+GOTO8X8_PHASE_ARGS = ("--env", CURRICULUM_8_GOTO8X8, *CONSOLIDATE_ARGS, "--lr", "3e-4", "--entropy-coef", "0.001",
+                      "--gamma", "0.97")
+POLISH_GOTO8X8_ARGS = ("--init-from", LARGER_AGENT, *GOTO8X8_PHASE_ARGS)
 # The fine protocol's settings (lgrl_trainer.tools.transfer.FINE), written out for the same reason.
 FINE_ARGS = (*TUNED_ARGS, "--curriculum-rehearsal-weighting", "deficit", "--curriculum-rehearsal-after", "0.5",
              "--door-subgoals", "all", "--approach-subgoals", "--curriculum-final-threshold", "0.99")
@@ -319,7 +321,7 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     # UnlockPickup. 1M frames more on the eight stages with a third of the slots on S6R3 and a
     # sixth on S5R3 (even slots gave UnlockPickup level from 1M to 3M frames).
     _d("rec16-3m-large-weighted", "polish", 1_000_000, "--init-from", REC16_3M_AGENT,
-       *POLISH_GOTO8X8_ARGS[2:], "--recurrence", "16", "--env-weights", "1,1,1,1,1,1,2,4",
+       *GOTO8X8_PHASE_ARGS, "--recurrence", "16", "--env-weights", "1,1,1,1,1,1,2,4",
        evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 3)),
 )
 
