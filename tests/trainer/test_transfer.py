@@ -3,6 +3,7 @@ the published agents' slim checkpoints."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -13,9 +14,24 @@ import torch
 
 from lgrl_trainer.tools import transfer
 from lgrl_trainer.tools.evaluate import wilson_interval
-from lgrl_trainer.tools.experiments.settings import PAPER_TABLE2
+from lgrl_trainer.tools.experiments.command import add_arguments
+from lgrl_trainer.tools.experiments.settings import (
+    KEYCORRIDOR_CURRICULUM,
+    KEYCORRIDOR_STAGE_FRAMES,
+    PAPER_TABLE2,
+    settings_from_args,
+)
+from lgrl_trainer.tools.experiments.transfer import transfer_runs
 
 TRAINER = [sys.executable, "-m", "lgrl_trainer.cli"]
+
+
+def _runs(results: Path, protocol: str, methods: str) -> list:
+    """The protocol's runs as `experiments transfer --protocol P --methods M` would train them."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["transfer", "--protocol", protocol, "--results-dir", str(results), "--methods", methods])
+    return transfer_runs(settings_from_args(args, 0), transfer.PROTOCOLS[protocol])
 
 
 def test_the_curriculum_plays_no_zero_shot_family() -> None:
@@ -33,18 +49,9 @@ def test_lgrl_seeds_train_first() -> None:
 
 
 def test_the_paper_protocol_trains_one_seed_per_method_with_the_papers_settings(tmp_path: Path) -> None:
-    import argparse
-
-    from lgrl_trainer.tools.experiments.command import add_arguments
-    from lgrl_trainer.tools.experiments.settings import KEYCORRIDOR_CURRICULUM, KEYCORRIDOR_STAGE_FRAMES, settings_from_args
-    from lgrl_trainer.tools.experiments.transfer import transfer_runs
-
     paper = transfer.PAPER
     assert [a.name for a in transfer.agents(["base", "lgrl"], paper)] == ["lgrl-s1", "base-s1"]
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    args = parser.parse_args(["transfer", "--protocol", "paper", "--results-dir", str(tmp_path), "--methods", "lgrl"])
-    (run,) = transfer_runs(settings_from_args(args, 0), paper)
+    (run,) = _runs(tmp_path, "paper", "lgrl")
     assert run.run_dir == tmp_path / "agents" / "keycorridor-paper" / "lgrl-s1"
     argv = run.args
     # `experiments keycorridor`'s run: its stages, stage budget and text layout, the trainer's
@@ -140,19 +147,10 @@ def test_a_later_protocols_table_shows_the_earlier_rows_beside_its_own(tmp_path:
 
 
 def test_the_mixed_protocol_trains_each_larger_agent_on_with_every_stage_at_once(tmp_path: Path) -> None:
-    import argparse
-
-    from lgrl_trainer.tools.experiments.command import add_arguments
-    from lgrl_trainer.tools.experiments.settings import settings_from_args
-    from lgrl_trainer.tools.experiments.transfer import transfer_runs
-
     mixed = transfer.MIXED
     assert mixed.init_from == transfer.LARGER.experiment and mixed.stages == transfer.LARGER.stages
     assert mixed.planner_env == transfer.LARGER.planner_env
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    args = parser.parse_args(["transfer", "--protocol", "mixed", "--results-dir", str(tmp_path), "--methods", "lgrl,base"])
-    runs = transfer_runs(settings_from_args(args, 0), mixed)
+    runs = _runs(tmp_path, "mixed", "lgrl,base")
     assert [r.run_dir for r in runs] == [tmp_path / "agents" / "keycorridor-mixed" / n for n in ("lgrl-s1", "lgrl-s2", "lgrl-s3", "base-s1")]
     argv = runs[3].args
     assert argv[argv.index("--init-from") + 1] == str(tmp_path / "agents" / "keycorridor-larger" / "base-s1")
