@@ -7,6 +7,8 @@ without them every test here skips and says so), and `lgrl-planner serve --backe
 - the same server asked in OpenAI's json_schema dialect, which llama-cpp-python refuses (a 500 that
   names response_format: its request validation error escapes as a 500): the
   planner asks again without response_format, once, and the trace says so;
+- the long prompt with the longest history a request may carry, past the model's context: asked
+  again with fewer of the previous subgoals shown, until it fits;
 - the server killed with SIGKILL in the middle of a scripted evaluation, then restarted: the
   evaluation goes on under the rule fallback and the model answers again after the restart;
 - `llm_eval measure` stopped with SIGTERM mid-unit: the llama.cpp server, the planner and the
@@ -26,6 +28,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from lgrl_shared.schemas import MAX_HISTORY
 
 from lgrl_planner.llm_server import LLMServerError, LocalLLMServer, llama_cpp_available, model_path
 from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
@@ -98,6 +102,27 @@ def test_refused_response_format_is_asked_again_without_it(tmp_path: Path, llm: 
         notes, later = (_notes(_trace(planner.url, r.json()["trace_id"])) for r in (first, second))
     assert any("refused by the server (HTTP 500" in e and "response_format" in e for e in notes), notes
     assert not any("refused" in e for e in later)  # detected once: not sent again
+
+
+def test_a_history_past_the_context_is_shortened_until_the_prompt_fits(tmp_path: Path, llm: LocalLLMServer) -> None:
+    # The long prompt with the longest history a request may carry is past SmolLM2's 2,048-token
+    # context on this server: the real 400 is recognised, and the question asked with fewer of the
+    # previous subgoals shown, the schema kept.
+    world = next(w for w in WORLDS if w["env_id"] == "BabyAI-GoToObj-v0")
+    key = {"type": "key", "color": "green"}
+    step = {"verb": "put_next", "object": key, "target": {"type": "ball", "color": "purple"},
+            "text": "put the green key next to the purple ball"}
+    body = {"run_id": "llm-test", "episode_id": "long", "world": world, "history": [step] * MAX_HISTORY}
+    env = {"LGRL_PLANNER_FALLBACKS": "none", "LGRL_PLANNER_STRUCTURED_OUTPUT": "json_schema",
+           "LGRL_PLANNER_PROMPT_VERSION": "lgrl-prompt-v1"}
+    with _planner(tmp_path, llm, **env) as planner:
+        reply = httpx.post(f"{planner.url}/v1/plan", json=body, timeout=180)
+        assert reply.status_code == 200, reply.text
+        trace = _trace(planner.url, reply.json()["trace_id"])
+    notes = _notes(trace)
+    assert reply.json()["backend"] == "local"
+    assert any("did not fit the model's context" in e and "maximum context length" in e for e in notes), notes
+    assert any(f"of {MAX_HISTORY} previous subgoals" in e for e in notes) and "earlier subgoals not shown" in trace["prompt"]
 
 
 def _notes(trace: dict[str, Any]) -> list[str]:

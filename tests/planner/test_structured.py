@@ -9,7 +9,10 @@ import random
 
 import pytest
 
+from lgrl_shared.grammar import make_subgoal
+
 from lgrl_planner.backends.chain import build_chain
+from lgrl_planner.backends.dialogue import ContextOverflow
 from lgrl_planner.backends.openai_compat import OpenAICompatBackend
 from lgrl_planner.backends.presets import chat_config as preset_config
 from lgrl_planner.backends.structured import response_format, resolve_mode
@@ -142,11 +145,11 @@ def test_500_naming_response_format_is_a_refusal(openai_server: FakeOpenAI) -> N
 
 
 def test_a_400_that_fails_without_response_format_too_keeps_the_field(openai_server: FakeOpenAI) -> None:
-    # llama.cpp's answer to a prompt past the model's context: a 400 that is no refusal of the field
-    too_long = "This model's maximum context length is 2048 tokens. However, you requested 2380 tokens"
+    # a 400 for another part of the request: no refusal of the field
+    bad_value = "Invalid value for 'top_p': expected a number between 0 and 1"
     openai_server.script(
-        http_error(400, error=too_long),
-        http_error(400, error=too_long),
+        http_error(400, error=bad_value),
+        http_error(400, error=bad_value),
         answer('{"reasoning": "key first", "subgoal": "pick up the purple key"}'),
     )
     backend = _backend(openai_server, "json_schema")
@@ -160,11 +163,57 @@ def test_a_400_that_fails_without_response_format_too_keeps_the_field(openai_ser
             await backend.aclose()
 
     err, second = asyncio.run(two_decisions())
-    assert "maximum context length" in str(err)
+    assert "Invalid value for 'top_p'" in str(err)
     bodies = openai_server.bodies
     assert "response_format" in bodies[0] and "response_format" not in bodies[1]
     assert "response_format" in bodies[2] and backend.structured_output == "json_schema"
     assert second.subgoal.text == "pick up the purple key" and not second.errors
+
+
+TOO_LONG = "This model's maximum context length is 2048 tokens. However, you requested 2380 tokens"
+HISTORY_8 = [make_subgoal(verb, "key", "purple") for verb in ("go_to", "pick_up", "drop")] * 2 + [
+    make_subgoal("go_to", "key", "purple"), make_subgoal("pick_up", "key", "purple")]
+
+
+def _user_text(body: dict) -> str:
+    return body["messages"][1]["content"]
+
+
+def test_a_prompt_past_the_context_is_asked_with_fewer_previous_subgoals(openai_server: FakeOpenAI) -> None:
+    # llama.cpp's answer to a prompt past the model's context: the field stays, the history shrinks
+    openai_server.script(
+        http_error(400, error=TOO_LONG),
+        http_error(400, error=TOO_LONG),
+        answer('{"reasoning": "key first", "subgoal": "pick up the purple key"}'),
+    )
+    backend = _backend(openai_server, "json_schema")
+
+    async def plan():
+        try:
+            return await backend.plan(unlock_world(), HISTORY_8, DESCRIPTION)
+        finally:
+            await backend.aclose()
+
+    got = asyncio.run(plan())
+    bodies = openai_server.bodies
+    assert len(bodies) == 3 and all("response_format" in b for b in bodies)
+    assert "\n1. go to the purple key\n" in _user_text(bodies[0]) and "not shown" not in _user_text(bodies[0])
+    assert "(4 earlier subgoals not shown)\n5. pick up the purple key\n6. drop the purple key\n" in _user_text(bodies[1])
+    assert "(6 earlier subgoals not shown)\n7. go to the purple key\n8. pick up the purple key\n" in _user_text(bodies[2])
+    assert got.subgoal.text == "pick up the purple key" and backend.structured_output == "json_schema"
+    assert [e.split(";")[-1].strip() for e in got.errors] == [
+        "asking again with the last 4 of 8 previous subgoals", "asking again with the last 2 of 8 previous subgoals"]
+    assert "did not fit the model's context" in got.errors[0] and "maximum context length" in got.errors[0]
+    assert got.prompt is not None and "(6 earlier subgoals not shown)" in got.prompt
+
+
+def test_a_prompt_too_long_without_any_history_fails_at_once(openai_server: FakeOpenAI) -> None:
+    openai_server.script(http_error(400, error=TOO_LONG))
+    backend = _backend(openai_server, "json_schema")
+    with pytest.raises(ContextOverflow) as err:
+        asyncio.run(_plan_twice(backend, once=True))
+    assert "maximum context length" in str(err.value) and err.value.status == 400
+    assert len(openai_server.bodies) == 1 and backend.structured_output == "json_schema"
 
 
 def test_other_400_still_fails(openai_server: FakeOpenAI) -> None:

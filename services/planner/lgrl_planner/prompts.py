@@ -105,12 +105,23 @@ def _fence(text: str, tag: str) -> str:
     return text.replace(f"</{tag}>", f"</ {tag}>")
 
 
-def _history_lines(history: Sequence[Subgoal]) -> str:
+def _shown(history: Sequence[Subgoal], limit: int | None) -> tuple[int, Sequence[Subgoal]]:
+    """How many of the oldest subgoals are left out, and the ones shown: the last `limit`."""
+    if limit is None or len(history) <= limit:
+        return 0, history
+    omitted = len(history) - max(0, limit)
+    return omitted, history[omitted:]
+
+
+def _history_lines(history: Sequence[Subgoal], limit: int | None = None) -> str:
     # The canonical text is rebuilt from verb and object: a client-supplied `text` never reaches
     # the model verbatim.
     if not history:
         return "none yet"
-    return "\n".join(f"{i}. {canonical_text(sg.verb, sg.object, sg.target)}" for i, sg in enumerate(history, start=1))
+    omitted, shown = _shown(history, limit)
+    lines = [f"({omitted} earlier subgoals not shown)"] if omitted else []
+    lines += [f"{i}. {canonical_text(sg.verb, sg.object, sg.target)}" for i, sg in enumerate(shown, start=omitted + 1)]
+    return "\n".join(lines)
 
 
 # --- the compact prompt ------------------------------------------------------------------------
@@ -139,17 +150,21 @@ _COMPACT_JSON_ANSWER = 'Reply with JSON: {"subgoal": "<one of the options>"}'
 COMPACT_REASK_TEMPLATE = "Not usable: {reason} Reply again with one of the options."
 
 
-def _compact_history(history: Sequence[Subgoal]) -> str:
-    return "; ".join(canonical_text(sg.verb, sg.object) for sg in history) or "nothing yet"
+def _compact_history(history: Sequence[Subgoal], limit: int | None = None) -> str:
+    omitted, shown = _shown(history, limit)
+    parts = [f"({omitted} earlier not shown)"] if omitted else []
+    parts += [canonical_text(sg.verb, sg.object) for sg in shown]
+    return "; ".join(parts) or "nothing yet"
 
 
 def _render_compact(
-    world: WorldState, history: Sequence[Subgoal], description: str, options: Sequence[str], json_answer: bool
+    world: WorldState, history: Sequence[Subgoal], description: str, options: Sequence[str], json_answer: bool,
+    history_limit: int | None,
 ) -> list[Message]:
     user = COMPACT_USER_TEMPLATE.format(
         mission=_quote_mission(world.mission),
         description=_fence(description.strip(), "environment"),
-        history=_compact_history(history),
+        history=_compact_history(history, history_limit),
         # Options are canonical texts built by the planner from the grammar, never client text.
         options="; ".join(options) or "none",
         answer=_COMPACT_JSON_ANSWER if json_answer else _COMPACT_TEXT_ANSWER,
@@ -172,18 +187,21 @@ def render(
     version: str = PROMPT_VERSION,
     options: Sequence[str] = (),
     json_answer: bool = False,
+    history_limit: int | None = None,
 ) -> list[Message]:
     """The chat messages that ask for the next subgoal, in prompt `version`.
 
     `options` (the subgoals valid in this world) and `json_answer` (the server is asked for
     JSON) shape only the compact prompt: the long one's text is fixed by its version, and asks
-    for either answer form itself."""
+    for either answer form itself. `history_limit` shows only the last that many previous
+    subgoals, saying how many were left out: it is set only for a prompt that did not fit the
+    model's context (dialogue.converse), so every prompt that fits keeps its version's text."""
     if check_prompt_version(version) == COMPACT_PROMPT_VERSION:
-        return _render_compact(world, history, description, options, json_answer)
+        return _render_compact(world, history, description, options, json_answer, history_limit)
     user = USER_TEMPLATE.format(
         mission=_quote_mission(world.mission),
         description=_fence(description.strip(), "environment"),
-        history=_history_lines(history),
+        history=_history_lines(history, history_limit),
     )
     return [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": user}]
 

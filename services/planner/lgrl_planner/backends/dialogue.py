@@ -4,7 +4,8 @@ text (the OpenAI-compatible client, the simulated noisy planner).
 The answer goes through `prompts.parse_answer`; an unusable one (empty, cut off, no final subgoal,
 a subgoal the grammar or the world rejects) is re-asked once with the parser's reason. The re-ask
 sends back only the answer's `content`: a reasoning model's separate reasoning is recorded, never
-sent back. Everything that happened is kept in a CallLog, which a failure carries too, so the
+sent back. A prompt the server finds longer than the model's context is asked again with fewer of
+the previous subgoals shown (ContextOverflow). Everything that happened is kept in a CallLog, which a failure carries too, so the
 service can trace failed attempts as completely as used ones.
 """
 
@@ -75,6 +76,11 @@ class CallFailed(BackendError):
         self.log = log
 
 
+class ContextOverflow(CallFailed):
+    """The server refused the prompt as longer than the model's context: the same question with
+    fewer previous subgoals in it may fit."""
+
+
 # `complete(messages, log)` returns one answer or raises CallFailed; it records its own retries and
 # transport errors in `log`.
 Complete = Callable[[list[Message], CallLog], Awaitable[Completion]]
@@ -110,9 +116,43 @@ async def converse(
     json_answer: bool = False,
 ) -> BackendAnswer:
     """Ask once, re-ask once if the answer is unusable; BackendAnswer or CallFailed. `version`,
-    `options` and `json_answer` shape the prompt (prompts.render)."""
-    messages = render(world, history, description, version=version, options=options, json_answer=json_answer)
-    log = CallLog(prompt=prompt_text(messages))
+    `options` and `json_answer` shape the prompt (prompts.render).
+
+    A prompt past the model's context (ContextOverflow) is asked again with only the later half of
+    the previous subgoals shown, until it fits or none is left: a long episode's history grows
+    with every decision, while the situation it asks about is in the environment description."""
+    log = CallLog()
+    limit: int | None = None
+    while True:
+        try:
+            return await _ask_twice(complete, world, history, description, log, backend=backend, model=model,
+                                    version=version, options=options, json_answer=json_answer, history_limit=limit)
+        except ContextOverflow as exc:
+            shown = len(history) if limit is None else limit
+            if shown == 0:
+                raise
+            limit = shown // 2
+            log.errors.append(f"the prompt did not fit the model's context ({exc}); "
+                              f"asking again with the last {limit} of {len(history)} previous subgoals")
+
+
+async def _ask_twice(
+    complete: Complete,
+    world: WorldState,
+    history: Sequence[Subgoal],
+    description: str,
+    log: CallLog,
+    *,
+    backend: str,
+    model: str | None,
+    version: str,
+    options: Sequence[str],
+    json_answer: bool,
+    history_limit: int | None,
+) -> BackendAnswer:
+    messages = render(world, history, description, version=version, options=options, json_answer=json_answer,
+                      history_limit=history_limit)
+    log.prompt = prompt_text(messages)
     for ask in (1, 2):
         completion = await complete(messages, log)
         log.add(completion)

@@ -10,6 +10,8 @@ Failure policy, per decision:
 - other 4xx (400 bad request, 401/403 key, 402 balance, 404 model, 422 parameters) are never
   retried: trying again cannot help;
 - an answer that does not parse or does not fit the world is re-asked once (dialogue.converse);
+- a 400 whose error text says the prompt is past the model's context is a ContextOverflow, which
+  dialogue.converse answers by asking with fewer previous subgoals in the prompt;
 - a 400 or 422 to a request that carried `response_format` (structured.py), or a 5xx whose error
   text names the field, is taken for a server that does not take it: the request is sent again at
   once without it, this backend sends none from then on, and the decision's errors (so its trace)
@@ -25,6 +27,7 @@ import asyncio
 import email.utils
 import logging
 import random
+import re
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -37,7 +40,7 @@ from lgrl_shared.schemas import Subgoal, WorldState
 from lgrl_shared.subgoal_space import valid_subgoals
 
 from lgrl_planner.backends.base import DEADLINE_MARGIN_S, DECISION_DEADLINE, BackendAnswer
-from lgrl_planner.backends.dialogue import CallFailed, CallLog, Completion, converse
+from lgrl_planner.backends.dialogue import CallFailed, CallLog, Completion, ContextOverflow, converse
 from lgrl_planner.backends.structured import Dialect, response_format
 from lgrl_planner.prompts import PROMPT_VERSION, Message
 
@@ -50,10 +53,21 @@ RETRY_STATUSES = frozenset({429}) | frozenset(range(500, 600))
 FORMAT_REJECTED_STATUSES = frozenset({400, 422})
 
 
+# How servers say that the prompt is longer than the model's context: OpenAI, DeepSeek, vLLM and
+# llama-cpp-python ("This model's maximum context length is 2048 tokens. However, you requested
+# ..."), OpenAI's error code, and llama.cpp's own server ("exceeds the available context size").
+_CONTEXT_OVERFLOW = re.compile(r"maximum context length|context_length_exceeded|exceeds the available context size", re.I)
+_ERROR_TEXT_CHARS = 200
+
+
 def refuses_format(status: int, detail: str) -> bool:
     """Whether an error answer to a request with `response_format` is a refusal of that field."""
     return status in FORMAT_REJECTED_STATUSES or (status >= 500 and "response_format" in detail)
-_ERROR_TEXT_CHARS = 200
+
+
+def exceeds_context(status: int, detail: str) -> bool:
+    """Whether an error answer says the prompt does not fit the model's context."""
+    return status == 400 and _CONTEXT_OVERFLOW.search(detail) is not None
 
 
 @dataclass(frozen=True)
@@ -212,8 +226,7 @@ class OpenAICompatBackend:
         attempt = 0
         # An error answer that may be a refusal of response_format: the request is sent again
         # without the field, and the refusal is remembered only once that one is answered. A 400
-        # for another reason (a prompt past the model's context) fails again without it, and the
-        # field stays for the next decisions.
+        # for another reason fails again without it, and the field stays for the next decisions.
         suspected: tuple[int, str] | None = None
         while True:
             remaining = deadline - loop.time()
@@ -236,6 +249,10 @@ class OpenAICompatBackend:
                     return self._completion(response, log)
                 # The raised error appends "(HTTP status)" itself; log lines lead with it.
                 detail = self._error_text(response)
+                if exceeds_context(status, detail):
+                    # Not a refusal of response_format: the field stays, and the question is
+                    # asked again shorter (dialogue.converse).
+                    raise ContextOverflow(self.name, self._redact(detail), log, status=status)
                 if "response_format" in body and refuses_format(status, detail):
                     suspected = (status, detail)
                     body.pop("response_format")
