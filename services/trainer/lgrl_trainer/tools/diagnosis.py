@@ -323,6 +323,15 @@ DIAGNOSTICS: tuple[Diagnostic, ...] = (
     _d("rec16-3m-large-weighted", "polish", 1_000_000, "--init-from", REC16_3M_AGENT,
        *GOTO8X8_PHASE_ARGS, "--recurrence", "16", "--env-weights", "1,1,1,1,1,1,2,4",
        evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 3)),
+    # Nothing there. The S3R3 target is the one the five-stage runs reach (gamma 0.95: 0.985-0.990)
+    # and the eight-stage ones miss, where S3R3 has an eighth of the slots; its failures are the
+    # search for the key. 1M frames with three tenths of the slots on S3R3, and the control the
+    # S6R3 runs lacked: the same 1M frames from the same agents with even slots.
+    _d("rec16-3m-s3r3-weighted", "polish", 1_000_000, "--init-from", REC16_3M_AGENT,
+       *GOTO8X8_PHASE_ARGS, "--recurrence", "16", "--env-weights", "1,1,1,1,3,1,1,1",
+       evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 3)),
+    _d("rec16-3m-even", "polish", 1_000_000, "--init-from", REC16_3M_AGENT, *GOTO8X8_PHASE_ARGS, "--recurrence", "16",
+       evals=CURRICULUM_8_GOTO8X8_EVALS, seeds=(1, 3)),
 )
 
 
