@@ -562,7 +562,9 @@ _MAX_JSON_DEPTH = 3
 
 def _json_subgoal(text: str) -> str | None:
     """The "subgoal" string of the last JSON object in `text` that has one (fenced or bare)."""
-    decoder = json.JSONDecoder()
+    # strict=False reads a raw newline inside a string: small models write one in a long
+    # "reasoning", even with llama.cpp's grammar on, and the object is otherwise well formed.
+    decoder = json.JSONDecoder(strict=False)
     keys = [m.start() for m in _SUBGOAL_KEY_RE.finditer(text)][-_MAX_JSON_TRIES:]
     for key in reversed(keys):
         start = text.rfind("{", 0, key)

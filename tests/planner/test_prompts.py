@@ -123,6 +123,9 @@ def test_reask_quotes_the_reason() -> None:
          "The door is locked, so the key comes first."),
         ("Reasoning...\n**Final subgoal:** go to the purple door.", "go to the purple door", "Reasoning..."),
         ('```json\n{"reasoning": "key first", "subgoal": "pick up the purple key"}\n```', "pick up the purple key", "key first"),
+        # a raw newline inside the reasoning string, and a "Subgoal:" line in it that is not the answer
+        ('{"reasoning": "key first.\nSubgoal: 92\nthen the door", "subgoal": "pick up the purple key"}',
+         "pick up the purple key", "key first.\nSubgoal: 92\nthen the door"),
     ],
 )
 def test_parse_answer_accepts(text: str, expected: str, reasoning: str | None) -> None:

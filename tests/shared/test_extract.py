@@ -23,6 +23,9 @@ CASES = [
     ('{"subgoal": "go to the door"} then later {"subgoal": "go to the blue box"}', "go to the blue box"),
     ('{"answer": {"subgoal": {"text": "search for the grey key"}}}', "search for the grey key"),
     ('Broken {"subgoal": "go to the red key" and no end\nSubgoal: go to the red key', "go to the red key"),
+    # SmolLM2 under llama.cpp's schema grammar: raw newlines and a "Subgoal:" line inside the reasoning
+    ('{ "reasoning": "The next subgoal is: { 10} Subgoal: <subgoal>\n\nSubgoal: 92\n\nThe goal is to pick a" ,'
+     '"subgoal" :"pick up the blue key"}', "pick up the blue key"),
     ("<think>Subgoal: go to the wrong thing</think>\nSubgoal: pick up the ball", "pick up the ball"),
     ("just one line", "just one line"),
     ("line one\n\n- go to the goal\n\n\n", "go to the goal"),

@@ -225,8 +225,9 @@ class ParsedAnswer:
 
 
 def _json_object(text: str) -> dict[str, Any] | None:
-    """The last JSON object in `text` that has a "subgoal", if any (fenced or bare)."""
-    decoder = json.JSONDecoder()
+    """The last JSON object in `text` that has a "subgoal", if any (fenced or bare); raw newlines
+    inside its strings are read, as by the grammar's extractor."""
+    decoder = json.JSONDecoder(strict=False)
     starts = [i for i, ch in enumerate(text) if ch == "{"][-_MAX_JSON_CANDIDATES:]
     for start in reversed(starts):
         try:
