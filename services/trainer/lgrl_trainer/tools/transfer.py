@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m|paper] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m|s3r3-weighted|paper] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -60,7 +60,9 @@ episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with ever
 `mixed-goto8x8` is the 1M-frame phase with GoToObject's 8x8 room in place of the 6x6 one
 (agents under `results/agents/keycorridor-mixed-goto8x8/`); `mixed-goto8x8-rec16` is that phase
 with the LSTM trained through 16 steps (`--recurrence 16`), and `mixed-goto8x8-rec16-3m` the same
-for 3M frames.
+for 3M frames. `s3r3-weighted` trains the `mixed-goto8x8-rec16-3m` agents 1M frames more with
+three tenths of the slots on S3R3 (`--env-weights`; agents under
+`results/agents/keycorridor-s3r3-weighted/`).
 
 The `paper` protocol is not ours: it is `experiments keycorridor`'s training (the paper's
 hyperparameters) run again under this driver so that its agents are published beside the others,
@@ -176,6 +178,16 @@ MIXED_GOTO8X8_REC16_3M = Protocol("mixed-goto8x8-rec16-3m", "keycorridor-mixed-g
                                   "ours (larger, then 3M frames mixed-task, GoToObject 8x8, recurrence 16)",
                                   MIXED_GOTO8X8_REC16.train_args, MIXED.planner_env, stages=MIXED_GOTO8X8.stages,
                                   frames=MIXED_3M.frames, init_from=MIXED.init_from)
+# The mixed-goto8x8-rec16-3m agents trained 1M frames more with three tenths of the slots on S3R3
+# and a tenth on each other stage (`--env-weights`): in the even phase S3R3 has an eighth, and its
+# target is the one the five-stage runs reach and the eight-stage ones miss (diagnosis.md, "S3R3
+# weighted up"). A fresh optimizer at the phase's lr, as every mixed phase.
+S3R3_WEIGHTED_STAGES = MIXED_GOTO8X8.stages
+S3R3_WEIGHTS = ",".join("3" if stage == "KeyCorridorS3R3" else "1" for stage in S3R3_WEIGHTED_STAGES)
+S3R3_WEIGHTED = Protocol("s3r3-weighted", "keycorridor-s3r3-weighted",
+                         "ours (mixed-goto8x8-rec16-3m, then 1M frames with S3R3 weighted)",
+                         (*MIXED_GOTO8X8_REC16.train_args, "--env-weights", S3R3_WEIGHTS), MIXED.planner_env,
+                         stages=S3R3_WEIGHTED_STAGES, frames=MIXED.frames, init_from=MIXED_GOTO8X8_REC16_3M.experiment)
 # The paper's hyperparameters (`experiments keycorridor`: the trainer's defaults, the joint text
 # layout, 2M frames per stage, no rehearsal, 10M frames) trained again so that its agents are
 # published: the committed paper-protocol rows' weights were never kept. One seed per method, as
@@ -185,7 +197,7 @@ PAPER = Protocol("paper", "keycorridor-paper", "ours (paper's hyperparameters, p
                   "--no-tensorboard"),
                  stages=KEYCORRIDOR_CURRICULUM, frames=KEYCORRIDOR_FRAMES, seeds=(("lgrl", (1,)),))
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8,
-                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, PAPER)}
+                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, S3R3_WEIGHTED, PAPER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

@@ -105,8 +105,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                               "teachers on the whole curriculum to S6R3, 6M frames; mixed: the larger agents trained "
                                               "on for 1M frames with every stage at once; mixed-3m: the same for 3M frames; "
                                               "mixed-goto8x8: mixed with GoToObject's 8x8 room; mixed-goto8x8-rec16: that with the "
-                                              "LSTM trained through 16 steps; mixed-goto8x8-rec16-3m: the same for 3M frames "
-                                              "(lgrl_trainer.tools.transfer)")
+                                              "LSTM trained through 16 steps; mixed-goto8x8-rec16-3m: the same for 3M frames; "
+                                              "s3r3-weighted: those agents 1M frames more with S3R3 weighted up; paper: the "
+                                              "paper's hyperparameters, agents published (lgrl_trainer.tools.transfer)")
 
 
 def run(args: argparse.Namespace) -> int:
