@@ -5,8 +5,8 @@ The answer goes through `prompts.parse_answer`; an unusable one (empty, cut off,
 a subgoal the grammar or the world rejects) is re-asked once with the parser's reason. The re-ask
 sends back only the answer's `content`: a reasoning model's separate reasoning is recorded, never
 sent back. A prompt the server finds longer than the model's context is asked again with fewer of
-the previous subgoals shown (ContextOverflow). Everything that happened is kept in a CallLog, which a failure carries too, so the
-service can trace failed attempts as completely as used ones.
+the previous subgoals shown (ContextOverflow). Everything that happened is kept in a CallLog,
+which a failure carries too, so the service can trace failed attempts as completely as used ones.
 """
 
 from __future__ import annotations
@@ -124,9 +124,10 @@ async def converse(
     log = CallLog()
     limit: int | None = None
     while True:
+        messages = render(world, history, description, version=version, options=options, json_answer=json_answer,
+                          history_limit=limit)
         try:
-            return await _ask_twice(complete, world, history, description, log, backend=backend, model=model,
-                                    version=version, options=options, json_answer=json_answer, history_limit=limit)
+            return await _ask_twice(complete, messages, world, log, backend=backend, model=model, version=version)
         except ContextOverflow as exc:
             shown = len(history) if limit is None else limit
             if shown == 0:
@@ -137,21 +138,9 @@ async def converse(
 
 
 async def _ask_twice(
-    complete: Complete,
-    world: WorldState,
-    history: Sequence[Subgoal],
-    description: str,
-    log: CallLog,
-    *,
-    backend: str,
-    model: str | None,
+    complete: Complete, messages: list[Message], world: WorldState, log: CallLog, *, backend: str, model: str | None,
     version: str,
-    options: Sequence[str],
-    json_answer: bool,
-    history_limit: int | None,
 ) -> BackendAnswer:
-    messages = render(world, history, description, version=version, options=options, json_answer=json_answer,
-                      history_limit=history_limit)
     log.prompt = prompt_text(messages)
     for ask in (1, 2):
         completion = await complete(messages, log)
