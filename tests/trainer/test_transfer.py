@@ -162,6 +162,20 @@ def test_the_mixed_protocol_trains_each_larger_agent_on_with_every_stage_at_once
     assert "the `keycorridor-larger` agents trained on with GoToDoor, GoToObject," in md
 
 
+def test_the_s3r3_weighted_protocol_weights_s3r3_slots_and_its_table_says_so(tmp_path: Path) -> None:
+    weighted = transfer.S3R3_WEIGHTED
+    assert weighted.init_from == transfer.MIXED_GOTO8X8_REC16_3M.experiment
+    argv = _runs(tmp_path, "s3r3-weighted", "lgrl")[0].args
+    stages = argv[argv.index("--env") + 1].split(",")
+    weights = argv[argv.index("--env-weights") + 1].split(",")
+    assert dict(zip(stages, weights)) == {s: "3" if s == "KeyCorridorS3R3" else "1" for s in weighted.stages}
+    assert argv[argv.index("--recurrence") + 1] == "16"
+    md = transfer.tuned_markdown(transfer.tuned_table(tmp_path, paper_rows=[], protocol=weighted), PAPER_TABLE2)
+    assert "played at once (slots weighted 1,1,1,1,3,1,1,1)" in md and "even slots" not in md
+    mixed = transfer.tuned_markdown(transfer.tuned_table(tmp_path, paper_rows=[], protocol=transfer.MIXED), PAPER_TABLE2)
+    assert "played at once (even slots)" in mixed
+
+
 def test_an_evaluation_that_records_no_batch_is_named_not_re_made(tmp_path: Path) -> None:
     path = tmp_path / "agent_GoToObj_rule.json"
     path.write_text(json.dumps({"checkpoint": "x", "env": "BabyAI-GoToObj-v0", "episodes": 5, "seed": 0,

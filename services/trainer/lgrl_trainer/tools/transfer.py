@@ -313,7 +313,9 @@ def _single(row: dict | None) -> str:
 
 def _what_it_plays(table: dict) -> str:
     if table.get("init_from"):
-        return f"the `{table['init_from']}` agents trained on with {', '.join(table['stages'])} played at once (even slots)"
+        args = table.get("train_args", [])
+        slots = (f"slots weighted {args[args.index('--env-weights') + 1]}" if "--env-weights" in args else "even slots")
+        return f"the `{table['init_from']}` agents trained on with {', '.join(table['stages'])} played at once ({slots})"
     return f"curriculum {' -> '.join(table['stages'])}"
 
 
