@@ -133,7 +133,8 @@ exp-keycorridor: install   # <= 4 x 10M frames + 32,000 eval episodes (Table 2 a
 # 8x8 room) into results/agents/keycorridor-mixed-goto8x8/, PROTOCOL=mixed-goto8x8-rec16 (that with --recurrence 16)
 # into results/agents/keycorridor-mixed-goto8x8-rec16/, PROTOCOL=mixed-goto8x8-rec16-3m (the same for 3M frames) into
 # results/agents/keycorridor-mixed-goto8x8-rec16-3m/, PROTOCOL=s3r3-weighted (those agents, 1M frames more with three
-# tenths of the slots on S3R3) into results/agents/keycorridor-s3r3-weighted/, PROTOCOL=paper (`exp-keycorridor`'s paper hyperparameters
+# tenths of the slots on S3R3) into results/agents/keycorridor-s3r3-weighted/, PROTOCOL=s3r3-weighted-2m (those
+# agents, 1M frames more of the same) into results/agents/keycorridor-s3r3-weighted-2m/, PROTOCOL=paper (`exp-keycorridor`'s paper hyperparameters
 # trained again, one seed per method, so that its agents are published) into results/agents/keycorridor-paper/
 # (resumable).
 PROTOCOL ?= tuned
@@ -152,6 +153,7 @@ table: install
 	$(EXP) transfer --protocol mixed-goto8x8-rec16 --check
 	$(EXP) transfer --protocol mixed-goto8x8-rec16-3m --check
 	$(EXP) transfer --protocol s3r3-weighted --check
+	$(EXP) transfer --protocol s3r3-weighted-2m --check
 	$(EXP) transfer --protocol paper --check
 	$(EXP) robustness --check --checkpoint results/agents/unlockpickup/lgrl-s1 --env UnlockPickup
 exp-convergence: install   # 2 tasks x 4 methods x 3 seeds x 2M = 48M frames + 24,000 mixed eval episodes

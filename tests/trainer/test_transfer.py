@@ -174,6 +174,9 @@ def test_the_s3r3_weighted_protocol_weights_s3r3_slots_and_its_table_says_so(tmp
     assert "played at once (slots weighted 1,1,1,1,3,1,1,1)" in md and "even slots" not in md
     mixed = transfer.tuned_markdown(transfer.tuned_table(tmp_path, paper_rows=[], protocol=transfer.MIXED), PAPER_TABLE2)
     assert "played at once (even slots)" in mixed
+    longer = _runs(tmp_path, "s3r3-weighted-2m", "base")[0].args
+    assert longer[longer.index("--init-from") + 1] == str(tmp_path / "agents" / "keycorridor-s3r3-weighted" / "base-s1")
+    assert longer[longer.index("--env-weights") + 1] == transfer.S3R3_WEIGHTS
 
 
 def test_an_evaluation_that_records_no_batch_is_named_not_re_made(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """The KeyCorridor experiment under our tuned protocol, for agents that transfer.
 
-    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m|s3r3-weighted|paper] [--methods ...] [--jobs 2]   # resumable
+    python -m lgrl_trainer.experiments transfer [--protocol tuned|fine|teachers|larger|mixed|mixed-3m|mixed-goto8x8|mixed-goto8x8-rec16|mixed-goto8x8-rec16-3m|s3r3-weighted|s3r3-weighted-2m|paper] [--methods ...] [--jobs 2]   # resumable
     python -m lgrl_trainer.experiments transfer --publish-only               # tables from what is there
     python -m lgrl_trainer.experiments transfer --check                      # re-evaluate the published agents
 
@@ -62,7 +62,8 @@ episode got shorter in its diagnosis runs (diagnosis.md, "A last phase with ever
 with the LSTM trained through 16 steps (`--recurrence 16`), and `mixed-goto8x8-rec16-3m` the same
 for 3M frames. `s3r3-weighted` trains the `mixed-goto8x8-rec16-3m` agents 1M frames more with
 three tenths of the slots on S3R3 (`--env-weights`; agents under
-`results/agents/keycorridor-s3r3-weighted/`).
+`results/agents/keycorridor-s3r3-weighted/`), and `s3r3-weighted-2m` trains those 1M frames more
+with the same weights (`results/agents/keycorridor-s3r3-weighted-2m/`).
 
 The `paper` protocol is not ours: it is `experiments keycorridor`'s training (the paper's
 hyperparameters) run again under this driver so that its agents are published beside the others,
@@ -188,6 +189,13 @@ S3R3_WEIGHTED = Protocol("s3r3-weighted", "keycorridor-s3r3-weighted",
                          "ours (mixed-goto8x8-rec16-3m, then 1M frames with S3R3 weighted)",
                          (*MIXED_GOTO8X8_REC16.train_args, "--env-weights", S3R3_WEIGHTS), MIXED.planner_env,
                          stages=S3R3_WEIGHTED_STAGES, frames=MIXED.frames, init_from=MIXED_GOTO8X8_REC16_3M.experiment)
+# The s3r3-weighted agents trained 1M frames more with the same weights (a fresh optimizer again):
+# in its first 1M frames S3R3 rose from 0.936 to 0.972 (1000 episodes, mean of 3), still short
+# of 0.99, the other envs level or better.
+S3R3_WEIGHTED_2M = Protocol("s3r3-weighted-2m", "keycorridor-s3r3-weighted-2m",
+                            "ours (s3r3-weighted, then 1M frames more with S3R3 weighted)", S3R3_WEIGHTED.train_args,
+                            MIXED.planner_env, stages=S3R3_WEIGHTED_STAGES, frames=MIXED.frames,
+                            init_from=S3R3_WEIGHTED.experiment)
 # The paper's hyperparameters (`experiments keycorridor`: the trainer's defaults, the joint text
 # layout, 2M frames per stage, no rehearsal, 10M frames) trained again so that its agents are
 # published: the committed paper-protocol rows' weights were never kept. One seed per method, as
@@ -197,7 +205,8 @@ PAPER = Protocol("paper", "keycorridor-paper", "ours (paper's hyperparameters, p
                   "--no-tensorboard"),
                  stages=KEYCORRIDOR_CURRICULUM, frames=KEYCORRIDOR_FRAMES, seeds=(("lgrl", (1,)),))
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (TUNED, FINE, TEACHERS, LARGER, MIXED, MIXED_3M, MIXED_GOTO8X8,
-                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, S3R3_WEIGHTED, PAPER)}
+                                                      MIXED_GOTO8X8_REC16, MIXED_GOTO8X8_REC16_3M, S3R3_WEIGHTED,
+                                                      S3R3_WEIGHTED_2M, PAPER)}
 EXPERIMENT, PROTOCOL = TUNED.experiment, TUNED.label  # the first protocol's, as its published files name them
 SEEDS: dict[str, tuple[int, ...]] = {"lgrl": (1, 2, 3), "base": (1,), "reasoning-only": (1,), "no-guidance": (1,)}
 EVAL_BATCH = 32

@@ -106,7 +106,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                               "on for 1M frames with every stage at once; mixed-3m: the same for 3M frames; "
                                               "mixed-goto8x8: mixed with GoToObject's 8x8 room; mixed-goto8x8-rec16: that with the "
                                               "LSTM trained through 16 steps; mixed-goto8x8-rec16-3m: the same for 3M frames; "
-                                              "s3r3-weighted: those agents 1M frames more with S3R3 weighted up; paper: the "
+                                              "s3r3-weighted: those agents 1M frames more with S3R3 weighted up; s3r3-weighted-2m: "
+                                              "1M frames more of it; paper: the "
                                               "paper's hyperparameters, agents published (lgrl_trainer.tools.transfer)")
 
 

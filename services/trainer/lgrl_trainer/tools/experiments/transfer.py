@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # lgrl_trainer.tools.transfer imports torch: loaded when a pr
 log = logging.getLogger(__name__)
 
 PROTOCOL_NAMES = ("tuned", "fine", "teachers", "larger", "mixed", "mixed-3m", "mixed-goto8x8", "mixed-goto8x8-rec16",
-                  "mixed-goto8x8-rec16-3m", "s3r3-weighted", "paper")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
+                  "mixed-goto8x8-rec16-3m", "s3r3-weighted", "s3r3-weighted-2m", "paper")  # lgrl_trainer.tools.transfer.PROTOCOLS' keys, without importing torch
 
 
 def transfer_runs(s: Settings, protocol: "Protocol", methods: Sequence[str] | None = None) -> list[TrainRun]:
