@@ -2,9 +2,13 @@
 
 A unit is one `lgrl-trainer eval` of one env against one planner configuration. It runs in
 chunks of CHUNK_EPISODES episodes (seeds seed.., seed+CHUNK..), each against a planner of its own
-(a fresh data dir), and each chunk writes its evaluation and the trimmed traces of its decisions
-to a JSON of its own as soon as it ends. A unit cut off part way (a session's end, a crash) is
-resumed from its last finished chunk: a slow model makes a 200-episode unit take hours. When
+(a fresh data dir under the work dir), and each chunk writes its evaluation and the trimmed traces
+of its decisions to a record of its own as soon as it ends. The records sit beside the unit's
+JSON (`<out dir>/chunks/<unit>/chunk-FIRST-N.json.gz`, a few hundred bytes a decision before
+compression), so they are committed with the results: a unit cut off part way (a crash, the end
+of a machine's loan) is resumed from its last finished chunk in any clone, and a finished unit can
+be taken on to more episodes without measuring its first ones again. A slow model makes a
+200-episode unit take hours. When
 every chunk is done, the unit's figures are the chunks' evaluations merged (success, steps and
 planner calls weighted by episodes, the Wilson interval again) and the decision figures over all
 their traces, and the unit's own JSON is written. Every figure comes from the planner's traces.
@@ -12,6 +16,7 @@ their traces, and the unit's own JSON is written. Every figure comes from the pl
 
 from __future__ import annotations
 
+import gzip
 import json
 import logging
 import shutil
@@ -151,6 +156,24 @@ def read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
+def read_record(path: Path) -> dict[str, Any] | None:
+    """A chunk record (gzip-compressed JSON), or None when it is missing or unreadable."""
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, EOFError, ValueError):
+        return None
+
+
+def write_record(path: Path, data: dict[str, Any]) -> None:
+    """Write a chunk record atomically, byte for byte the same for the same data (no mtime)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    raw = json.dumps(data, separators=(",", ":"), sort_keys=True).encode()
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(gzip.compress(raw, mtime=0))
+    tmp.replace(path)
+
+
 def _fresh_dir(path: Path) -> Path:
     if path.exists():
         shutil.rmtree(path)  # a chunk cut off part way starts again: no figure mixes two runs
@@ -201,8 +224,7 @@ class Unit:
         if self.done():
             log.info("done already: %s", self.out)
             return read_json(self.out) or {}
-        unit_dir = work / self.out.stem
-        parts = [self._chunk(unit_dir, start, n) for start, n in self.chunks()]
+        parts = [self._chunk(work / self.out.stem, start, n) for start, n in self.chunks()]
         traces = [t for p in parts for t in p["traces"]]
         result = merge_evals([p["eval"] for p in parts])
         stats = decision_stats(traces, self.backend)
@@ -212,17 +234,27 @@ class Unit:
         log.info("%s: success %.3f, valid %s, %s decisions", self.out.name, result["success_rate"], stats["valid_share"], stats["decisions"])
         return row
 
-    def _chunk(self, unit_dir: Path, start: int, n: int) -> dict[str, Any]:
-        """One chunk's evaluation and trimmed traces: from its JSON if it finished before, else run now."""
-        path = unit_dir / f"chunk-{start:05d}-{n}.json"
-        if (done := read_json(path)) is not None:
+    @property
+    def records(self) -> Path:
+        """Where the unit's finished chunks are recorded: beside its JSON, committed with it."""
+        return self.out.parent / "chunks" / self.out.stem
+
+    def _chunk(self, work_dir: Path, start: int, n: int) -> dict[str, Any]:
+        """One chunk's evaluation and trimmed traces: from its record if it finished before, else
+        run now (its planner's data under `work_dir`)."""
+        name = f"chunk-{start:05d}-{n}"
+        path = self.records / f"{name}.json.gz"
+        if (done := read_record(path)) is not None:
             return done
-        data_dir = _fresh_dir(unit_dir / f"chunk-{start:05d}")
+        if (legacy := read_json(work_dir / f"{name}.json")) is not None:  # where records were kept before
+            write_record(path, legacy)
+            return legacy
+        data_dir = _fresh_dir(work_dir / f"chunk-{start:05d}")
         with PlannerProcess(data_dir, backend=self.backend, env=self.planner_env, log_level="WARNING") as planner:
             result = _eval(planner.url, self.env_id, n, self.seed + start, data_dir / "eval.json", self.backend, self.checkpoint,
                            self.observability)
             traces = [trim_trace(t, start) for t in fetch_traces(planner.url)]
         part = {"eval": result, "traces": traces}
-        write_json(path, part)
+        write_record(path, part)
         log.info("%s: episodes %d-%d done", self.out.stem, start, start + n - 1)
         return part
