@@ -4,11 +4,13 @@ records sit beside its JSON), and its figures are the one-chunk unit's."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
 
-from lgrl_trainer.tools.llm_units import Unit, read_record
+from lgrl_trainer.tools.json_files import read_json_gz
+from lgrl_trainer.tools.llm_units import Unit
 
 
 def _unit(tmp_path: Path, name: str, chunk: int) -> Unit:
@@ -24,7 +26,7 @@ def test_a_unit_cut_off_after_a_chunk_resumes_there_and_matches_one_chunk(tmp_pa
     chunk_files = sorted(chunked.records.glob("chunk-*"))
     assert chunked.records == tmp_path / "out" / "chunks" / "chunked"
     assert [p.name for p in chunk_files] == ["chunk-00000-2.json.gz", "chunk-00002-2.json.gz"]
-    assert read_record(chunk_files[0])["eval"]["episodes"] == 2
+    assert read_json_gz(chunk_files[0])["eval"]["episodes"] == 2
     # Cut off during the second chunk: its JSON and the unit's are missing, the first chunk's stays.
     chunk_files[1].unlink()
     chunked.out.unlink()
@@ -43,7 +45,7 @@ def test_a_unit_goes_on_in_a_fresh_work_dir_and_adopts_a_chunk_kept_in_the_old_p
     done = first.run(tmp_path / "work")
     # Another clone: no work dir, the records committed beside the JSON; the unit taken on to 6.
     shutil.rmtree(tmp_path / "work")
-    longer = Unit(**{**first.__dict__, "episodes": 6})
+    longer = dataclasses.replace(first, episodes=6)
     records = sorted(longer.records.glob("chunk-*"))
     kept = [p.stat().st_mtime_ns for p in records]
     more = longer.run(tmp_path / "work2")
@@ -52,9 +54,9 @@ def test_a_unit_goes_on_in_a_fresh_work_dir_and_adopts_a_chunk_kept_in_the_old_p
     # A record left where chunks were kept before (the work dir's chunk-*.json) is read and moved beside the JSON.
     legacy = tmp_path / "work3" / "moved"
     legacy.mkdir(parents=True)
-    record = read_record(records[0])
+    record = read_json_gz(records[0])
     records[0].unlink()
     (legacy / "chunk-00000-2.json").write_text(json.dumps(record))
     longer.out.unlink()
     assert longer.run(tmp_path / "work3") == more
-    assert read_record(records[0]) == record
+    assert read_json_gz(records[0]) == record

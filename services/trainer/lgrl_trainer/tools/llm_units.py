@@ -16,7 +16,6 @@ their traces, and the unit's own JSON is written. Every figure comes from the pl
 
 from __future__ import annotations
 
-import gzip
 import json
 import logging
 import shutil
@@ -33,7 +32,7 @@ import httpx
 from lgrl_shared.processes import run_child
 from lgrl_trainer.planning.planner_process import PlannerProcess, console_script
 from lgrl_trainer.tools.evaluate import wilson_interval
-from lgrl_trainer.tools.json_files import write_json
+from lgrl_trainer.tools.json_files import read_json_gz, write_json, write_json_gz
 
 log = logging.getLogger(__name__)
 
@@ -156,24 +155,6 @@ def read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def read_record(path: Path) -> dict[str, Any] | None:
-    """A chunk record (gzip-compressed JSON), or None when it is missing or unreadable."""
-    try:
-        with gzip.open(path, "rt", encoding="utf-8") as f:
-            return json.load(f)
-    except (OSError, EOFError, ValueError):
-        return None
-
-
-def write_record(path: Path, data: dict[str, Any]) -> None:
-    """Write a chunk record atomically, byte for byte the same for the same data (no mtime)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    raw = json.dumps(data, separators=(",", ":"), sort_keys=True).encode()
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(gzip.compress(raw, mtime=0))
-    tmp.replace(path)
-
-
 def _fresh_dir(path: Path) -> Path:
     if path.exists():
         shutil.rmtree(path)  # a chunk cut off part way starts again: no figure mixes two runs
@@ -244,10 +225,10 @@ class Unit:
         run now (its planner's data under `work_dir`)."""
         name = f"chunk-{start:05d}-{n}"
         path = self.records / f"{name}.json.gz"
-        if (done := read_record(path)) is not None:
+        if (done := read_json_gz(path)) is not None:
             return done
         if (legacy := read_json(work_dir / f"{name}.json")) is not None:  # where records were kept before
-            write_record(path, legacy)
+            write_json_gz(path, legacy)
             return legacy
         data_dir = _fresh_dir(work_dir / f"chunk-{start:05d}")
         with PlannerProcess(data_dir, backend=self.backend, env=self.planner_env, log_level="WARNING") as planner:
@@ -255,6 +236,6 @@ class Unit:
                            self.observability)
             traces = [trim_trace(t, start) for t in fetch_traces(planner.url)]
         part = {"eval": result, "traces": traces}
-        write_record(path, part)
+        write_json_gz(path, part)
         log.info("%s: episodes %d-%d done", self.out.stem, start, start + n - 1)
         return part
